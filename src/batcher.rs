@@ -1,0 +1,464 @@
+//! Dynamic batching: many callers, one ONNX run.
+//!
+//! ONNX Runtime on a CPU does far more work per second on a batch than on single items, and a
+//! `Session::run` takes `&mut self`. So each tower gets one OS thread that owns its model and a
+//! bounded queue in front of it. The thread takes whatever is queued (up to `max_batch`), waits at
+//! most `max_delay` for company, drops jobs whose caller has gone away (cancelled or past its
+//! deadline: tonic drops the request future, and with it the reply channel), runs the model once
+//! and hands each caller its own row.
+//!
+//! It only waits for company that is known to be coming: callers announce work they are still
+//! preparing (decoding an image) with [`Batcher::announce`]. A lone caller therefore never pays
+//! the delay, while a crowd of callers fills big batches. A full queue refuses at once
+//! ([`ServiceError::Overloaded`]); submitting never blocks the async runtime.
+//!
+//! This module knows nothing of gRPC or ONNX: the model is any [`BatchModel`].
+
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TryRecvError, TrySendError};
+use tokio::sync::oneshot;
+
+use crate::error::ServiceError;
+
+/// A model that maps a batch of inputs to one output row each.
+pub trait BatchModel: Send + 'static {
+    /// One item of work, e.g. a preprocessed image tensor or a token sequence.
+    type Input: Send + 'static;
+    /// Runs one batch; must return exactly one row per input, in input order.
+    fn run(&mut self, inputs: &[Self::Input]) -> Result<Vec<Vec<f32>>, String>;
+}
+
+/// Limits of one batcher.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BatcherConfig {
+    /// Most items in one model run.
+    pub max_batch: usize,
+    /// Longest the first job of a batch waits for company that is known to be coming.
+    pub max_delay: Duration,
+    /// Most jobs waiting in the queue; more are refused with RESOURCE_EXHAUSTED.
+    pub queue_size: usize,
+}
+
+impl Default for BatcherConfig {
+    fn default() -> Self {
+        Self {
+            max_batch: 32,
+            max_delay: Duration::from_millis(5),
+            queue_size: 1024,
+        }
+    }
+}
+
+type Reply = Result<Vec<f32>, ServiceError>;
+
+struct Job<I> {
+    input: I,
+    reply: oneshot::Sender<Reply>,
+    enqueued: Instant,
+}
+
+/// A cheap, cloneable handle to one tower's batching thread.
+pub struct Batcher<I> {
+    tx: Sender<Job<I>>,
+    incoming: Arc<AtomicUsize>,
+    name: &'static str,
+    config: BatcherConfig,
+    thread: Option<Arc<JoinHandle<()>>>,
+}
+
+impl<I> Clone for Batcher<I> {
+    fn clone(&self) -> Self {
+        Self {
+            tx: self.tx.clone(),
+            incoming: self.incoming.clone(),
+            name: self.name,
+            config: self.config,
+            thread: self.thread.clone(),
+        }
+    }
+}
+
+/// Work a caller has announced and not yet submitted; dropping it withdraws the announcement.
+pub struct Announcement {
+    incoming: Arc<AtomicUsize>,
+    count: usize,
+}
+
+impl Drop for Announcement {
+    fn drop(&mut self) {
+        self.incoming.fetch_sub(self.count, Ordering::SeqCst);
+    }
+}
+
+impl<I: Send + 'static> Batcher<I> {
+    /// Starts the batching thread for `model`, named `name` in metrics and errors.
+    pub fn spawn<M>(name: &'static str, model: M, config: BatcherConfig) -> std::io::Result<Self>
+    where
+        M: BatchModel<Input = I>,
+    {
+        assert!(config.max_batch > 0 && config.queue_size > 0);
+        let (tx, rx) = crossbeam_channel::bounded(config.queue_size);
+        let incoming = Arc::new(AtomicUsize::new(0));
+        let worker = Worker {
+            model,
+            rx,
+            incoming: incoming.clone(),
+            name,
+            config,
+        };
+        let thread = std::thread::Builder::new()
+            .name(format!("{name}-batcher"))
+            .spawn(move || worker.run())?;
+        Ok(Self {
+            tx,
+            incoming,
+            name,
+            config,
+            thread: Some(Arc::new(thread)),
+        })
+    }
+
+    /// The limits this batcher runs with.
+    pub fn config(&self) -> BatcherConfig {
+        self.config
+    }
+
+    /// Jobs waiting in the queue now.
+    pub fn queue_depth(&self) -> usize {
+        self.tx.len()
+    }
+
+    /// Announces `count` items that will be submitted soon, so a forming batch waits for them.
+    pub fn announce(&self, count: usize) -> Announcement {
+        self.incoming.fetch_add(count, Ordering::SeqCst);
+        Announcement {
+            incoming: self.incoming.clone(),
+            count,
+        }
+    }
+
+    /// Queues one item; the receiver yields its row. Refuses at once when the queue is full.
+    pub fn submit(&self, input: I) -> Result<oneshot::Receiver<Reply>, ServiceError> {
+        let (reply, rx) = oneshot::channel();
+        let job = Job {
+            input,
+            reply,
+            enqueued: Instant::now(),
+        };
+        match self.tx.try_send(job) {
+            Ok(()) => {
+                metrics::gauge!("reward_queue_depth", "tower" => self.name).set(self.tx.len() as f64);
+                Ok(rx)
+            }
+            Err(TrySendError::Full(_)) => {
+                metrics::counter!("reward_queue_rejected_total", "tower" => self.name).increment(1);
+                Err(ServiceError::Overloaded {
+                    tower: self.name,
+                    capacity: self.config.queue_size,
+                })
+            }
+            Err(TrySendError::Disconnected(_)) => Err(ServiceError::Unavailable(format!(
+                "the {} tower has stopped",
+                self.name
+            ))),
+        }
+    }
+
+    /// Queues all `inputs` and waits for their rows, in order.
+    ///
+    /// If the queue fills part-way, the jobs already queued are withdrawn (their replies are
+    /// dropped, so the batcher skips them) and the whole call fails with RESOURCE_EXHAUSTED.
+    pub async fn run_all(&self, inputs: Vec<I>) -> Result<Vec<Vec<f32>>, ServiceError> {
+        let receivers = inputs
+            .into_iter()
+            .map(|i| self.submit(i))
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut rows = Vec::with_capacity(receivers.len());
+        for rx in receivers {
+            let row = rx.await.map_err(|_| {
+                ServiceError::Unavailable(format!("the {} tower stopped mid-request", self.name))
+            })??;
+            rows.push(row);
+        }
+        Ok(rows)
+    }
+}
+
+struct Worker<M: BatchModel> {
+    model: M,
+    rx: Receiver<Job<M::Input>>,
+    incoming: Arc<AtomicUsize>,
+    name: &'static str,
+    config: BatcherConfig,
+}
+
+/// How often a forming batch re-checks whether announced work is still on its way.
+const POLL: Duration = Duration::from_micros(200);
+
+impl<M: BatchModel> Worker<M> {
+    fn run(mut self) {
+        while let Ok(first) = self.rx.recv() {
+            let jobs = self.gather(first);
+            self.execute(jobs);
+        }
+        tracing::debug!(tower = self.name, "batcher stopped");
+    }
+
+    /// Collects a batch starting with `first`: all that is queued, plus what arrives within
+    /// `max_delay` of the first job's arrival while more work is announced.
+    fn gather(&self, first: Job<M::Input>) -> Vec<Job<M::Input>> {
+        let window_end = first.enqueued + self.config.max_delay;
+        let mut jobs = vec![first];
+        while jobs.len() < self.config.max_batch {
+            match self.rx.try_recv() {
+                Ok(job) => {
+                    jobs.push(job);
+                    continue;
+                }
+                Err(TryRecvError::Disconnected) => break,
+                Err(TryRecvError::Empty) => {}
+            }
+            let now = Instant::now();
+            if now >= window_end || self.incoming.load(Ordering::SeqCst) == 0 {
+                break;
+            }
+            match self.rx.recv_timeout(POLL.min(window_end - now)) {
+                Ok(job) => jobs.push(job),
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => break,
+            }
+        }
+        metrics::gauge!("reward_queue_depth", "tower" => self.name).set(self.rx.len() as f64);
+        jobs
+    }
+
+    fn execute(&mut self, jobs: Vec<Job<M::Input>>) {
+        let before = jobs.len();
+        let jobs: Vec<_> = jobs.into_iter().filter(|j| !j.reply.is_closed()).collect();
+        if jobs.len() < before {
+            metrics::counter!("reward_jobs_dropped_total", "tower" => self.name)
+                .increment((before - jobs.len()) as u64);
+        }
+        if jobs.is_empty() {
+            return;
+        }
+        let started = Instant::now();
+        for j in &jobs {
+            metrics::histogram!("reward_queue_time_seconds", "tower" => self.name)
+                .record(started.duration_since(j.enqueued).as_secs_f64());
+        }
+        metrics::histogram!("reward_batch_size", "tower" => self.name).record(jobs.len() as f64);
+
+        let (inputs, replies): (Vec<_>, Vec<_>) = jobs.into_iter().map(|j| (j.input, j.reply)).unzip();
+        match self.run_model(&inputs) {
+            Ok(rows) => {
+                for (reply, row) in replies.into_iter().zip(rows) {
+                    let _ = reply.send(Ok(row));
+                }
+            }
+            Err(message) if inputs.len() > 1 => {
+                // One item must not poison the others: retry each alone.
+                tracing::warn!(tower = self.name, %message, "batch failed; retrying items one by one");
+                for (input, reply) in inputs.into_iter().zip(replies) {
+                    let result = self
+                        .run_model(std::slice::from_ref(&input))
+                        .map(|mut rows| rows.remove(0));
+                    let _ = reply.send(result.map_err(|message| self.failure(message)));
+                }
+            }
+            Err(message) => {
+                for reply in replies {
+                    let _ = reply.send(Err(self.failure(message.clone())));
+                }
+            }
+        }
+        metrics::histogram!("reward_inference_duration_seconds", "tower" => self.name)
+            .record(started.elapsed().as_secs_f64());
+    }
+
+    /// Runs the model, turning a panic or a wrong row count into an error message.
+    fn run_model(&mut self, inputs: &[M::Input]) -> Result<Vec<Vec<f32>>, String> {
+        let rows = catch_unwind(AssertUnwindSafe(|| self.model.run(inputs)))
+            .map_err(|_| "the model panicked".to_string())??;
+        if rows.len() != inputs.len() {
+            return Err(format!(
+                "the model returned {} rows for {} inputs",
+                rows.len(),
+                inputs.len()
+            ));
+        }
+        Ok(rows)
+    }
+
+    fn failure(&self, message: String) -> ServiceError {
+        ServiceError::Inference {
+            tower: self.name,
+            message,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::Mutex;
+
+    /// A fake tower: row = [input, batch size]; records every batch it ran; fails on input < 0.
+    struct Recorder {
+        batches: Arc<Mutex<Vec<Vec<i32>>>>,
+        delay: Duration,
+    }
+
+    impl BatchModel for Recorder {
+        type Input = i32;
+        fn run(&mut self, inputs: &[i32]) -> Result<Vec<Vec<f32>>, String> {
+            std::thread::sleep(self.delay);
+            self.batches.lock().unwrap().push(inputs.to_vec());
+            if let Some(bad) = inputs.iter().find(|&&i| i < 0) {
+                return Err(format!("bad input {bad}"));
+            }
+            if inputs.contains(&999) {
+                panic!("boom");
+            }
+            Ok(inputs.iter().map(|&i| vec![i as f32, inputs.len() as f32]).collect())
+        }
+    }
+
+    fn spawn(config: BatcherConfig, delay: Duration) -> (Batcher<i32>, Arc<Mutex<Vec<Vec<i32>>>>) {
+        let batches = Arc::new(Mutex::new(Vec::new()));
+        let model = Recorder {
+            batches: batches.clone(),
+            delay,
+        };
+        (Batcher::spawn("fake", model, config).unwrap(), batches)
+    }
+
+    fn config(max_batch: usize, max_delay_ms: u64, queue_size: usize) -> BatcherConfig {
+        BatcherConfig {
+            max_batch,
+            max_delay: Duration::from_millis(max_delay_ms),
+            queue_size,
+        }
+    }
+
+    #[tokio::test]
+    async fn each_caller_gets_its_own_row_in_order() {
+        let (b, _) = spawn(config(4, 1, 100), Duration::ZERO);
+        let rows = b.run_all((0..10).collect()).await.unwrap();
+        let firsts: Vec<f32> = rows.iter().map(|r| r[0]).collect();
+        assert_eq!(firsts, (0..10).map(|i| i as f32).collect::<Vec<_>>());
+    }
+
+    #[tokio::test]
+    async fn queued_jobs_share_a_batch_up_to_max_batch() {
+        // A slow model lets jobs pile up behind the first batch.
+        let (b, batches) = spawn(config(8, 0, 100), Duration::from_millis(50));
+        let rows = b.run_all((0..20).collect()).await.unwrap();
+        assert_eq!(rows.len(), 20);
+        let sizes: Vec<usize> = batches.lock().unwrap().iter().map(Vec::len).collect();
+        assert!(sizes.iter().all(|&s| s <= 8), "{sizes:?}");
+        assert!(sizes.iter().any(|&s| s == 8), "no full batch: {sizes:?}");
+        assert_eq!(sizes.iter().sum::<usize>(), 20);
+    }
+
+    #[tokio::test]
+    async fn a_lone_caller_does_not_wait_for_company() {
+        let (b, _) = spawn(config(32, 2000, 100), Duration::ZERO);
+        let t = Instant::now();
+        b.run_all(vec![1]).await.unwrap();
+        assert!(t.elapsed() < Duration::from_millis(1000), "{:?}", t.elapsed());
+    }
+
+    #[tokio::test]
+    async fn announced_work_is_waited_for_within_max_delay() {
+        let (b, batches) = spawn(config(32, 2000, 100), Duration::ZERO);
+        let announcement = b.announce(1);
+        let first = b.submit(1).unwrap();
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let second = b.submit(2).unwrap();
+        drop(announcement);
+        assert_eq!(first.await.unwrap().unwrap(), vec![1.0, 2.0]);
+        assert_eq!(second.await.unwrap().unwrap(), vec![2.0, 2.0]);
+        assert_eq!(*batches.lock().unwrap(), vec![vec![1, 2]]);
+
+        // An announcement that never arrives costs at most max_delay.
+        let (b, _) = spawn(config(32, 100, 100), Duration::ZERO);
+        let _never = b.announce(1);
+        let t = Instant::now();
+        b.run_all(vec![7]).await.unwrap();
+        let waited = t.elapsed();
+        assert!(waited >= Duration::from_millis(90) && waited < Duration::from_millis(1000), "{waited:?}");
+    }
+
+    #[tokio::test]
+    async fn full_queue_is_refused_at_once() {
+        let (b, _) = spawn(config(1, 0, 2), Duration::from_millis(200));
+        // The first job is taken by the thread; two more fill the queue.
+        let r0 = b.submit(0).unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let r1 = b.submit(1).unwrap();
+        let r2 = b.submit(2).unwrap();
+        let t = Instant::now();
+        let err = b.submit(3).unwrap_err();
+        assert!(t.elapsed() < Duration::from_millis(50));
+        assert!(matches!(err, ServiceError::Overloaded { tower: "fake", capacity: 2 }), "{err:?}");
+        for r in [r0, r1, r2] {
+            assert!(r.await.unwrap().is_ok());
+        }
+    }
+
+    #[tokio::test]
+    async fn jobs_of_callers_that_went_away_are_skipped() {
+        let (b, batches) = spawn(config(8, 0, 100), Duration::from_millis(100));
+        let keep0 = b.submit(0).unwrap();
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let gone = b.submit(1).unwrap();
+        let keep2 = b.submit(2).unwrap();
+        drop(gone);
+        keep0.await.unwrap().unwrap();
+        keep2.await.unwrap().unwrap();
+        let ran: Vec<i32> = batches.lock().unwrap().concat();
+        assert_eq!(ran, vec![0, 2]);
+    }
+
+    #[tokio::test]
+    async fn a_failing_item_does_not_poison_its_batch() {
+        let (b, _) = spawn(config(8, 0, 100), Duration::from_millis(30));
+        let first = b.submit(10).unwrap();
+        tokio::time::sleep(Duration::from_millis(10)).await;
+        let good = b.submit(1).unwrap();
+        let bad = b.submit(-1).unwrap();
+        let good2 = b.submit(2).unwrap();
+        first.await.unwrap().unwrap();
+        assert_eq!(good.await.unwrap().unwrap()[0], 1.0);
+        assert_eq!(good2.await.unwrap().unwrap()[0], 2.0);
+        let err = bad.await.unwrap().unwrap_err();
+        assert!(matches!(&err, ServiceError::Inference { message, .. } if message.contains("bad input -1")), "{err:?}");
+    }
+
+    #[tokio::test]
+    async fn a_panicking_model_keeps_the_thread_alive() {
+        let (b, _) = spawn(config(1, 0, 100), Duration::ZERO);
+        let err = b.run_all(vec![999]).await.unwrap_err();
+        assert!(err.to_string().contains("panicked"), "{err}");
+        assert_eq!(b.run_all(vec![5]).await.unwrap()[0][0], 5.0);
+    }
+
+    #[tokio::test]
+    async fn partial_submission_withdraws_queued_jobs() {
+        let (b, batches) = spawn(config(1, 0, 3), Duration::from_millis(100));
+        let busy = b.submit(0).unwrap();
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        // Queue holds 3; five items cannot fit, so none of them may run.
+        let err = b.run_all(vec![1, 2, 3, 4, 5]).await.unwrap_err();
+        assert!(matches!(err, ServiceError::Overloaded { .. }));
+        busy.await.unwrap().unwrap();
+        b.run_all(vec![6]).await.unwrap();
+        assert_eq!(batches.lock().unwrap().concat(), vec![0, 6]);
+    }
+}

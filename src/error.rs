@@ -1,0 +1,100 @@
+//! Error types, layered by where they arise, and their one mapping to gRPC status codes.
+//!
+//! Start-up errors ([`StartupError`]) name the file or library that was wrong and end the process
+//! with one line. Request errors ([`ServiceError`]) never end the process: each becomes a gRPC
+//! status for its own caller only. The mapping to codes lives in one place, `From<ServiceError>`.
+
+use std::path::PathBuf;
+
+use thiserror::Error;
+
+/// Why the server could not start.
+#[derive(Debug, Error)]
+pub enum StartupError {
+    /// No ONNX Runtime library could be found or loaded.
+    #[error("{0}")]
+    Runtime(String),
+    /// A required model file is absent.
+    #[error("model file {} is missing", path.display())]
+    MissingFile {
+        /// The file that was looked for.
+        path: PathBuf,
+    },
+    /// A model file exists but cannot be used.
+    #[error("model file {} is malformed: {reason}", path.display())]
+    Malformed {
+        /// The file that was read.
+        path: PathBuf,
+        /// What was wrong with it.
+        reason: String,
+    },
+    /// A listen address could not be bound or the server failed.
+    #[error("{0}")]
+    Serve(String),
+}
+
+impl StartupError {
+    /// A malformed-file error for `path`.
+    pub fn malformed(path: impl Into<PathBuf>, reason: impl std::fmt::Display) -> Self {
+        Self::Malformed {
+            path: path.into(),
+            reason: reason.to_string(),
+        }
+    }
+}
+
+/// Why one request failed. Each variant maps to one gRPC code.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum ServiceError {
+    /// The request itself is wrong (INVALID_ARGUMENT); the message names the item and the problem.
+    #[error("{0}")]
+    InvalidArgument(String),
+    /// A tower's queue is full (RESOURCE_EXHAUSTED); the caller should back off and retry.
+    #[error("{tower} queue is full ({capacity} jobs waiting); retry later")]
+    Overloaded {
+        /// Which tower refused the job.
+        tower: &'static str,
+        /// The queue's capacity.
+        capacity: usize,
+    },
+    /// The server cannot serve now (UNAVAILABLE), e.g. while shutting down.
+    #[error("{0}")]
+    Unavailable(String),
+    /// The model failed on valid input (INTERNAL).
+    #[error("{tower} inference failed: {message}")]
+    Inference {
+        /// Which tower failed.
+        tower: &'static str,
+        /// ONNX Runtime's message.
+        message: String,
+    },
+}
+
+impl ServiceError {
+    /// An INVALID_ARGUMENT error with `message`.
+    pub fn invalid(message: impl Into<String>) -> Self {
+        Self::InvalidArgument(message.into())
+    }
+
+    /// The short label used for this error's status in metrics.
+    pub fn code_label(&self) -> &'static str {
+        match self {
+            Self::InvalidArgument(_) => "invalid_argument",
+            Self::Overloaded { .. } => "resource_exhausted",
+            Self::Unavailable(_) => "unavailable",
+            Self::Inference { .. } => "internal",
+        }
+    }
+}
+
+impl From<ServiceError> for tonic::Status {
+    fn from(e: ServiceError) -> Self {
+        let message = e.to_string();
+        match e {
+            ServiceError::InvalidArgument(_) => tonic::Status::invalid_argument(message),
+            ServiceError::Overloaded { .. } => tonic::Status::resource_exhausted(message),
+            ServiceError::Unavailable(_) => tonic::Status::unavailable(message),
+            ServiceError::Inference { .. } => tonic::Status::internal(message),
+        }
+    }
+}

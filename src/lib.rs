@@ -1,0 +1,25 @@
+//! `reward_server`: a gRPC reward server for robot learning.
+//!
+//! Training workers send camera frames and instructions; the server runs a frozen CLIP (ONNX,
+//! through `ort`) behind one dynamic batcher per tower and answers with embeddings, image-text
+//! similarities and scaled rewards. The transport-free core ([`engine`]) is what tests call
+//! in-process; [`service`] is the thin gRPC layer over it and [`server::run`] wires everything.
+
+pub mod batcher;
+pub mod error;
+pub mod model_dir;
+pub mod preprocess;
+pub mod runtime;
+pub mod similarity;
+pub mod templates;
+pub mod tokenize;
+pub mod tower;
+
+/// Generated gRPC types and stubs of `proto/reward/v1/reward.proto`.
+#[allow(missing_docs)]
+pub mod proto {
+    tonic::include_proto!("reward.v1");
+
+    /// The encoded file descriptor set, served by gRPC reflection.
+    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("reward_descriptor");
+}

@@ -1,0 +1,225 @@
+//! The model directory: the Hugging Face ONNX layout of a CLIP checkpoint.
+//!
+//! `--model DIR` accepts what many published CLIP exports look like: `onnx/vision_model.onnx`,
+//! `onnx/text_model.onnx` (optionally `_quantized` twins), `tokenizer.json`,
+//! `preprocessor_config.json` (old form `"size": 224` or new form `{"shortest_edge": 224}`) and
+//! `config.json`. Every missing or malformed file is a start-up error that names it.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use serde_json::Value;
+use sha2::{Digest, Sha256};
+
+use crate::error::StartupError;
+use crate::preprocess::ImageConfig;
+
+/// The files of one model directory.
+#[derive(Debug, Clone)]
+pub struct ModelDir {
+    /// The directory itself.
+    pub root: PathBuf,
+    /// The vision tower's ONNX graph in use.
+    pub vision_onnx: PathBuf,
+    /// The text tower's ONNX graph in use.
+    pub text_onnx: PathBuf,
+    /// `tokenizer.json`.
+    pub tokenizer: PathBuf,
+    /// The image transform from `preprocessor_config.json`.
+    pub image: ImageConfig,
+    /// Embedding size from `config.json` (`projection_dim`).
+    pub projection_dim: usize,
+    /// Longest token sequence from `config.json` (`text_config.max_position_embeddings`).
+    pub context_length: usize,
+    /// Whether the `_quantized` graphs are in use.
+    pub quantized: bool,
+}
+
+impl ModelDir {
+    /// Checks that every file of the layout exists and parses the JSON configs.
+    pub fn open(root: &Path, quantized: bool) -> Result<Self, StartupError> {
+        if !root.is_dir() {
+            return Err(StartupError::MissingFile { path: root.to_path_buf() });
+        }
+        let suffix = if quantized { "_quantized" } else { "" };
+        let vision_onnx = required(root.join(format!("onnx/vision_model{suffix}.onnx")))?;
+        let text_onnx = required(root.join(format!("onnx/text_model{suffix}.onnx")))?;
+        let tokenizer = required(root.join("tokenizer.json"))?;
+        let preprocessor = required(root.join("preprocessor_config.json"))?;
+        let config = required(root.join("config.json"))?;
+        let image = parse_preprocessor(&preprocessor, &read_json(&preprocessor)?)?;
+        let (projection_dim, context_length) = parse_config(&config, &read_json(&config)?)?;
+        Ok(Self {
+            root: root.to_path_buf(),
+            vision_onnx,
+            text_onnx,
+            tokenizer,
+            image,
+            projection_dim,
+            context_length,
+            quantized,
+        })
+    }
+
+    /// SHA-256 (hex) over the ONNX graphs in use and the tokenizer: what a trained head records
+    /// to prove it was trained on this very model.
+    pub fn fingerprint(&self) -> Result<String, StartupError> {
+        let mut hasher = Sha256::new();
+        for path in [&self.vision_onnx, &self.text_onnx, &self.tokenizer] {
+            let mut file = std::fs::File::open(path).map_err(|e| StartupError::malformed(path, e))?;
+            let mut buf = vec![0u8; 1 << 20];
+            loop {
+                let n = file.read(&mut buf).map_err(|e| StartupError::malformed(path, e))?;
+                if n == 0 {
+                    break;
+                }
+                hasher.update(&buf[..n]);
+            }
+        }
+        Ok(format!("{:x}", hasher.finalize()))
+    }
+}
+
+fn required(path: PathBuf) -> Result<PathBuf, StartupError> {
+    if path.is_file() {
+        Ok(path)
+    } else {
+        Err(StartupError::MissingFile { path })
+    }
+}
+
+fn read_json(path: &Path) -> Result<Value, StartupError> {
+    let text = std::fs::read_to_string(path).map_err(|e| StartupError::malformed(path, e))?;
+    serde_json::from_str(&text).map_err(|e| StartupError::malformed(path, e))
+}
+
+/// Reads the CLIP image transform, accepting both forms of `size` and `crop_size`.
+pub fn parse_preprocessor(path: &Path, json: &Value) -> Result<ImageConfig, StartupError> {
+    let bad = |reason: &str| StartupError::malformed(path, reason);
+    let defaults = ImageConfig::default();
+    let side = |key: &str| -> Result<Option<u32>, StartupError> {
+        match json.get(key) {
+            None | Some(Value::Null) => Ok(None),
+            Some(Value::Number(n)) => n.as_u64().map(|v| Some(v as u32)).ok_or_else(|| bad(&format!("{key} is not a positive integer"))),
+            Some(Value::Object(o)) => {
+                let get = |k: &str| o.get(k).and_then(Value::as_u64);
+                if let Some(s) = get("shortest_edge") {
+                    Ok(Some(s as u32))
+                } else if let (Some(h), Some(w)) = (get("height"), get("width")) {
+                    if h != w {
+                        return Err(bad(&format!("{key} {h}x{w} is not square")));
+                    }
+                    Ok(Some(h as u32))
+                } else {
+                    Err(bad(&format!("{key} has neither shortest_edge nor height/width")))
+                }
+            }
+            Some(_) => Err(bad(&format!("{key} is neither a number nor an object"))),
+        }
+    };
+    let triple = |key: &str, default: [f32; 3]| -> Result<[f32; 3], StartupError> {
+        match json.get(key) {
+            None | Some(Value::Null) => Ok(default),
+            Some(Value::Array(a)) if a.len() == 3 => {
+                let mut out = [0.0; 3];
+                for (o, v) in out.iter_mut().zip(a) {
+                    *o = v.as_f64().ok_or_else(|| bad(&format!("{key} holds a non-number")))? as f32;
+                }
+                Ok(out)
+            }
+            Some(_) => Err(bad(&format!("{key} is not a list of 3 numbers"))),
+        }
+    };
+    let shortest_edge = side("size")?.unwrap_or(defaults.shortest_edge);
+    let crop_size = side("crop_size")?.unwrap_or(shortest_edge);
+    if shortest_edge == 0 || crop_size == 0 || crop_size > shortest_edge {
+        return Err(bad(&format!("size {shortest_edge} and crop_size {crop_size} do not make a centre crop")));
+    }
+    if let Some(r) = json.get("resample").and_then(Value::as_u64) {
+        if r != 3 {
+            tracing::warn!(resample = r, file = %path.display(), "resample is not bicubic (3); using bicubic as CLIP does");
+        }
+    }
+    let rescale_factor = json
+        .get("rescale_factor")
+        .and_then(Value::as_f64)
+        .map_or(defaults.rescale_factor, |v| v as f32);
+    let std = triple("image_std", defaults.std)?;
+    if std.iter().any(|&s| s <= 0.0) {
+        return Err(bad("image_std has a value that is not positive"));
+    }
+    Ok(ImageConfig {
+        shortest_edge,
+        crop_size,
+        rescale_factor,
+        mean: triple("image_mean", defaults.mean)?,
+        std,
+    })
+}
+
+/// Reads `(projection_dim, context_length)` from `config.json`, with CLIP's defaults (512, 77).
+pub fn parse_config(path: &Path, json: &Value) -> Result<(usize, usize), StartupError> {
+    if !json.is_object() {
+        return Err(StartupError::malformed(path, "not a JSON object"));
+    }
+    let projection = json.get("projection_dim").and_then(Value::as_u64).unwrap_or(512);
+    let context = json
+        .pointer("/text_config/max_position_embeddings")
+        .and_then(Value::as_u64)
+        .unwrap_or(77);
+    if projection == 0 || context < 2 {
+        return Err(StartupError::malformed(path, "projection_dim or max_position_embeddings is too small"));
+    }
+    Ok((projection as usize, context as usize))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    #[test]
+    fn both_forms_of_the_preprocessor_config_parse_alike() {
+        let p = Path::new("preprocessor_config.json");
+        let old = json!({"size": 224, "crop_size": 224, "do_center_crop": true, "resample": 3,
+            "image_mean": [0.48145466, 0.4578275, 0.40821073], "image_std": [0.26862954, 0.26130258, 0.27577711]});
+        let new = json!({"size": {"shortest_edge": 224}, "crop_size": {"height": 224, "width": 224},
+            "rescale_factor": 0.00392156862745098,
+            "image_mean": [0.48145466, 0.4578275, 0.40821073], "image_std": [0.26862954, 0.26130258, 0.27577711]});
+        let a = parse_preprocessor(p, &old).unwrap();
+        let b = parse_preprocessor(p, &new).unwrap();
+        assert_eq!(a.shortest_edge, 224);
+        assert_eq!(a.crop_size, 224);
+        assert_eq!(a, b);
+        assert_eq!(a, ImageConfig::default());
+    }
+
+    #[test]
+    fn bad_preprocessor_configs_name_the_problem() {
+        let p = Path::new("dir/preprocessor_config.json");
+        let err = parse_preprocessor(p, &json!({"size": "big"})).unwrap_err().to_string();
+        assert!(err.contains("dir/preprocessor_config.json") && err.contains("size"), "{err}");
+        let err = parse_preprocessor(p, &json!({"crop_size": {"height": 3, "width": 4}})).unwrap_err();
+        assert!(err.to_string().contains("not square"));
+        let err = parse_preprocessor(p, &json!({"image_std": [1, 0, 1]})).unwrap_err();
+        assert!(err.to_string().contains("image_std"));
+    }
+
+    #[test]
+    fn config_json_defaults_and_values() {
+        let p = Path::new("config.json");
+        assert_eq!(parse_config(p, &json!({})).unwrap(), (512, 77));
+        let c = json!({"projection_dim": 32, "text_config": {"max_position_embeddings": 40}});
+        assert_eq!(parse_config(p, &c).unwrap(), (32, 40));
+        assert!(parse_config(p, &json!([1])).is_err());
+    }
+
+    #[test]
+    fn missing_files_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let err = ModelDir::open(dir.path(), false).unwrap_err().to_string();
+        assert!(err.contains("onnx/vision_model.onnx") && err.contains("missing"), "{err}");
+        let err = ModelDir::open(&dir.path().join("nope"), false).unwrap_err().to_string();
+        assert!(err.contains("nope"), "{err}");
+    }
+}

@@ -1,0 +1,232 @@
+//! The two CLIP towers as ONNX Runtime sessions.
+//!
+//! Each tower owns one `ort::Session` and implements [`BatchModel`], so a batcher thread can own
+//! it. Input and output names are read from the graph, not assumed. Rows come back
+//! L2-normalised: every embedding the server hands out is a unit vector.
+
+use std::path::Path;
+
+use ort::environment::Environment;
+use ort::session::Session;
+use ort::session::builder::GraphOptimizationLevel;
+use ort::value::{TensorElementType, TensorRef, ValueType};
+
+use crate::batcher::BatchModel;
+use crate::error::StartupError;
+use crate::similarity::l2_normalize;
+
+/// Opens one ONNX graph with `threads` intra-op threads.
+fn open_session(env: &Environment, path: &Path, threads: usize) -> Result<Session, StartupError> {
+    let fail = |e: &dyn std::fmt::Display| StartupError::malformed(path, e);
+    Session::builder(env)
+        .map_err(|e| fail(&e))?
+        .with_optimization_level(GraphOptimizationLevel::Level3)
+        .map_err(|e| fail(&e))?
+        .with_intra_threads(threads)
+        .map_err(|e| fail(&e))?
+        // Idle pool threads that spin steal the cores that decode the next images.
+        .with_intra_op_spinning(false)
+        .map_err(|e| fail(&e))?
+        .commit_from_file(path)
+        .map_err(|e| fail(&e))
+}
+
+/// Finds the input called `name`, or the only input of element type `ty`.
+fn find_input(session: &Session, path: &Path, name: &str, ty: TensorElementType) -> Result<(String, Vec<i64>), StartupError> {
+    let inputs = session.inputs();
+    let by_name = inputs.iter().find(|i| i.name() == name);
+    let by_type: Vec<_> = inputs.iter().filter(|i| i.dtype().tensor_type() == Some(ty)).collect();
+    let outlet = by_name.or(if by_type.len() == 1 { Some(by_type[0]) } else { None }).ok_or_else(|| {
+        let names: Vec<_> = inputs.iter().map(|i| i.name().to_string()).collect();
+        StartupError::malformed(path, format!("graph has no input `{name}` (inputs: {names:?})"))
+    })?;
+    let shape = match outlet.dtype() {
+        ValueType::Tensor { ty: t, shape, .. } if *t == ty => shape.iter().copied().collect(),
+        other => return Err(StartupError::malformed(path, format!("input `{}` is {other}, expected a {ty} tensor", outlet.name()))),
+    };
+    Ok((outlet.name().to_string(), shape))
+}
+
+/// Finds the output called `name`, or the only output.
+fn find_output(session: &Session, path: &Path, name: &str) -> Result<String, StartupError> {
+    let outputs = session.outputs();
+    if let Some(o) = outputs.iter().find(|o| o.name() == name) {
+        return Ok(o.name().to_string());
+    }
+    match outputs {
+        [only] => Ok(only.name().to_string()),
+        _ => {
+            let names: Vec<_> = outputs.iter().map(|o| o.name().to_string()).collect();
+            Err(StartupError::malformed(path, format!("graph has no output `{name}` (outputs: {names:?})")))
+        }
+    }
+}
+
+/// Splits a `[n, d]` output into `n` normalised rows.
+fn normalised_rows(shape: &[i64], data: &[f32], n: usize) -> Result<Vec<Vec<f32>>, String> {
+    if shape.len() != 2 || shape[0] as usize != n || shape[1] <= 0 {
+        return Err(format!("expected an output of shape [{n}, D], got {shape:?}"));
+    }
+    Ok(data
+        .chunks_exact(shape[1] as usize)
+        .map(|row| {
+            let mut row = row.to_vec();
+            l2_normalize(&mut row);
+            row
+        })
+        .collect())
+}
+
+/// The image encoder: `pixel_values [N, 3, S, S]` to `image_embeds [N, D]`.
+pub struct VisionTower {
+    session: Session,
+    input: String,
+    output: String,
+    size: usize,
+}
+
+impl VisionTower {
+    /// Loads the vision graph for `size x size` inputs and checks that it runs.
+    pub fn load(env: &Environment, path: &Path, threads: usize, size: u32) -> Result<Self, StartupError> {
+        let session = open_session(env, path, threads)?;
+        let (input, shape) = find_input(&session, path, "pixel_values", TensorElementType::Float32)?;
+        let size = size as usize;
+        if shape.len() != 4 || shape[1..].iter().zip([3, size, size]).any(|(&d, want)| d >= 0 && d as usize != want) {
+            return Err(StartupError::malformed(path, format!(
+                "input `{input}` has shape {shape:?}, expected [N, 3, {size}, {size}] from preprocessor_config.json"
+            )));
+        }
+        let output = find_output(&session, path, "image_embeds")?;
+        Ok(Self { session, input, output, size })
+    }
+
+    /// Floats in one input image.
+    pub fn input_len(&self) -> usize {
+        3 * self.size * self.size
+    }
+}
+
+impl BatchModel for VisionTower {
+    type Input = Vec<f32>;
+
+    fn run(&mut self, inputs: &[Vec<f32>]) -> Result<Vec<Vec<f32>>, String> {
+        let n = inputs.len();
+        let len = self.input_len();
+        if let Some(i) = inputs.iter().position(|x| x.len() != len) {
+            return Err(format!("input {i} has {} floats, expected {len}", inputs[i].len()));
+        }
+        let data = inputs.concat();
+        let tensor = TensorRef::from_array_view(([n, 3, self.size, self.size], data.as_slice()))
+            .map_err(|e| e.to_string())?;
+        let outputs = self
+            .session
+            .run(ort::inputs![self.input.as_str() => tensor])
+            .map_err(|e| e.to_string())?;
+        let (shape, values) = outputs[self.output.as_str()]
+            .try_extract_tensor::<f32>()
+            .map_err(|e| e.to_string())?;
+        normalised_rows(shape, values, n)
+    }
+}
+
+/// The text encoder: `input_ids [N, L]` (and `attention_mask` if the graph has it) to
+/// `text_embeds [N, D]`.
+pub struct TextTower {
+    session: Session,
+    ids_input: String,
+    mask_input: Option<String>,
+    output: String,
+    /// `Some(L)` when the graph's sequence axis is fixed, or when padding to full length is asked for.
+    fixed_len: Option<usize>,
+}
+
+impl TextTower {
+    /// Loads the text graph. With `pad_full`, every batch is padded to `context_length` even where
+    /// the graph would take shorter rows (used to measure what padding to the longest row saves).
+    pub fn load(env: &Environment, path: &Path, threads: usize, context_length: usize, pad_full: bool) -> Result<Self, StartupError> {
+        let session = open_session(env, path, threads)?;
+        let (ids_input, shape) = find_input(&session, path, "input_ids", TensorElementType::Int64)?;
+        if shape.len() != 2 {
+            return Err(StartupError::malformed(path, format!("input `{ids_input}` has shape {shape:?}, expected [N, L]")));
+        }
+        let graph_len = (shape[1] > 0).then_some(shape[1] as usize);
+        if let Some(l) = graph_len {
+            if l < context_length {
+                return Err(StartupError::malformed(path, format!(
+                    "input `{ids_input}` takes {l} tokens but config.json says the context is {context_length}"
+                )));
+            }
+        }
+        let mask_input = session
+            .inputs()
+            .iter()
+            .find(|i| i.name() == "attention_mask")
+            .map(|i| i.name().to_string());
+        let output = find_output(&session, path, "text_embeds")?;
+        let fixed_len = graph_len.or(pad_full.then_some(context_length));
+        Ok(Self { session, ids_input, mask_input, output, fixed_len })
+    }
+
+    /// Whether the graph has an `attention_mask` input.
+    pub fn has_attention_mask(&self) -> bool {
+        self.mask_input.is_some()
+    }
+}
+
+/// Pads token rows with zeros (OpenAI's padding) to `width`, with the matching attention mask.
+pub fn pad_rows(rows: &[Vec<i64>], width: usize) -> (Vec<i64>, Vec<i64>) {
+    let mut ids = vec![0i64; rows.len() * width];
+    let mut mask = vec![0i64; rows.len() * width];
+    for (r, row) in rows.iter().enumerate() {
+        ids[r * width..r * width + row.len()].copy_from_slice(row);
+        mask[r * width..r * width + row.len()].fill(1);
+    }
+    (ids, mask)
+}
+
+impl BatchModel for TextTower {
+    type Input = Vec<i64>;
+
+    fn run(&mut self, inputs: &[Vec<i64>]) -> Result<Vec<Vec<f32>>, String> {
+        let n = inputs.len();
+        let longest = inputs.iter().map(Vec::len).max().unwrap_or(0);
+        let width = self.fixed_len.unwrap_or(longest);
+        if longest > width || longest == 0 {
+            return Err(format!("token rows of length {longest} do not fit the graph's {width}"));
+        }
+        let (ids, mask) = pad_rows(inputs, width);
+        let ids = TensorRef::from_array_view(([n, width], ids.as_slice())).map_err(|e| e.to_string())?;
+        let outputs = match &self.mask_input {
+            Some(mask_name) => {
+                let mask = TensorRef::from_array_view(([n, width], mask.as_slice())).map_err(|e| e.to_string())?;
+                self.session
+                    .run(ort::inputs![self.ids_input.as_str() => ids, mask_name.as_str() => mask])
+            }
+            None => self.session.run(ort::inputs![self.ids_input.as_str() => ids]),
+        }
+        .map_err(|e| e.to_string())?;
+        let (shape, values) = outputs[self.output.as_str()]
+            .try_extract_tensor::<f32>()
+            .map_err(|e| e.to_string())?;
+        normalised_rows(shape, values, n)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn padding_fills_zeros_and_masks() {
+        let (ids, mask) = pad_rows(&[vec![5, 6, 7], vec![8]], 4);
+        assert_eq!(ids, vec![5, 6, 7, 0, 8, 0, 0, 0]);
+        assert_eq!(mask, vec![1, 1, 1, 0, 1, 0, 0, 0]);
+    }
+
+    #[test]
+    fn rows_are_split_and_normalised() {
+        let rows = normalised_rows(&[2, 2], &[3.0, 4.0, 0.0, 2.0], 2).unwrap();
+        assert_eq!(rows, vec![vec![0.6, 0.8], vec![0.0, 1.0]]);
+        assert!(normalised_rows(&[3, 2], &[0.0; 6], 2).is_err());
+    }
+}
