@@ -54,7 +54,8 @@ impl Default for BatcherConfig {
     }
 }
 
-type Reply = Result<Vec<f32>, ServiceError>;
+/// What a job's caller receives: its row or why there is none.
+pub type Reply = Result<Vec<f32>, ServiceError>;
 
 struct Job<I> {
     input: I,
@@ -152,7 +153,8 @@ impl<I: Send + 'static> Batcher<I> {
         };
         match self.tx.try_send(job) {
             Ok(()) => {
-                metrics::gauge!("reward_queue_depth", "tower" => self.name).set(self.tx.len() as f64);
+                metrics::gauge!("reward_queue_depth", "tower" => self.name)
+                    .set(self.tx.len() as f64);
                 Ok(rx)
             }
             Err(TrySendError::Full(_)) => {
@@ -174,12 +176,25 @@ impl<I: Send + 'static> Batcher<I> {
     /// If the queue fills part-way, the jobs already queued are withdrawn (their replies are
     /// dropped, so the batcher skips them) and the whole call fails with RESOURCE_EXHAUSTED.
     pub async fn run_all(&self, inputs: Vec<I>) -> Result<Vec<Vec<f32>>, ServiceError> {
-        let receivers = inputs
-            .into_iter()
-            .map(|i| self.submit(i))
-            .collect::<Result<Vec<_>, _>>()?;
-        let mut rows = Vec::with_capacity(receivers.len());
-        for rx in receivers {
+        let pending = self.submit_all(inputs)?;
+        self.wait_all(pending).await
+    }
+
+    /// Queues all `inputs`, or none: on a full queue the ones already queued are withdrawn.
+    pub fn submit_all(
+        &self,
+        inputs: Vec<I>,
+    ) -> Result<Vec<oneshot::Receiver<Reply>>, ServiceError> {
+        inputs.into_iter().map(|i| self.submit(i)).collect()
+    }
+
+    /// Waits for the rows of jobs queued with [`Batcher::submit_all`], in order.
+    pub async fn wait_all(
+        &self,
+        pending: Vec<oneshot::Receiver<Reply>>,
+    ) -> Result<Vec<Vec<f32>>, ServiceError> {
+        let mut rows = Vec::with_capacity(pending.len());
+        for rx in pending {
             let row = rx.await.map_err(|_| {
                 ServiceError::Unavailable(format!("the {} tower stopped mid-request", self.name))
             })??;
@@ -254,7 +269,8 @@ impl<M: BatchModel> Worker<M> {
         }
         metrics::histogram!("reward_batch_size", "tower" => self.name).record(jobs.len() as f64);
 
-        let (inputs, replies): (Vec<_>, Vec<_>) = jobs.into_iter().map(|j| (j.input, j.reply)).unzip();
+        let (inputs, replies): (Vec<_>, Vec<_>) =
+            jobs.into_iter().map(|j| (j.input, j.reply)).unzip();
         match self.run_model(&inputs) {
             Ok(rows) => {
                 for (reply, row) in replies.into_iter().zip(rows) {
@@ -325,11 +341,16 @@ mod tests {
             if inputs.contains(&999) {
                 panic!("boom");
             }
-            Ok(inputs.iter().map(|&i| vec![i as f32, inputs.len() as f32]).collect())
+            Ok(inputs
+                .iter()
+                .map(|&i| vec![i as f32, inputs.len() as f32])
+                .collect())
         }
     }
 
-    fn spawn(config: BatcherConfig, delay: Duration) -> (Batcher<i32>, Arc<Mutex<Vec<Vec<i32>>>>) {
+    type Batches = Arc<Mutex<Vec<Vec<i32>>>>;
+
+    fn spawn(config: BatcherConfig, delay: Duration) -> (Batcher<i32>, Batches) {
         let batches = Arc::new(Mutex::new(Vec::new()));
         let model = Recorder {
             batches: batches.clone(),
@@ -362,7 +383,7 @@ mod tests {
         assert_eq!(rows.len(), 20);
         let sizes: Vec<usize> = batches.lock().unwrap().iter().map(Vec::len).collect();
         assert!(sizes.iter().all(|&s| s <= 8), "{sizes:?}");
-        assert!(sizes.iter().any(|&s| s == 8), "no full batch: {sizes:?}");
+        assert!(sizes.contains(&8), "no full batch: {sizes:?}");
         assert_eq!(sizes.iter().sum::<usize>(), 20);
     }
 
@@ -371,7 +392,11 @@ mod tests {
         let (b, _) = spawn(config(32, 2000, 100), Duration::ZERO);
         let t = Instant::now();
         b.run_all(vec![1]).await.unwrap();
-        assert!(t.elapsed() < Duration::from_millis(1000), "{:?}", t.elapsed());
+        assert!(
+            t.elapsed() < Duration::from_millis(1000),
+            "{:?}",
+            t.elapsed()
+        );
     }
 
     #[tokio::test]
@@ -392,7 +417,10 @@ mod tests {
         let t = Instant::now();
         b.run_all(vec![7]).await.unwrap();
         let waited = t.elapsed();
-        assert!(waited >= Duration::from_millis(90) && waited < Duration::from_millis(1000), "{waited:?}");
+        assert!(
+            waited >= Duration::from_millis(90) && waited < Duration::from_millis(1000),
+            "{waited:?}"
+        );
     }
 
     #[tokio::test]
@@ -406,7 +434,16 @@ mod tests {
         let t = Instant::now();
         let err = b.submit(3).unwrap_err();
         assert!(t.elapsed() < Duration::from_millis(50));
-        assert!(matches!(err, ServiceError::Overloaded { tower: "fake", capacity: 2 }), "{err:?}");
+        assert!(
+            matches!(
+                err,
+                ServiceError::Overloaded {
+                    tower: "fake",
+                    capacity: 2
+                }
+            ),
+            "{err:?}"
+        );
         for r in [r0, r1, r2] {
             assert!(r.await.unwrap().is_ok());
         }
@@ -438,7 +475,10 @@ mod tests {
         assert_eq!(good.await.unwrap().unwrap()[0], 1.0);
         assert_eq!(good2.await.unwrap().unwrap()[0], 2.0);
         let err = bad.await.unwrap().unwrap_err();
-        assert!(matches!(&err, ServiceError::Inference { message, .. } if message.contains("bad input -1")), "{err:?}");
+        assert!(
+            matches!(&err, ServiceError::Inference { message, .. } if message.contains("bad input -1")),
+            "{err:?}"
+        );
     }
 
     #[tokio::test]

@@ -5,13 +5,21 @@
 //! similarities and scaled rewards. The transport-free core ([`engine`]) is what tests call
 //! in-process; [`service`] is the thin gRPC layer over it and [`server::run`] wires everything.
 
+#![warn(missing_docs)]
+
 pub mod batcher;
+pub mod codec;
+pub mod engine;
 pub mod error;
+pub mod metrics;
 pub mod model_dir;
 pub mod preprocess;
 pub mod runtime;
+pub mod server;
+pub mod service;
 pub mod similarity;
 pub mod templates;
+pub mod text_cache;
 pub mod tokenize;
 pub mod tower;
 
@@ -23,3 +31,6 @@ pub mod proto {
     /// The encoded file descriptor set, served by gRPC reflection.
     pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("reward_descriptor");
 }
+
+pub use engine::{Engine, EngineConfig};
+pub use server::{ServerConfig, run};

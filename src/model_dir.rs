@@ -39,7 +39,9 @@ impl ModelDir {
     /// Checks that every file of the layout exists and parses the JSON configs.
     pub fn open(root: &Path, quantized: bool) -> Result<Self, StartupError> {
         if !root.is_dir() {
-            return Err(StartupError::MissingFile { path: root.to_path_buf() });
+            return Err(StartupError::MissingFile {
+                path: root.to_path_buf(),
+            });
         }
         let suffix = if quantized { "_quantized" } else { "" };
         let vision_onnx = required(root.join(format!("onnx/vision_model{suffix}.onnx")))?;
@@ -66,10 +68,13 @@ impl ModelDir {
     pub fn fingerprint(&self) -> Result<String, StartupError> {
         let mut hasher = Sha256::new();
         for path in [&self.vision_onnx, &self.text_onnx, &self.tokenizer] {
-            let mut file = std::fs::File::open(path).map_err(|e| StartupError::malformed(path, e))?;
+            let mut file =
+                std::fs::File::open(path).map_err(|e| StartupError::malformed(path, e))?;
             let mut buf = vec![0u8; 1 << 20];
             loop {
-                let n = file.read(&mut buf).map_err(|e| StartupError::malformed(path, e))?;
+                let n = file
+                    .read(&mut buf)
+                    .map_err(|e| StartupError::malformed(path, e))?;
                 if n == 0 {
                     break;
                 }
@@ -100,7 +105,10 @@ pub fn parse_preprocessor(path: &Path, json: &Value) -> Result<ImageConfig, Star
     let side = |key: &str| -> Result<Option<u32>, StartupError> {
         match json.get(key) {
             None | Some(Value::Null) => Ok(None),
-            Some(Value::Number(n)) => n.as_u64().map(|v| Some(v as u32)).ok_or_else(|| bad(&format!("{key} is not a positive integer"))),
+            Some(Value::Number(n)) => n
+                .as_u64()
+                .map(|v| Some(v as u32))
+                .ok_or_else(|| bad(&format!("{key} is not a positive integer"))),
             Some(Value::Object(o)) => {
                 let get = |k: &str| o.get(k).and_then(Value::as_u64);
                 if let Some(s) = get("shortest_edge") {
@@ -111,7 +119,9 @@ pub fn parse_preprocessor(path: &Path, json: &Value) -> Result<ImageConfig, Star
                     }
                     Ok(Some(h as u32))
                 } else {
-                    Err(bad(&format!("{key} has neither shortest_edge nor height/width")))
+                    Err(bad(&format!(
+                        "{key} has neither shortest_edge nor height/width"
+                    )))
                 }
             }
             Some(_) => Err(bad(&format!("{key} is neither a number nor an object"))),
@@ -123,7 +133,10 @@ pub fn parse_preprocessor(path: &Path, json: &Value) -> Result<ImageConfig, Star
             Some(Value::Array(a)) if a.len() == 3 => {
                 let mut out = [0.0; 3];
                 for (o, v) in out.iter_mut().zip(a) {
-                    *o = v.as_f64().ok_or_else(|| bad(&format!("{key} holds a non-number")))? as f32;
+                    *o = v
+                        .as_f64()
+                        .ok_or_else(|| bad(&format!("{key} holds a non-number")))?
+                        as f32;
                 }
                 Ok(out)
             }
@@ -133,12 +146,14 @@ pub fn parse_preprocessor(path: &Path, json: &Value) -> Result<ImageConfig, Star
     let shortest_edge = side("size")?.unwrap_or(defaults.shortest_edge);
     let crop_size = side("crop_size")?.unwrap_or(shortest_edge);
     if shortest_edge == 0 || crop_size == 0 || crop_size > shortest_edge {
-        return Err(bad(&format!("size {shortest_edge} and crop_size {crop_size} do not make a centre crop")));
+        return Err(bad(&format!(
+            "size {shortest_edge} and crop_size {crop_size} do not make a centre crop"
+        )));
     }
-    if let Some(r) = json.get("resample").and_then(Value::as_u64) {
-        if r != 3 {
-            tracing::warn!(resample = r, file = %path.display(), "resample is not bicubic (3); using bicubic as CLIP does");
-        }
+    if let Some(r) = json.get("resample").and_then(Value::as_u64)
+        && r != 3
+    {
+        tracing::warn!(resample = r, file = %path.display(), "resample is not bicubic (3); using bicubic as CLIP does");
     }
     let rescale_factor = json
         .get("rescale_factor")
@@ -162,13 +177,19 @@ pub fn parse_config(path: &Path, json: &Value) -> Result<(usize, usize), Startup
     if !json.is_object() {
         return Err(StartupError::malformed(path, "not a JSON object"));
     }
-    let projection = json.get("projection_dim").and_then(Value::as_u64).unwrap_or(512);
+    let projection = json
+        .get("projection_dim")
+        .and_then(Value::as_u64)
+        .unwrap_or(512);
     let context = json
         .pointer("/text_config/max_position_embeddings")
         .and_then(Value::as_u64)
         .unwrap_or(77);
     if projection == 0 || context < 2 {
-        return Err(StartupError::malformed(path, "projection_dim or max_position_embeddings is too small"));
+        return Err(StartupError::malformed(
+            path,
+            "projection_dim or max_position_embeddings is too small",
+        ));
     }
     Ok((projection as usize, context as usize))
 }
@@ -197,9 +218,15 @@ mod tests {
     #[test]
     fn bad_preprocessor_configs_name_the_problem() {
         let p = Path::new("dir/preprocessor_config.json");
-        let err = parse_preprocessor(p, &json!({"size": "big"})).unwrap_err().to_string();
-        assert!(err.contains("dir/preprocessor_config.json") && err.contains("size"), "{err}");
-        let err = parse_preprocessor(p, &json!({"crop_size": {"height": 3, "width": 4}})).unwrap_err();
+        let err = parse_preprocessor(p, &json!({"size": "big"}))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("dir/preprocessor_config.json") && err.contains("size"),
+            "{err}"
+        );
+        let err =
+            parse_preprocessor(p, &json!({"crop_size": {"height": 3, "width": 4}})).unwrap_err();
         assert!(err.to_string().contains("not square"));
         let err = parse_preprocessor(p, &json!({"image_std": [1, 0, 1]})).unwrap_err();
         assert!(err.to_string().contains("image_std"));
@@ -218,8 +245,13 @@ mod tests {
     fn missing_files_are_named() {
         let dir = tempfile::tempdir().unwrap();
         let err = ModelDir::open(dir.path(), false).unwrap_err().to_string();
-        assert!(err.contains("onnx/vision_model.onnx") && err.contains("missing"), "{err}");
-        let err = ModelDir::open(&dir.path().join("nope"), false).unwrap_err().to_string();
+        assert!(
+            err.contains("onnx/vision_model.onnx") && err.contains("missing"),
+            "{err}"
+        );
+        let err = ModelDir::open(&dir.path().join("nope"), false)
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("nope"), "{err}");
     }
 }

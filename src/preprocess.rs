@@ -101,7 +101,7 @@ impl Default for ImageConfig {
             crop_size: 224,
             rescale_factor: 1.0 / 255.0,
             mean: [0.481_454_66, 0.457_827_5, 0.408_210_73],
-            std: [0.268_629_54, 0.261_302_58, 0.275_777_11],
+            std: [0.268_629_54, 0.261_302_6, 0.275_777_1],
         }
     }
 }
@@ -196,8 +196,8 @@ impl Preprocessor {
         let orientation = decoder
             .orientation()
             .map_err(|e| PreprocessError::Decode(e.to_string()))?;
-        let mut img =
-            DynamicImage::from_decoder(decoder).map_err(|e| PreprocessError::Decode(e.to_string()))?;
+        let mut img = DynamicImage::from_decoder(decoder)
+            .map_err(|e| PreprocessError::Decode(e.to_string()))?;
         img.apply_orientation(orientation);
         Ok(img.into_rgb8())
     }
@@ -234,7 +234,8 @@ impl Preprocessor {
 
 /// Dimensions after resizing the shortest edge to `target` (torchvision's rule for an int size).
 pub fn resized_dims(width: u32, height: u32, target: u32) -> (u32, u32) {
-    let long_for = |long: u32, short: u32| (u64::from(target) * u64::from(long) / u64::from(short)) as u32;
+    let long_for =
+        |long: u32, short: u32| (u64::from(target) * u64::from(long) / u64::from(short)) as u32;
     if width <= height {
         (target, long_for(height, width))
     } else {
@@ -266,10 +267,13 @@ fn resize_bicubic(
     let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::CatmullRom));
     let mut resizer = Resizer::new();
     let fail = |e: &dyn std::fmt::Display| PreprocessError::Decode(format!("resize failed: {e}"));
-    let src = Image::from_vec_u8(width, height, rgb.to_vec(), PixelType::U8x3).map_err(|e| fail(&e))?;
+    let src =
+        Image::from_vec_u8(width, height, rgb.to_vec(), PixelType::U8x3).map_err(|e| fail(&e))?;
     let horizontal = if width != new_w {
         let mut dst = Image::new(new_w, height, PixelType::U8x3);
-        resizer.resize(&src, &mut dst, &options).map_err(|e| fail(&e))?;
+        resizer
+            .resize(&src, &mut dst, &options)
+            .map_err(|e| fail(&e))?;
         dst
     } else {
         src
@@ -278,7 +282,9 @@ fn resize_bicubic(
         return Ok(horizontal.into_vec());
     }
     let mut dst = Image::new(new_w, new_h, PixelType::U8x3);
-    resizer.resize(&horizontal, &mut dst, &options).map_err(|e| fail(&e))?;
+    resizer
+        .resize(&horizontal, &mut dst, &options)
+        .map_err(|e| fail(&e))?;
     Ok(dst.into_vec())
 }
 
@@ -312,7 +318,11 @@ mod tests {
         let (w, h) = (64, 48);
         let rgb: Vec<u8> = (0..w * h).flat_map(|_| [255u8, 0, 128]).collect();
         let t = pre()
-            .preprocess(&ImageData::Raw { width: w, height: h, rgb })
+            .preprocess(&ImageData::Raw {
+                width: w,
+                height: h,
+                rgb,
+            })
             .unwrap();
         assert_eq!(t.len(), 3 * 224 * 224);
         let c = ImageConfig::default();
@@ -330,17 +340,43 @@ mod tests {
     #[test]
     fn raw_frames_are_checked() {
         let p = pre();
-        let wrong = ImageData::Raw { width: 4, height: 4, rgb: vec![0; 47] };
+        let wrong = ImageData::Raw {
+            width: 4,
+            height: 4,
+            rgb: vec![0; 47],
+        };
         assert_eq!(
             p.check(&wrong),
-            Err(PreprocessError::WrongLength { width: 4, height: 4, expected: 48, actual: 47 })
+            Err(PreprocessError::WrongLength {
+                width: 4,
+                height: 4,
+                expected: 48,
+                actual: 47
+            })
         );
-        let zero = ImageData::Raw { width: 0, height: 4, rgb: vec![] };
-        assert!(matches!(p.check(&zero), Err(PreprocessError::ZeroSize { .. })));
+        let zero = ImageData::Raw {
+            width: 0,
+            height: 4,
+            rgb: vec![],
+        };
+        assert!(matches!(
+            p.check(&zero),
+            Err(PreprocessError::ZeroSize { .. })
+        ));
         let small = Preprocessor::new(ImageConfig::default(), 100);
-        let big = ImageData::Raw { width: 11, height: 10, rgb: vec![0; 330] };
-        assert!(matches!(small.check(&big), Err(PreprocessError::TooLarge { pixels: 110, .. })));
-        assert_eq!(p.check(&ImageData::Encoded(vec![])), Err(PreprocessError::Empty));
+        let big = ImageData::Raw {
+            width: 11,
+            height: 10,
+            rgb: vec![0; 330],
+        };
+        assert!(matches!(
+            small.check(&big),
+            Err(PreprocessError::TooLarge { pixels: 110, .. })
+        ));
+        assert_eq!(
+            p.check(&ImageData::Encoded(vec![])),
+            Err(PreprocessError::Empty)
+        );
     }
 
     #[test]
@@ -370,17 +406,25 @@ mod tests {
         png[16..20].copy_from_slice(&100_000u32.to_be_bytes());
         png[20..24].copy_from_slice(&100_000u32.to_be_bytes());
         let err = pre().preprocess(&ImageData::Encoded(png)).unwrap_err();
-        assert!(matches!(err, PreprocessError::TooLarge { .. } | PreprocessError::Decode(_)), "{err:?}");
+        assert!(
+            matches!(
+                err,
+                PreprocessError::TooLarge { .. } | PreprocessError::Decode(_)
+            ),
+            "{err:?}"
+        );
     }
 
     #[test]
     fn grey_rgba_and_rgb_encodings_agree() {
         // The same grey picture as L8, RGBA8 (alpha dropped) and RGB8 must give one tensor.
         let (w, h) = (50u32, 30u32);
-        let grey = image::GrayImage::from_fn(w, h, |x, y| image::Luma([((x * 5 + y * 3) % 256) as u8]));
+        let grey =
+            image::GrayImage::from_fn(w, h, |x, y| image::Luma([((x * 5 + y * 3) % 256) as u8]));
         let encode = |img: DynamicImage| {
             let mut buf = Vec::new();
-            img.write_to(&mut Cursor::new(&mut buf), ImageFormat::Png).unwrap();
+            img.write_to(&mut Cursor::new(&mut buf), ImageFormat::Png)
+                .unwrap();
             buf
         };
         let rgba = image::RgbaImage::from_fn(w, h, |x, y| {
@@ -388,10 +432,22 @@ mod tests {
             image::Rgba([v, v, v, (x * 7 % 256) as u8])
         });
         let p = pre();
-        let a = p.preprocess(&ImageData::Encoded(encode(DynamicImage::ImageLuma8(grey.clone())))).unwrap();
-        let b = p.preprocess(&ImageData::Encoded(encode(DynamicImage::ImageRgba8(rgba)))).unwrap();
+        let a = p
+            .preprocess(&ImageData::Encoded(encode(DynamicImage::ImageLuma8(
+                grey.clone(),
+            ))))
+            .unwrap();
+        let b = p
+            .preprocess(&ImageData::Encoded(encode(DynamicImage::ImageRgba8(rgba))))
+            .unwrap();
         let raw: Vec<u8> = grey.pixels().flat_map(|p| [p[0]; 3]).collect();
-        let c = p.preprocess(&ImageData::Raw { width: w, height: h, rgb: raw }).unwrap();
+        let c = p
+            .preprocess(&ImageData::Raw {
+                width: w,
+                height: h,
+                rgb: raw,
+            })
+            .unwrap();
         assert_eq!(a, b);
         assert_eq!(a, c);
     }

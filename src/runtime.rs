@@ -129,14 +129,19 @@ mod tests {
     fn explicit_missing_path_is_a_clear_error() {
         let err = locate(Some(Path::new("no/such/libonnxruntime.so"))).unwrap_err();
         let msg = err.to_string();
-        assert!(msg.contains("no/such/libonnxruntime.so") && msg.contains("--ort-lib"), "{msg}");
+        assert!(
+            msg.contains("no/such/libonnxruntime.so") && msg.contains("--ort-lib"),
+            "{msg}"
+        );
         assert!(msg.contains("pip install onnxruntime"), "{msg}");
     }
 
     #[test]
     fn finds_the_library_inside_a_virtualenv_layout() {
         let dir = tempfile::tempdir().unwrap();
-        let capi = dir.path().join("lib/python3.11/site-packages/onnxruntime/capi");
+        let capi = dir
+            .path()
+            .join("lib/python3.11/site-packages/onnxruntime/capi");
         std::fs::create_dir_all(&capi).unwrap();
         std::fs::write(capi.join("libonnxruntime.so.1.31.1"), b"").unwrap();
         std::fs::write(capi.join("libonnxruntime_providers_shared.so"), b"").unwrap();

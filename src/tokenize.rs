@@ -32,7 +32,9 @@ impl ClipTokenizer {
     /// Loads `tokenizer.json` for sequences of at most `context_length` tokens.
     pub fn from_file(path: &Path, context_length: usize) -> Result<Self, StartupError> {
         if !path.is_file() {
-            return Err(StartupError::MissingFile { path: path.to_path_buf() });
+            return Err(StartupError::MissingFile {
+                path: path.to_path_buf(),
+            });
         }
         let mut tokenizer =
             Tokenizer::from_file(path).map_err(|e| StartupError::malformed(path, e))?;
@@ -92,11 +94,10 @@ pub fn clean(text: &str) -> String {
     let text = if text.contains('<') {
         text.into()
     } else {
-        html_escape::decode_html_entities(text)
+        htmlize::unescape(text)
     };
     let fixed = fix_text(&text);
-    let once = html_escape::decode_html_entities(&fixed).into_owned();
-    let twice = html_escape::decode_html_entities(&once).into_owned();
+    let twice = htmlize::unescape(htmlize::unescape(fixed));
     let collapsed = twice.split_whitespace().collect::<Vec<_>>().join(" ");
     collapsed.to_lowercase()
 }
@@ -104,6 +105,14 @@ pub fn clean(text: &str) -> String {
 /// The subset of `ftfy.fix_text` (default settings) that CLIP captions meet.
 fn fix_text(text: &str) -> String {
     let text = fix_mojibake(text);
+    // fix_c1_controls: C1 controls left over are Windows-1252 bytes decoded as Latin-1.
+    let text: String = text
+        .chars()
+        .filter_map(|c| match c {
+            '\u{0080}'..='\u{009f}' => windows_1252_char(c as u8),
+            c => Some(c),
+        })
+        .collect();
     let mut out = String::with_capacity(text.len());
     for c in text.chars() {
         match c {
@@ -131,12 +140,6 @@ fn fix_text(text: &str) -> String {
             '\u{3000}' | '\u{ff01}'..='\u{ff5e}' => out.extend(c.nfkc()),
             // half-width katakana and hangul become full-width
             '\u{ff61}'..='\u{ffdc}' => out.extend(c.nfkc()),
-            // fix_c1_controls: C1 controls are Windows-1252 bytes decoded as Latin-1
-            '\u{0080}'..='\u{009f}' => {
-                if let Some(fixed) = windows_1252_char(c as u8) {
-                    out.push(fixed);
-                }
-            }
             // remove_control_chars (tab, newline, form feed and carriage return stay)
             c if is_removed_control(c) => {}
             c => out.push(c),
@@ -179,26 +182,58 @@ fn redecode(word: &str) -> Option<String> {
     if word.is_ascii() {
         return None;
     }
-    let bytes = word.chars().map(to_windows_1252).collect::<Option<Vec<u8>>>()?;
+    let bytes = word
+        .chars()
+        .map(to_windows_1252)
+        .collect::<Option<Vec<u8>>>()?;
     let decoded = String::from_utf8(bytes).ok()?;
     (decoded != word).then_some(decoded)
 }
 
 /// Windows-1252 bytes 0x80..=0x9f and the characters they stand for.
 const WINDOWS_1252_HIGH: [Option<char>; 32] = [
-    Some('€'), None, Some('‚'), Some('ƒ'), Some('„'), Some('…'), Some('†'), Some('‡'),
-    Some('ˆ'), Some('‰'), Some('Š'), Some('‹'), Some('Œ'), None, Some('Ž'), None,
-    None, Some('‘'), Some('’'), Some('“'), Some('”'), Some('•'), Some('–'), Some('—'),
-    Some('˜'), Some('™'), Some('š'), Some('›'), Some('œ'), None, Some('ž'), Some('Ÿ'),
+    Some('€'),
+    None,
+    Some('‚'),
+    Some('ƒ'),
+    Some('„'),
+    Some('…'),
+    Some('†'),
+    Some('‡'),
+    Some('ˆ'),
+    Some('‰'),
+    Some('Š'),
+    Some('‹'),
+    Some('Œ'),
+    None,
+    Some('Ž'),
+    None,
+    None,
+    Some('‘'),
+    Some('’'),
+    Some('“'),
+    Some('”'),
+    Some('•'),
+    Some('–'),
+    Some('—'),
+    Some('˜'),
+    Some('™'),
+    Some('š'),
+    Some('›'),
+    Some('œ'),
+    None,
+    Some('ž'),
+    Some('Ÿ'),
 ];
 
 fn windows_1252_char(byte: u8) -> Option<char> {
     WINDOWS_1252_HIGH[usize::from(byte - 0x80)]
 }
 
+/// A character's byte in Windows-1252, or in Latin-1 for C1 controls (text mis-decoded either way).
 fn to_windows_1252(c: char) -> Option<u8> {
     match c as u32 {
-        0..=0x7f | 0xa0..=0xff => Some(c as u8),
+        0..=0xff => Some(c as u8),
         _ => WINDOWS_1252_HIGH
             .iter()
             .position(|&w| w == Some(c))
@@ -216,7 +251,10 @@ mod tests {
         assert_eq!(clean("the ‘snake’ said “hi”"), "the 'snake' said \"hi\"");
         assert_eq!(clean("ﬁne ﬂowers"), "fine flowers");
         assert_eq!(clean("ＡＢＣ　ｇｒｅｅｎ"), "abc green");
-        assert_eq!(clean("fish &amp; chips &amp;amp; &lt;b&gt;"), "fish & chips & <b>");
+        assert_eq!(
+            clean("fish &amp; chips &amp;amp; &lt;b&gt;"),
+            "fish & chips & <b>"
+        );
         assert_eq!(clean("bell\u{7}char"), "bellchar");
         assert_eq!(clean("caf\u{e9} na\u{ef}ve"), "café naïve");
         assert_eq!(clean("CafÃ© time"), "café time");
@@ -229,6 +267,7 @@ mod tests {
             if let Some(c) = windows_1252_char(b) {
                 assert_eq!(to_windows_1252(c), Some(b));
             }
+            assert_eq!(to_windows_1252(char::from(b)), Some(b));
         }
         assert_eq!(to_windows_1252('é'), Some(0xe9));
         assert_eq!(to_windows_1252('中'), None);

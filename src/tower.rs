@@ -32,17 +32,42 @@ fn open_session(env: &Environment, path: &Path, threads: usize) -> Result<Sessio
 }
 
 /// Finds the input called `name`, or the only input of element type `ty`.
-fn find_input(session: &Session, path: &Path, name: &str, ty: TensorElementType) -> Result<(String, Vec<i64>), StartupError> {
+fn find_input(
+    session: &Session,
+    path: &Path,
+    name: &str,
+    ty: TensorElementType,
+) -> Result<(String, Vec<i64>), StartupError> {
     let inputs = session.inputs();
     let by_name = inputs.iter().find(|i| i.name() == name);
-    let by_type: Vec<_> = inputs.iter().filter(|i| i.dtype().tensor_type() == Some(ty)).collect();
-    let outlet = by_name.or(if by_type.len() == 1 { Some(by_type[0]) } else { None }).ok_or_else(|| {
-        let names: Vec<_> = inputs.iter().map(|i| i.name().to_string()).collect();
-        StartupError::malformed(path, format!("graph has no input `{name}` (inputs: {names:?})"))
-    })?;
+    let by_type: Vec<_> = inputs
+        .iter()
+        .filter(|i| i.dtype().tensor_type() == Some(ty))
+        .collect();
+    let outlet = by_name
+        .or(if by_type.len() == 1 {
+            Some(by_type[0])
+        } else {
+            None
+        })
+        .ok_or_else(|| {
+            let names: Vec<_> = inputs.iter().map(|i| i.name().to_string()).collect();
+            StartupError::malformed(
+                path,
+                format!("graph has no input `{name}` (inputs: {names:?})"),
+            )
+        })?;
     let shape = match outlet.dtype() {
         ValueType::Tensor { ty: t, shape, .. } if *t == ty => shape.iter().copied().collect(),
-        other => return Err(StartupError::malformed(path, format!("input `{}` is {other}, expected a {ty} tensor", outlet.name()))),
+        other => {
+            return Err(StartupError::malformed(
+                path,
+                format!(
+                    "input `{}` is {other}, expected a {ty} tensor",
+                    outlet.name()
+                ),
+            ));
+        }
     };
     Ok((outlet.name().to_string(), shape))
 }
@@ -57,7 +82,10 @@ fn find_output(session: &Session, path: &Path, name: &str) -> Result<String, Sta
         [only] => Ok(only.name().to_string()),
         _ => {
             let names: Vec<_> = outputs.iter().map(|o| o.name().to_string()).collect();
-            Err(StartupError::malformed(path, format!("graph has no output `{name}` (outputs: {names:?})")))
+            Err(StartupError::malformed(
+                path,
+                format!("graph has no output `{name}` (outputs: {names:?})"),
+            ))
         }
     }
 }
@@ -65,7 +93,9 @@ fn find_output(session: &Session, path: &Path, name: &str) -> Result<String, Sta
 /// Splits a `[n, d]` output into `n` normalised rows.
 fn normalised_rows(shape: &[i64], data: &[f32], n: usize) -> Result<Vec<Vec<f32>>, String> {
     if shape.len() != 2 || shape[0] as usize != n || shape[1] <= 0 {
-        return Err(format!("expected an output of shape [{n}, D], got {shape:?}"));
+        return Err(format!(
+            "expected an output of shape [{n}, D], got {shape:?}"
+        ));
     }
     Ok(data
         .chunks_exact(shape[1] as usize)
@@ -87,17 +117,36 @@ pub struct VisionTower {
 
 impl VisionTower {
     /// Loads the vision graph for `size x size` inputs and checks that it runs.
-    pub fn load(env: &Environment, path: &Path, threads: usize, size: u32) -> Result<Self, StartupError> {
+    pub fn load(
+        env: &Environment,
+        path: &Path,
+        threads: usize,
+        size: u32,
+    ) -> Result<Self, StartupError> {
         let session = open_session(env, path, threads)?;
-        let (input, shape) = find_input(&session, path, "pixel_values", TensorElementType::Float32)?;
+        let (input, shape) =
+            find_input(&session, path, "pixel_values", TensorElementType::Float32)?;
         let size = size as usize;
-        if shape.len() != 4 || shape[1..].iter().zip([3, size, size]).any(|(&d, want)| d >= 0 && d as usize != want) {
-            return Err(StartupError::malformed(path, format!(
-                "input `{input}` has shape {shape:?}, expected [N, 3, {size}, {size}] from preprocessor_config.json"
-            )));
+        if shape.len() != 4
+            || shape[1..]
+                .iter()
+                .zip([3, size, size])
+                .any(|(&d, want)| d >= 0 && d as usize != want)
+        {
+            return Err(StartupError::malformed(
+                path,
+                format!(
+                    "input `{input}` has shape {shape:?}, expected [N, 3, {size}, {size}] from preprocessor_config.json"
+                ),
+            ));
         }
         let output = find_output(&session, path, "image_embeds")?;
-        Ok(Self { session, input, output, size })
+        Ok(Self {
+            session,
+            input,
+            output,
+            size,
+        })
     }
 
     /// Floats in one input image.
@@ -113,7 +162,10 @@ impl BatchModel for VisionTower {
         let n = inputs.len();
         let len = self.input_len();
         if let Some(i) = inputs.iter().position(|x| x.len() != len) {
-            return Err(format!("input {i} has {} floats, expected {len}", inputs[i].len()));
+            return Err(format!(
+                "input {i} has {} floats, expected {len}",
+                inputs[i].len()
+            ));
         }
         let data = inputs.concat();
         let tensor = TensorRef::from_array_view(([n, 3, self.size, self.size], data.as_slice()))
@@ -143,19 +195,31 @@ pub struct TextTower {
 impl TextTower {
     /// Loads the text graph. With `pad_full`, every batch is padded to `context_length` even where
     /// the graph would take shorter rows (used to measure what padding to the longest row saves).
-    pub fn load(env: &Environment, path: &Path, threads: usize, context_length: usize, pad_full: bool) -> Result<Self, StartupError> {
+    pub fn load(
+        env: &Environment,
+        path: &Path,
+        threads: usize,
+        context_length: usize,
+        pad_full: bool,
+    ) -> Result<Self, StartupError> {
         let session = open_session(env, path, threads)?;
         let (ids_input, shape) = find_input(&session, path, "input_ids", TensorElementType::Int64)?;
         if shape.len() != 2 {
-            return Err(StartupError::malformed(path, format!("input `{ids_input}` has shape {shape:?}, expected [N, L]")));
+            return Err(StartupError::malformed(
+                path,
+                format!("input `{ids_input}` has shape {shape:?}, expected [N, L]"),
+            ));
         }
         let graph_len = (shape[1] > 0).then_some(shape[1] as usize);
-        if let Some(l) = graph_len {
-            if l < context_length {
-                return Err(StartupError::malformed(path, format!(
+        if let Some(l) = graph_len
+            && l < context_length
+        {
+            return Err(StartupError::malformed(
+                path,
+                format!(
                     "input `{ids_input}` takes {l} tokens but config.json says the context is {context_length}"
-                )));
-            }
+                ),
+            ));
         }
         let mask_input = session
             .inputs()
@@ -164,7 +228,13 @@ impl TextTower {
             .map(|i| i.name().to_string());
         let output = find_output(&session, path, "text_embeds")?;
         let fixed_len = graph_len.or(pad_full.then_some(context_length));
-        Ok(Self { session, ids_input, mask_input, output, fixed_len })
+        Ok(Self {
+            session,
+            ids_input,
+            mask_input,
+            output,
+            fixed_len,
+        })
     }
 
     /// Whether the graph has an `attention_mask` input.
@@ -192,17 +262,23 @@ impl BatchModel for TextTower {
         let longest = inputs.iter().map(Vec::len).max().unwrap_or(0);
         let width = self.fixed_len.unwrap_or(longest);
         if longest > width || longest == 0 {
-            return Err(format!("token rows of length {longest} do not fit the graph's {width}"));
+            return Err(format!(
+                "token rows of length {longest} do not fit the graph's {width}"
+            ));
         }
         let (ids, mask) = pad_rows(inputs, width);
-        let ids = TensorRef::from_array_view(([n, width], ids.as_slice())).map_err(|e| e.to_string())?;
+        let ids =
+            TensorRef::from_array_view(([n, width], ids.as_slice())).map_err(|e| e.to_string())?;
         let outputs = match &self.mask_input {
             Some(mask_name) => {
-                let mask = TensorRef::from_array_view(([n, width], mask.as_slice())).map_err(|e| e.to_string())?;
+                let mask = TensorRef::from_array_view(([n, width], mask.as_slice()))
+                    .map_err(|e| e.to_string())?;
                 self.session
                     .run(ort::inputs![self.ids_input.as_str() => ids, mask_name.as_str() => mask])
             }
-            None => self.session.run(ort::inputs![self.ids_input.as_str() => ids]),
+            None => self
+                .session
+                .run(ort::inputs![self.ids_input.as_str() => ids]),
         }
         .map_err(|e| e.to_string())?;
         let (shape, values) = outputs[self.output.as_str()]

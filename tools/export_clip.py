@@ -201,7 +201,46 @@ def _export_graph(module, args, path: Path, input_names, output_name, dynamic, e
             )
         else:
             raise ValueError(f"unknown exporter {exporter!r} (dynamo or legacy)")
+    _strip_metadata(path)
     _require_self_contained(path)
+
+
+def _strip_metadata(path: Path):
+    """Drop the exporter's debugging metadata: stack traces with this machine's absolute paths, FX node dumps,
+    module hierarchies. The graph, its names and its shapes are untouched; the file gets smaller and no longer
+    depends on where it was made."""
+    import onnx
+
+    model = onnx.load(str(path))
+
+    def strip_graph(graph):
+        del graph.metadata_props[:]
+        graph.doc_string = ""
+        for values in (graph.input, graph.output, graph.value_info, graph.initializer):
+            for value in values:
+                del value.metadata_props[:]
+                value.doc_string = ""
+        for node in graph.node:
+            del node.metadata_props[:]
+            node.doc_string = ""
+            for attribute in node.attribute:
+                if attribute.HasField("g"):
+                    strip_graph(attribute.g)
+                for sub in attribute.graphs:
+                    strip_graph(sub)
+
+    strip_graph(model.graph)
+    del model.metadata_props[:]
+    model.doc_string = ""
+    onnx.save(model, str(path))
+
+
+def _require_no_local_paths(path: Path):
+    """No file in the model directory may name a path on the machine that made it."""
+    data = path.read_bytes()
+    for marker in {str(Path(__file__).resolve().parent), sys.prefix, str(Path.home())} - {"", "/"}:
+        if marker.encode() in data:
+            raise ExportCheckError(f"{path.name} contains the local path {marker!r}")
 
 
 def _require_self_contained(path: Path):
@@ -270,6 +309,9 @@ def export(model, tokenizer, image_processor, out_dir, quantize_weights: bool = 
     for name in sorted(os.listdir(onnx_dir)):
         if not name.endswith(".onnx"):
             raise ExportCheckError(f"unexpected side file onnx/{name}: graphs must be self-contained")
+    for path in out_dir.rglob("*"):
+        if path.is_file():
+            _require_no_local_paths(path)
     print("export_clip: wrote " + ", ".join(sorted(str(p.relative_to(out_dir)) for p in out_dir.rglob("*")
                                                     if p.is_file())))
     return report

@@ -1,0 +1,377 @@
+//! The transport-free core: model, batchers, cache and the request pipeline.
+//!
+//! An [`Engine`] is what the gRPC layer calls and what tests call in-process. It validates items
+//! before anything is queued, decodes and preprocesses images on tokio's blocking pool, serves
+//! repeated prompts from the text cache, sends the rest through the towers' batchers and does the
+//! reward math on the rows that come back.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+use crate::batcher::{Batcher, BatcherConfig};
+use crate::error::{ServiceError, StartupError};
+use crate::model_dir::ModelDir;
+use crate::preprocess::{ImageData, Preprocessor};
+use crate::similarity::{GoalBaseline, dot, ensemble, scaled_reward};
+use crate::templates::Templates;
+use crate::text_cache::TextCache;
+use crate::tokenize::ClipTokenizer;
+use crate::tower::{TextTower, VisionTower};
+
+/// Longest text accepted, in bytes (CLIP sees at most 77 tokens of it anyway).
+pub const MAX_TEXT_BYTES: usize = 16 * 1024;
+
+/// Everything needed to load an engine.
+#[derive(Debug, Clone)]
+pub struct EngineConfig {
+    /// The model directory (Hugging Face ONNX layout).
+    pub model_dir: PathBuf,
+    /// Use the `_quantized` graphs.
+    pub quantized: bool,
+    /// The ONNX Runtime library, if not found automatically.
+    pub ort_lib: Option<PathBuf>,
+    /// Intra-op threads of each tower's session.
+    pub threads: usize,
+    /// The vision tower's batcher limits.
+    pub vision: BatcherConfig,
+    /// The text tower's batcher limits.
+    pub text: BatcherConfig,
+    /// Most images accepted in one request.
+    pub max_images_per_request: usize,
+    /// Most pixels accepted in one image.
+    pub max_pixels_per_image: u64,
+    /// Prompts kept in the text-embedding cache (0 disables it).
+    pub text_cache_size: usize,
+    /// Pad every text batch to the full context instead of its longest row.
+    pub pad_text_to_context: bool,
+}
+
+impl EngineConfig {
+    /// Defaults for serving `model_dir`.
+    pub fn new(model_dir: impl Into<PathBuf>) -> Self {
+        Self {
+            model_dir: model_dir.into(),
+            quantized: false,
+            ort_lib: None,
+            threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            vision: BatcherConfig::default(),
+            text: BatcherConfig::default(),
+            max_images_per_request: 256,
+            max_pixels_per_image: 4096 * 4096,
+            text_cache_size: 4096,
+            pad_text_to_context: false,
+        }
+    }
+}
+
+/// What the engine reports about itself (the `Info` RPC).
+#[derive(Debug, Clone)]
+pub struct EngineInfo {
+    /// The model directory in use.
+    pub model: ModelDir,
+    /// Embedding size measured on the loaded graphs.
+    pub embedding_dim: usize,
+    /// SHA-256 over the graphs and tokenizer in use.
+    pub fingerprint: String,
+    /// The vision batcher's limits.
+    pub vision: BatcherConfig,
+    /// The text batcher's limits.
+    pub text: BatcherConfig,
+    /// Most images in one request.
+    pub max_images_per_request: usize,
+    /// Most pixels in one image.
+    pub max_pixels_per_image: u64,
+}
+
+/// A similarity query in domain terms (the `Similarity` RPC after validation of its fields).
+#[derive(Debug, Clone)]
+pub struct SimilarityQuery {
+    /// The frames to score.
+    pub images: Vec<ImageData>,
+    /// The goal text.
+    pub text: String,
+    /// How the goal text becomes prompts.
+    pub templates: Templates,
+    /// Similarity mapped to reward -1.
+    pub low: f32,
+    /// Similarity mapped to reward 0.
+    pub high: f32,
+    /// VLM-RM baseline text and projection strength.
+    pub baseline: Option<(String, f32)>,
+}
+
+/// Similarities and rewards, one per image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimilarityResult {
+    /// Cosine similarity of each image with the goal embedding.
+    pub similarities: Vec<f32>,
+    /// Scaled similarity, or the goal-baseline reward when a baseline was given.
+    pub rewards: Vec<f32>,
+}
+
+/// The loaded model behind its batchers.
+pub struct Engine {
+    info: EngineInfo,
+    preprocessor: Preprocessor,
+    tokenizer: Arc<ClipTokenizer>,
+    vision: Batcher<Vec<f32>>,
+    text: Batcher<Vec<i64>>,
+    cache: TextCache,
+}
+
+impl Engine {
+    /// Loads the model directory, starts both towers and checks that they run.
+    pub fn load(config: &EngineConfig) -> Result<Self, StartupError> {
+        let model = ModelDir::open(&config.model_dir, config.quantized)?;
+        let env = crate::runtime::environment(config.ort_lib.as_deref())?;
+        let tokenizer = Arc::new(ClipTokenizer::from_file(
+            &model.tokenizer,
+            model.context_length,
+        )?);
+        let preprocessor = Preprocessor::new(model.image.clone(), config.max_pixels_per_image);
+        let threads = config.threads.max(1);
+        let mut vision =
+            VisionTower::load(&env, &model.vision_onnx, threads, model.image.crop_size)?;
+        let mut text = TextTower::load(
+            &env,
+            &model.text_onnx,
+            threads,
+            model.context_length,
+            config.pad_text_to_context,
+        )?;
+
+        // A first run of each tower proves the graphs work and measures the embedding size.
+        use crate::batcher::BatchModel;
+        let probe = |r: Result<Vec<Vec<f32>>, String>, path: &std::path::Path| {
+            r.map_err(|e| StartupError::malformed(path, format!("test run failed: {e}")))
+                .map(|rows| rows[0].len())
+        };
+        let image_dim = probe(
+            vision.run(&[vec![0.0; vision.input_len()]]),
+            &model.vision_onnx,
+        )?;
+        let ids = tokenizer
+            .encode("a photo of a robot.")
+            .map_err(|e| StartupError::malformed(&model.tokenizer, e))?;
+        let text_dim = probe(text.run(&[ids]), &model.text_onnx)?;
+        if image_dim != text_dim {
+            return Err(StartupError::malformed(
+                &model.text_onnx,
+                format!(
+                    "text embeddings have {text_dim} values but image embeddings have {image_dim}"
+                ),
+            ));
+        }
+        if image_dim != model.projection_dim {
+            tracing::warn!(
+                measured = image_dim,
+                config = model.projection_dim,
+                "embedding size differs from config.json's projection_dim; using the measured one"
+            );
+        }
+        let fingerprint = model.fingerprint()?;
+        let spawn_failed =
+            |e: std::io::Error| StartupError::Serve(format!("cannot start batcher thread: {e}"));
+        let info = EngineInfo {
+            model,
+            embedding_dim: image_dim,
+            fingerprint,
+            vision: config.vision,
+            text: config.text,
+            max_images_per_request: config.max_images_per_request,
+            max_pixels_per_image: config.max_pixels_per_image,
+        };
+        Ok(Self {
+            vision: Batcher::spawn("vision", vision, config.vision).map_err(spawn_failed)?,
+            text: Batcher::spawn("text", text, config.text).map_err(spawn_failed)?,
+            info,
+            preprocessor,
+            tokenizer,
+            cache: TextCache::new(config.text_cache_size),
+        })
+    }
+
+    /// What the engine runs and its limits.
+    pub fn info(&self) -> &EngineInfo {
+        &self.info
+    }
+
+    /// The tokenizer in use.
+    pub fn tokenizer(&self) -> &ClipTokenizer {
+        &self.tokenizer
+    }
+
+    /// Checks the image list of a request before anything is decoded or queued.
+    pub fn check_images(
+        &self,
+        images: &[ImageData],
+        allow_empty: bool,
+    ) -> Result<(), ServiceError> {
+        if images.is_empty() && !allow_empty {
+            return Err(ServiceError::invalid(
+                "images is empty: send at least one image",
+            ));
+        }
+        if images.len() > self.info.max_images_per_request {
+            return Err(ServiceError::invalid(format!(
+                "images has {} items, more than the limit of {} per request",
+                images.len(),
+                self.info.max_images_per_request
+            )));
+        }
+        for (i, image) in images.iter().enumerate() {
+            self.preprocessor
+                .check(image)
+                .map_err(|e| ServiceError::invalid(format!("images[{i}]: {e}")))?;
+        }
+        Ok(())
+    }
+
+    /// Normalised embeddings of `images`, in order.
+    pub async fn embed_images(
+        &self,
+        images: Vec<ImageData>,
+    ) -> Result<Vec<Vec<f32>>, ServiceError> {
+        self.check_images(&images, true)?;
+        if images.is_empty() {
+            return Ok(Vec::new());
+        }
+        let announcement = self.vision.announce(images.len());
+        let tasks: Vec<_> = images
+            .into_iter()
+            .map(|image| {
+                let pre = self.preprocessor.clone();
+                tokio::task::spawn_blocking(move || {
+                    let started = Instant::now();
+                    let tensor = pre.preprocess(&image);
+                    metrics::histogram!("reward_preprocess_duration_seconds")
+                        .record(started.elapsed().as_secs_f64());
+                    tensor
+                })
+            })
+            .collect();
+        let mut tensors = Vec::with_capacity(tasks.len());
+        for (i, task) in tasks.into_iter().enumerate() {
+            let tensor = task
+                .await
+                .map_err(|e| ServiceError::Unavailable(format!("preprocessing stopped: {e}")))?
+                .map_err(|e| ServiceError::invalid(format!("images[{i}]: {e}")))?;
+            tensors.push(tensor);
+        }
+        let pending = self.vision.submit_all(tensors)?;
+        drop(announcement);
+        self.vision.wait_all(pending).await
+    }
+
+    /// Checks one text field: present, UTF-8 (guaranteed by the type), not too long.
+    pub fn check_text(field: &str, text: &str) -> Result<(), ServiceError> {
+        if text.trim().is_empty() {
+            return Err(ServiceError::invalid(format!("{field} is empty")));
+        }
+        if text.len() > MAX_TEXT_BYTES {
+            return Err(ServiceError::invalid(format!(
+                "{field} is {} bytes, more than the limit of {MAX_TEXT_BYTES}",
+                text.len()
+            )));
+        }
+        Ok(())
+    }
+
+    /// Normalised embeddings of `prompts` used verbatim, in order; cached prompts skip the model.
+    pub async fn embed_prompts(&self, prompts: &[String]) -> Result<Vec<Arc<[f32]>>, ServiceError> {
+        let mut out: Vec<Option<Arc<[f32]>>> = prompts.iter().map(|p| self.cache.get(p)).collect();
+        // Each distinct missing prompt is tokenized and run once.
+        let mut missing: Vec<&String> = Vec::new();
+        for (p, e) in prompts.iter().zip(&out) {
+            if e.is_none() && !missing.contains(&p) {
+                missing.push(p);
+            }
+        }
+        if !missing.is_empty() {
+            let ids = missing
+                .iter()
+                .map(|p| self.tokenizer.encode(p).map_err(ServiceError::invalid))
+                .collect::<Result<Vec<_>, _>>()?;
+            let rows = self.text.run_all(ids).await?;
+            for (prompt, row) in missing.into_iter().zip(rows) {
+                let row: Arc<[f32]> = row.into();
+                self.cache.put(prompt.clone(), row.clone());
+                for (p, slot) in prompts.iter().zip(out.iter_mut()) {
+                    if p == prompt {
+                        *slot = Some(row.clone());
+                    }
+                }
+            }
+        }
+        Ok(out
+            .into_iter()
+            .map(|e| e.expect("every prompt was filled"))
+            .collect())
+    }
+
+    /// The embedding of `text` under `templates`: one prompt, or the normalised mean of several.
+    pub async fn text_embedding(
+        &self,
+        text: &str,
+        templates: &Templates,
+    ) -> Result<Vec<f32>, ServiceError> {
+        let prompts = templates.prompts(text);
+        let rows = self.embed_prompts(&prompts).await?;
+        Ok(ensemble(rows.iter().map(|r| &r[..])).expect("templates give at least one prompt"))
+    }
+
+    /// Checks a similarity query's own fields (texts, scaling, baseline) before any work.
+    pub fn check_similarity(&self, q: &SimilarityQuery) -> Result<(), ServiceError> {
+        Self::check_text("text", &q.text)?;
+        if !(q.low.is_finite() && q.high.is_finite() && q.high > q.low) {
+            return Err(ServiceError::invalid(format!(
+                "low ({}) must be below high ({}) and both finite",
+                q.low, q.high
+            )));
+        }
+        if let Some((baseline, alpha)) = &q.baseline {
+            Self::check_text("baseline", baseline)?;
+            if !(0.0..=1.0).contains(alpha) {
+                return Err(ServiceError::invalid(format!(
+                    "alpha ({alpha}) must be in [0, 1]"
+                )));
+            }
+        }
+        self.check_images(&q.images, false)
+    }
+
+    /// Cosine similarities and rewards of each image against the query's text.
+    pub async fn similarity(&self, q: SimilarityQuery) -> Result<SimilarityResult, ServiceError> {
+        self.check_similarity(&q)?;
+        let texts = async {
+            let goal = self.text_embedding(&q.text, &q.templates).await?;
+            let baseline = match &q.baseline {
+                Some((b, alpha)) => Some((self.text_embedding(b, &q.templates).await?, *alpha)),
+                None => None,
+            };
+            Ok::<_, ServiceError>((goal, baseline))
+        };
+        let (images, (goal, baseline)) = tokio::try_join!(self.embed_images(q.images), texts)?;
+        let similarities: Vec<f32> = images.iter().map(|x| dot(x, &goal)).collect();
+        let rewards = match baseline {
+            Some((b, alpha)) => {
+                let gb = GoalBaseline::new(&goal, &b, alpha);
+                images.iter().map(|x| gb.reward(x)).collect()
+            }
+            None => similarities
+                .iter()
+                .map(|&s| scaled_reward(s, q.low, q.high))
+                .collect(),
+        };
+        Ok(SimilarityResult {
+            similarities,
+            rewards,
+        })
+    }
+
+    /// Jobs waiting in the vision and text queues.
+    pub fn queue_depths(&self) -> (usize, usize) {
+        (self.vision.queue_depth(), self.text.queue_depth())
+    }
+}

@@ -1,0 +1,130 @@
+//! Prometheus metrics: the recorder, the histogram buckets and the `/metrics` endpoint.
+//!
+//! Metrics are recorded inline with the `metrics` macros where things happen (batcher, engine,
+//! service); this file only installs the recorder once per process, describes each series, and
+//! serves the text exposition on its own listener. Buckets are explicit so that histograms come
+//! out as Prometheus histograms (not summaries) that dashboards can aggregate across replicas.
+
+use std::net::SocketAddr;
+use std::sync::OnceLock;
+use std::time::Duration;
+
+use metrics::{Unit, describe_counter, describe_gauge, describe_histogram};
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
+use tokio::net::TcpListener;
+
+use crate::error::StartupError;
+
+/// Buckets for every `*_seconds` histogram: 0.5 ms to 10 s.
+pub const SECONDS_BUCKETS: &[f64] = &[
+    0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
+];
+/// Buckets for the batch-size histogram.
+pub const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0];
+
+static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+
+/// Installs the process-wide Prometheus recorder (once) and returns its handle.
+pub fn install() -> Result<PrometheusHandle, StartupError> {
+    if let Some(h) = HANDLE.get() {
+        return Ok(h.clone());
+    }
+    let fail =
+        |e: &dyn std::fmt::Display| StartupError::Serve(format!("cannot set up metrics: {e}"));
+    let handle = PrometheusBuilder::new()
+        .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), SECONDS_BUCKETS)
+        .map_err(|e| fail(&e))?
+        .set_buckets_for_metric(Matcher::Full("reward_batch_size".into()), BATCH_BUCKETS)
+        .map_err(|e| fail(&e))?
+        .install_recorder()
+        .map_err(|e| fail(&e))?;
+    describe();
+    Ok(HANDLE.get_or_init(|| handle).clone())
+}
+
+fn describe() {
+    describe_counter!(
+        "reward_requests_total",
+        "gRPC requests by rpc and status code"
+    );
+    describe_histogram!(
+        "reward_request_duration_seconds",
+        Unit::Seconds,
+        "gRPC request latency by rpc and status code"
+    );
+    describe_gauge!(
+        "reward_queue_depth",
+        "jobs waiting in a tower's batcher queue"
+    );
+    describe_histogram!("reward_batch_size", "items per ONNX run by tower");
+    describe_histogram!(
+        "reward_queue_time_seconds",
+        Unit::Seconds,
+        "time a job waited in its tower's queue"
+    );
+    describe_histogram!(
+        "reward_inference_duration_seconds",
+        Unit::Seconds,
+        "time of one ONNX run by tower"
+    );
+    describe_histogram!(
+        "reward_preprocess_duration_seconds",
+        Unit::Seconds,
+        "decode, resize and normalise time of one image"
+    );
+    describe_counter!(
+        "reward_text_cache_hits_total",
+        "prompts served from the text-embedding cache"
+    );
+    describe_counter!(
+        "reward_text_cache_misses_total",
+        "prompts that needed the text tower"
+    );
+    describe_counter!(
+        "reward_queue_rejected_total",
+        "jobs refused because a tower's queue was full"
+    );
+    describe_counter!(
+        "reward_jobs_dropped_total",
+        "queued jobs skipped because their caller went away"
+    );
+}
+
+/// Binds `addr` for `/metrics`; returns the listener and the address actually bound.
+pub async fn bind(addr: SocketAddr) -> Result<(TcpListener, SocketAddr), StartupError> {
+    let listener = TcpListener::bind(addr)
+        .await
+        .map_err(|e| StartupError::Serve(format!("cannot listen for metrics on {addr}: {e}")))?;
+    let local = listener
+        .local_addr()
+        .map_err(|e| StartupError::Serve(e.to_string()))?;
+    Ok((listener, local))
+}
+
+/// Serves `/metrics` on `listener` until `shutdown` completes.
+pub async fn serve(
+    listener: TcpListener,
+    handle: PrometheusHandle,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    let upkeep = handle.clone();
+    let upkeep_task = tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_secs(5));
+        loop {
+            tick.tick().await;
+            upkeep.run_upkeep();
+        }
+    });
+    let app = axum::Router::new().route(
+        "/metrics",
+        axum::routing::get(move || {
+            let handle = handle.clone();
+            async move { handle.render() }
+        }),
+    );
+    let result = axum::serve(listener, app)
+        .with_graceful_shutdown(shutdown)
+        .await;
+    upkeep_task.abort();
+    result
+}

@@ -1,0 +1,211 @@
+//! Starts the real `reward-server` binary on free loopback ports for integration tests.
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Mutex, mpsc};
+use std::time::Duration;
+
+use reward_server::proto::reward_service_client::RewardServiceClient;
+use tonic::transport::Channel;
+
+/// The repository root.
+pub fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The model the tests run on.
+pub fn tiny_clip() -> PathBuf {
+    repo().join("models/tiny-clip")
+}
+
+/// A running server process, stopped with SIGTERM when dropped.
+pub struct TestServer {
+    child: Option<Child>,
+    /// gRPC address, e.g. `127.0.0.1:40123`.
+    pub addr: String,
+    /// `/metrics` address.
+    pub metrics_addr: String,
+    stderr: Mutex<mpsc::Receiver<String>>,
+}
+
+impl TestServer {
+    /// Starts the server on tiny-clip with `extra` flags.
+    pub fn start(extra: &[&str]) -> Self {
+        Self::start_with_model(&tiny_clip(), extra)
+    }
+
+    /// Starts the server on `model` with `extra` flags and waits until it listens.
+    pub fn start_with_model(model: &Path, extra: &[&str]) -> Self {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_reward-server"))
+            .arg("--model")
+            .arg(model)
+            .args([
+                "--listen",
+                "127.0.0.1:0",
+                "--metrics-listen",
+                "127.0.0.1:0",
+                "--threads",
+                "1",
+            ])
+            .args(extra)
+            .current_dir(repo())
+            .env("RUST_LOG", "info,ort=warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start reward-server");
+        let stdout = child.stdout.take().unwrap();
+        let stderr = child.stderr.take().unwrap();
+        let (err_tx, err_rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                let _ = err_tx.send(line);
+            }
+        });
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        let (mut addr, mut metrics_addr) = (None, None);
+        while addr.is_none() {
+            let line = rx
+                .recv_timeout(Duration::from_secs(60))
+                .unwrap_or_else(|_| {
+                    panic!(
+                        "server did not start; stderr: {:?}",
+                        err_rx.try_iter().collect::<Vec<_>>()
+                    )
+                });
+            if let Some(a) = line.strip_prefix("reward-server listening on ") {
+                addr = Some(a.to_string());
+            } else if let Some(a) = line.strip_prefix("metrics listening on http://") {
+                metrics_addr = Some(a.trim_end_matches("/metrics").to_string());
+            }
+        }
+        Self {
+            child: Some(child),
+            addr: addr.unwrap(),
+            metrics_addr: metrics_addr.unwrap_or_default(),
+            stderr: Mutex::new(err_rx),
+        }
+    }
+
+    /// A fresh client connected to this server.
+    pub async fn client(&self) -> RewardServiceClient<Channel> {
+        RewardServiceClient::new(self.channel().await).max_decoding_message_size(64 << 20)
+    }
+
+    /// A channel to this server.
+    pub async fn channel(&self) -> Channel {
+        Channel::from_shared(format!("http://{}", self.addr))
+            .unwrap()
+            .connect()
+            .await
+            .expect("connect")
+    }
+
+    /// The text of `/metrics`.
+    pub fn metrics(&self) -> String {
+        let mut s = TcpStream::connect(&self.metrics_addr).unwrap();
+        write!(
+            s,
+            "GET /metrics HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n"
+        )
+        .unwrap();
+        let mut out = String::new();
+        s.read_to_string(&mut out).unwrap();
+        assert!(out.starts_with("HTTP/1.1 200"), "{out}");
+        out
+    }
+
+    /// The value of one series in `/metrics` (0 when absent), e.g. `reward_batch_size_count{tower="text"}`.
+    pub fn metric(&self, series: &str) -> f64 {
+        self.metrics()
+            .lines()
+            .find_map(|l| {
+                l.strip_prefix(series)
+                    .and_then(|rest| rest.strip_prefix(' '))
+            })
+            .map_or(0.0, |v| v.trim().parse().unwrap())
+    }
+
+    /// Sends SIGTERM and waits for the exit status.
+    pub fn terminate(&mut self) -> std::process::ExitStatus {
+        let mut child = self.child.take().expect("still running");
+        let _ = Command::new("kill")
+            .args(["-TERM", &child.id().to_string()])
+            .status();
+        child.wait().unwrap()
+    }
+
+    /// Everything the server wrote to stderr so far.
+    pub fn stderr(&self) -> Vec<String> {
+        self.stderr.lock().unwrap().try_iter().collect()
+    }
+
+    /// The process id.
+    pub fn pid(&self) -> u32 {
+        self.child.as_ref().unwrap().id()
+    }
+}
+
+impl Drop for TestServer {
+    fn drop(&mut self) {
+        if let Some(mut child) = self.child.take() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+/// A raw RGB frame of `w x h` whose pixels depend on `seed`.
+pub fn frame(w: u32, h: u32, seed: u32) -> reward_server::proto::Image {
+    let rgb = (0..w * h)
+        .flat_map(|i| {
+            let x = i % w;
+            let y = i / w;
+            [
+                ((x * 7 + seed * 31) % 256) as u8,
+                ((y * 5 + seed * 17) % 256) as u8,
+                (((x + y) * 3 + seed * 13) % 256) as u8,
+            ]
+        })
+        .collect();
+    raw(w, h, rgb)
+}
+
+/// A raw image message.
+pub fn raw(width: u32, height: u32, rgb: Vec<u8>) -> reward_server::proto::Image {
+    reward_server::proto::Image {
+        data: Some(reward_server::proto::image::Data::Raw(
+            reward_server::proto::RawImage { width, height, rgb },
+        )),
+    }
+}
+
+/// An encoded image message.
+pub fn encoded(bytes: Vec<u8>) -> reward_server::proto::Image {
+    reward_server::proto::Image {
+        data: Some(reward_server::proto::image::Data::Encoded(bytes)),
+    }
+}
+
+/// Largest absolute difference of two equally long vectors.
+pub fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+/// Euclidean norm.
+pub fn norm(a: &[f32]) -> f32 {
+    a.iter().map(|x| x * x).sum::<f32>().sqrt()
+}

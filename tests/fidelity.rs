@@ -1,0 +1,112 @@
+//! Fidelity to OpenAI's CLIP: preprocessing against golden tensors, tokenization against golden ids.
+
+use std::path::Path;
+
+use ndarray::Array4;
+use ndarray_npy::read_npy;
+use reward_server::preprocess::{ImageConfig, ImageData, Preprocessor};
+use reward_server::tokenize::ClipTokenizer;
+
+fn fixture(name: &str) -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(name)
+}
+
+fn max_abs_diff(image: &str, expected: &str) -> f32 {
+    let bytes = std::fs::read(fixture(image)).unwrap();
+    let pre = Preprocessor::new(ImageConfig::default(), 100_000_000);
+    let ours = pre.preprocess(&ImageData::Encoded(bytes)).unwrap();
+    let golden: Array4<f32> = read_npy(fixture(expected)).unwrap();
+    assert_eq!(golden.shape(), &[1, 3, 224, 224]);
+    let golden = golden.as_standard_layout();
+    let golden = golden.as_slice().unwrap();
+    assert_eq!(ours.len(), golden.len());
+    ours.iter()
+        .zip(golden)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn jpeg_preprocessing_matches_openai_golden_tensor() {
+    let diff = max_abs_diff("franz-kafka.jpg", "expected_preprocessed_image.npy");
+    assert!(diff <= 0.02, "max abs difference {diff} > 0.02");
+}
+
+/// JPEG decoders differ in their IDCT: the `image` crate and PIL's libjpeg decode this small file up
+/// to 2 grey levels apart (measured), and the 3.4x upscale spreads that, so this fixture gets
+/// 0.05 (about 3 levels) instead of 0.02. Ignoring or misreading the orientation costs > 0.5.
+#[test]
+fn exif_orientation_is_applied_like_pil() {
+    let diff = max_abs_diff("exif_rotated.jpg", "exif_rotated_expected.npy");
+    assert!(diff <= 0.05, "max abs difference {diff} > 0.05");
+
+    // The control: the same pixels without the rotation are far from the golden tensor.
+    let pre = Preprocessor::new(ImageConfig::default(), 100_000_000);
+    let img = image::load_from_memory(&std::fs::read(fixture("exif_rotated.jpg")).unwrap())
+        .unwrap()
+        .into_rgb8();
+    let (w, h) = img.dimensions();
+    assert!(w > h, "stored sideways");
+    let unrotated = pre
+        .preprocess(&ImageData::Raw {
+            width: w,
+            height: h,
+            rgb: img.into_raw(),
+        })
+        .unwrap();
+    let golden: Array4<f32> = read_npy(fixture("exif_rotated_expected.npy")).unwrap();
+    let golden = golden.as_standard_layout();
+    let far = unrotated
+        .iter()
+        .zip(golden.as_slice().unwrap())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max);
+    assert!(far > 0.5, "unrotated pixels should not match: {far}");
+}
+
+#[derive(serde::Deserialize)]
+struct Golden {
+    text: String,
+    ids: Vec<i64>,
+}
+
+#[test]
+fn tokenizer_matches_openai_on_golden_texts() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let tok = ClipTokenizer::from_file(&root.join("models/tiny-clip/tokenizer.json"), 77).unwrap();
+    let golden: Vec<Golden> =
+        serde_json::from_str(&std::fs::read_to_string(fixture("tokenizer_golden.json")).unwrap())
+            .unwrap();
+    assert!(golden.len() >= 20);
+    let mut failures = Vec::new();
+    for g in &golden {
+        let mut ids = tok.encode(&g.text).unwrap();
+        assert!(ids.len() <= 77);
+        ids.resize(77, 0);
+        if ids != g.ids {
+            failures.push(format!(
+                "{:?}\n  ours:   {:?}\n  openai: {:?}",
+                g.text, ids, g.ids
+            ));
+        }
+    }
+    assert!(
+        failures.is_empty(),
+        "{} of {} texts differ:\n{}",
+        failures.len(),
+        golden.len(),
+        failures.join("\n")
+    );
+}
+
+#[test]
+fn overlong_text_is_truncated_keeping_the_end_token() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let tok = ClipTokenizer::from_file(&root.join("models/tiny-clip/tokenizer.json"), 77).unwrap();
+    let ids = tok.encode(&"robot ".repeat(200)).unwrap();
+    assert_eq!(ids.len(), 77);
+    assert_eq!(ids[0], 49406);
+    assert_eq!(ids[76], 49407);
+}

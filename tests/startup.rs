@@ -1,0 +1,138 @@
+//! Start-up failures: one clear line on stderr, a non-zero exit, never a panic.
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+
+use common::{repo, tiny_clip};
+
+fn run(args: &[&str], env: &[(&str, &str)]) -> (bool, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_reward-server"))
+        .args(["--listen", "127.0.0.1:0", "--no-metrics"])
+        .args(args)
+        .current_dir(repo())
+        .envs(env.iter().copied())
+        .env("RUST_LOG", "error")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(!stderr.contains("panicked"), "panic: {stderr}");
+    (out.status.success(), stderr)
+}
+
+fn copy_model(to: &Path) {
+    std::fs::create_dir_all(to.join("onnx")).unwrap();
+    for f in [
+        "config.json",
+        "preprocessor_config.json",
+        "tokenizer.json",
+        "onnx/vision_model.onnx",
+        "onnx/text_model.onnx",
+    ] {
+        std::fs::copy(tiny_clip().join(f), to.join(f)).unwrap();
+    }
+}
+
+fn last_line(stderr: &str) -> &str {
+    stderr.lines().last().unwrap_or_default()
+}
+
+#[test]
+fn a_missing_model_directory_is_named() {
+    let (ok, err) = run(&["--model", "models/no-such-model"], &[]);
+    assert!(!ok);
+    assert!(last_line(&err).contains("models/no-such-model"), "{err}");
+}
+
+#[test]
+fn a_missing_or_malformed_file_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    copy_model(dir.path());
+    let model = dir.path().to_str().unwrap();
+
+    std::fs::remove_file(dir.path().join("tokenizer.json")).unwrap();
+    let (ok, err) = run(&["--model", model], &[]);
+    assert!(!ok);
+    assert!(
+        last_line(&err).contains("tokenizer.json is missing"),
+        "{err}"
+    );
+    std::fs::copy(
+        tiny_clip().join("tokenizer.json"),
+        dir.path().join("tokenizer.json"),
+    )
+    .unwrap();
+
+    std::fs::write(dir.path().join("preprocessor_config.json"), "{ not json").unwrap();
+    let (ok, err) = run(&["--model", model], &[]);
+    assert!(!ok);
+    assert!(
+        last_line(&err).contains("preprocessor_config.json is malformed"),
+        "{err}"
+    );
+    std::fs::copy(
+        tiny_clip().join("preprocessor_config.json"),
+        dir.path().join("preprocessor_config.json"),
+    )
+    .unwrap();
+
+    std::fs::write(dir.path().join("onnx/text_model.onnx"), b"garbage").unwrap();
+    let (ok, err) = run(&["--model", model], &[]);
+    assert!(!ok);
+    assert!(
+        last_line(&err).contains("onnx/text_model.onnx is malformed"),
+        "{err}"
+    );
+
+    let (ok, err) = run(&["--model", model, "--quantized"], &[]);
+    assert!(!ok);
+    assert!(
+        last_line(&err).contains("vision_model_quantized.onnx is missing"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_missing_onnx_runtime_says_how_to_install_it() {
+    let model = tiny_clip();
+    let (ok, err) = run(
+        &[
+            "--model",
+            model.to_str().unwrap(),
+            "--ort-lib",
+            "/nonexistent/libonnxruntime.so",
+        ],
+        &[],
+    );
+    assert!(!ok);
+    let line = last_line(&err);
+    assert!(
+        line.contains("/nonexistent/libonnxruntime.so") && line.contains("pip install onnxruntime"),
+        "{err}"
+    );
+}
+
+#[test]
+fn an_address_in_use_is_reported() {
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = taken.local_addr().unwrap().to_string();
+    let model = tiny_clip();
+    let out = Command::new(env!("CARGO_BIN_EXE_reward-server"))
+        .args([
+            "--model",
+            model.to_str().unwrap(),
+            "--listen",
+            &addr,
+            "--no-metrics",
+        ])
+        .current_dir(repo())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        last_line(&err).contains(&format!("cannot listen on {addr}")),
+        "{err}"
+    );
+}
