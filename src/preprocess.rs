@@ -12,7 +12,8 @@
 
 use std::io::Cursor;
 
-use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer, images::Image};
+use fast_image_resize::images::{Image, ImageRef};
+use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};
 use image::{DynamicImage, ImageDecoder, ImageFormat, ImageReader};
 use thiserror::Error;
 
@@ -267,24 +268,16 @@ fn resize_bicubic(
     let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::CatmullRom));
     let mut resizer = Resizer::new();
     let fail = |e: &dyn std::fmt::Display| PreprocessError::Decode(format!("resize failed: {e}"));
-    let src =
-        Image::from_vec_u8(width, height, rgb.to_vec(), PixelType::U8x3).map_err(|e| fail(&e))?;
-    let horizontal = if width != new_w {
-        let mut dst = Image::new(new_w, height, PixelType::U8x3);
-        resizer
-            .resize(&src, &mut dst, &options)
-            .map_err(|e| fail(&e))?;
-        dst
-    } else {
-        src
-    };
-    if height == new_h {
-        return Ok(horizontal.into_vec());
+    let src = ImageRef::new(width, height, rgb, PixelType::U8x3).map_err(|e| fail(&e))?;
+    if width == new_w || height == new_h {
+        let mut dst = Image::new(new_w, new_h, PixelType::U8x3);
+        resizer.resize(&src, &mut dst, &options).map_err(|e| fail(&e))?;
+        return Ok(dst.into_vec());
     }
+    let mut horizontal = Image::new(new_w, height, PixelType::U8x3);
+    resizer.resize(&src, &mut horizontal, &options).map_err(|e| fail(&e))?;
     let mut dst = Image::new(new_w, new_h, PixelType::U8x3);
-    resizer
-        .resize(&horizontal, &mut dst, &options)
-        .map_err(|e| fail(&e))?;
+    resizer.resize(&horizontal, &mut dst, &options).map_err(|e| fail(&e))?;
     Ok(dst.into_vec())
 }
 
