@@ -10,8 +10,12 @@ fn bench(c: &mut Criterion) {
     let short = "a green snake shaped as the letter L";
     let long = "pick up the “red” block &amp; place it in the bowl next to the ﬁsh ".repeat(8);
     c.bench_function("clean short instruction", |b| b.iter(|| clean(short)));
-    c.bench_function("tokenize short instruction", |b| b.iter(|| tok.encode(short).unwrap()));
-    c.bench_function("tokenize overlong instruction", |b| b.iter(|| tok.encode(&long).unwrap()));
+    c.bench_function("tokenize short instruction", |b| {
+        b.iter(|| tok.encode(short).unwrap())
+    });
+    c.bench_function("tokenize overlong instruction", |b| {
+        b.iter(|| tok.encode(&long).unwrap())
+    });
 }
 
 criterion_group!(benches, bench);

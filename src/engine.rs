@@ -17,7 +17,7 @@ use crate::similarity::{GoalBaseline, dot, ensemble, scaled_reward};
 use crate::templates::Templates;
 use crate::text_cache::TextCache;
 use crate::tokenize::ClipTokenizer;
-use crate::tower::{TextTower, VisionTower};
+use crate::tower::{SessionOptions, TextTower, VisionTower};
 
 /// Longest text accepted, in bytes (CLIP sees at most 77 tokens of it anyway).
 pub const MAX_TEXT_BYTES: usize = 16 * 1024;
@@ -31,8 +31,8 @@ pub struct EngineConfig {
     pub quantized: bool,
     /// The ONNX Runtime library, if not found automatically.
     pub ort_lib: Option<PathBuf>,
-    /// Intra-op threads of each tower's session.
-    pub threads: usize,
+    /// How each tower's ONNX session runs (threads, spinning).
+    pub session: SessionOptions,
     /// The vision tower's batcher limits.
     pub vision: BatcherConfig,
     /// The text tower's batcher limits.
@@ -54,7 +54,10 @@ impl EngineConfig {
             model_dir: model_dir.into(),
             quantized: false,
             ort_lib: None,
-            threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            session: SessionOptions {
+                threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+                spinning: true,
+            },
             vision: BatcherConfig::default(),
             text: BatcherConfig::default(),
             max_images_per_request: 256,
@@ -130,7 +133,7 @@ impl Engine {
             model.context_length,
         )?);
         let preprocessor = Preprocessor::new(model.image.clone(), config.max_pixels_per_image);
-        let threads = config.threads.max(1);
+        let threads = config.session;
         let mut vision =
             VisionTower::load(&env, &model.vision_onnx, threads, model.image.crop_size)?;
         let mut text = TextTower::load(

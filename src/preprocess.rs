@@ -271,13 +271,19 @@ fn resize_bicubic(
     let src = ImageRef::new(width, height, rgb, PixelType::U8x3).map_err(|e| fail(&e))?;
     if width == new_w || height == new_h {
         let mut dst = Image::new(new_w, new_h, PixelType::U8x3);
-        resizer.resize(&src, &mut dst, &options).map_err(|e| fail(&e))?;
+        resizer
+            .resize(&src, &mut dst, &options)
+            .map_err(|e| fail(&e))?;
         return Ok(dst.into_vec());
     }
     let mut horizontal = Image::new(new_w, height, PixelType::U8x3);
-    resizer.resize(&src, &mut horizontal, &options).map_err(|e| fail(&e))?;
+    resizer
+        .resize(&src, &mut horizontal, &options)
+        .map_err(|e| fail(&e))?;
     let mut dst = Image::new(new_w, new_h, PixelType::U8x3);
-    resizer.resize(&horizontal, &mut dst, &options).map_err(|e| fail(&e))?;
+    resizer
+        .resize(&horizontal, &mut dst, &options)
+        .map_err(|e| fail(&e))?;
     Ok(dst.into_vec())
 }
 

@@ -9,8 +9,8 @@ use std::sync::Arc;
 
 use http::HeaderValue;
 use tokio::sync::watch;
-use tokio_stream::wrappers::TcpListenerStream;
 use tonic::transport::Server;
+use tonic::transport::server::TcpIncoming;
 
 use crate::engine::{Engine, EngineConfig};
 use crate::error::StartupError;
@@ -89,6 +89,8 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
     let reward = RewardServiceServer::new(RewardApi::new(engine.clone()))
         .max_decoding_message_size(config.max_message_bytes);
 
+    // Small replies must not wait for Nagle's algorithm (40 ms stalls otherwise).
+    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
     println!("reward-server listening on {local}");
     tracing::info!(%local, "serving");
 
@@ -109,7 +111,7 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         .add_service(health_service)
         .add_service(reflection)
         .add_service(reward)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        .serve_with_incoming_shutdown(incoming, shutdown)
         .await;
     let _ = stop_tx.send(true);
     if let Some(task) = metrics_task {

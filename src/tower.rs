@@ -15,17 +15,30 @@ use crate::batcher::BatchModel;
 use crate::error::StartupError;
 use crate::similarity::l2_normalize;
 
-/// Opens one ONNX graph with `threads` intra-op threads.
-fn open_session(env: &Environment, path: &Path, threads: usize) -> Result<Session, StartupError> {
+/// How each tower's ONNX session runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SessionOptions {
+    /// Intra-op threads.
+    pub threads: usize,
+    /// Let idle intra-op threads spin for new work (ONNX Runtime's default). Measured on a 2-core
+    /// machine it cuts single-caller latency by a fifth; turn it off where cores are shared.
+    pub spinning: bool,
+}
+
+/// Opens one ONNX graph.
+fn open_session(
+    env: &Environment,
+    path: &Path,
+    options: SessionOptions,
+) -> Result<Session, StartupError> {
     let fail = |e: &dyn std::fmt::Display| StartupError::malformed(path, e);
     Session::builder(env)
         .map_err(|e| fail(&e))?
         .with_optimization_level(GraphOptimizationLevel::Level3)
         .map_err(|e| fail(&e))?
-        .with_intra_threads(threads)
+        .with_intra_threads(options.threads.max(1))
         .map_err(|e| fail(&e))?
-        // Idle pool threads that spin steal the cores that decode the next images.
-        .with_intra_op_spinning(false)
+        .with_intra_op_spinning(options.spinning)
         .map_err(|e| fail(&e))?
         .commit_from_file(path)
         .map_err(|e| fail(&e))
@@ -120,10 +133,10 @@ impl VisionTower {
     pub fn load(
         env: &Environment,
         path: &Path,
-        threads: usize,
+        options: SessionOptions,
         size: u32,
     ) -> Result<Self, StartupError> {
-        let session = open_session(env, path, threads)?;
+        let session = open_session(env, path, options)?;
         let (input, shape) =
             find_input(&session, path, "pixel_values", TensorElementType::Float32)?;
         let size = size as usize;
@@ -198,11 +211,11 @@ impl TextTower {
     pub fn load(
         env: &Environment,
         path: &Path,
-        threads: usize,
+        options: SessionOptions,
         context_length: usize,
         pad_full: bool,
     ) -> Result<Self, StartupError> {
-        let session = open_session(env, path, threads)?;
+        let session = open_session(env, path, options)?;
         let (ids_input, shape) = find_input(&session, path, "input_ids", TensorElementType::Int64)?;
         if shape.len() != 2 {
             return Err(StartupError::malformed(

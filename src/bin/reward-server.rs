@@ -37,6 +37,10 @@ struct Args {
     /// Intra-op threads of each ONNX session (default: all cores).
     #[arg(long, env = "REWARD_THREADS")]
     threads: Option<usize>,
+    /// Let idle ONNX Runtime threads spin for work (faster on dedicated cores; pass false where
+    /// cores are shared with other work).
+    #[arg(long, env = "REWARD_ORT_SPINNING", default_value_t = true, action = clap::ArgAction::Set)]
+    ort_spinning: bool,
     /// Path of libonnxruntime.so (default: ORT_DYLIB_PATH, ./.venv, then python3's onnxruntime).
     #[arg(long, env = "REWARD_ORT_LIB")]
     ort_lib: Option<PathBuf>,
@@ -71,8 +75,9 @@ impl Args {
         engine.quantized = self.quantized;
         engine.ort_lib = self.ort_lib;
         if let Some(t) = self.threads {
-            engine.threads = t.max(1);
+            engine.session.threads = t.max(1);
         }
+        engine.session.spinning = self.ort_spinning;
         engine.vision = batcher;
         engine.text = batcher;
         engine.max_images_per_request = self.max_images_per_request;
