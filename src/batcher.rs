@@ -271,7 +271,11 @@ impl<M: BatchModel> Worker<M> {
 
         let (inputs, replies): (Vec<_>, Vec<_>) =
             jobs.into_iter().map(|j| (j.input, j.reply)).unzip();
-        match self.run_model(&inputs) {
+        let result = self.run_model(&inputs);
+        // Recorded before anyone is answered, so a caller that reads the metrics next sees it.
+        metrics::histogram!("reward_inference_duration_seconds", "tower" => self.name)
+            .record(started.elapsed().as_secs_f64());
+        match result {
             Ok(rows) => {
                 for (reply, row) in replies.into_iter().zip(rows) {
                     let _ = reply.send(Ok(row));
@@ -293,8 +297,6 @@ impl<M: BatchModel> Worker<M> {
                 }
             }
         }
-        metrics::histogram!("reward_inference_duration_seconds", "tower" => self.name)
-            .record(started.elapsed().as_secs_f64());
     }
 
     /// Runs the model, turning a panic or a wrong row count into an error message.

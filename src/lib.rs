@@ -18,6 +18,7 @@ pub mod runtime;
 pub mod server;
 pub mod service;
 pub mod similarity;
+pub mod snake;
 pub mod templates;
 pub mod text_cache;
 pub mod tokenize;

@@ -1,0 +1,7 @@
+//! CLIP Snake: a 2D robot that learns, with PPO, to look like a sentence.
+//!
+//! The robot world ([`world`]), its camera ([`render`]) and the RL environment around them
+//! ([`env`]) are client-side: the trainer sends rendered frames to `reward-server` and learns
+//! from the similarities it answers.
+
+pub mod world;
