@@ -4,4 +4,6 @@
 //! ([`env`]) are client-side: the trainer sends rendered frames to `reward-server` and learns
 //! from the similarities it answers.
 
+pub mod env;
+pub mod render;
 pub mod world;
