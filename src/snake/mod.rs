@@ -5,5 +5,6 @@
 //! from the similarities it answers.
 
 pub mod env;
+pub mod ppo;
 pub mod render;
 pub mod world;
