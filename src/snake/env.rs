@@ -28,7 +28,7 @@ pub const EPISODE_STEPS: usize = 30;
 
 /// Whether the reward is computed at step `t` (0-based) of an episode, for `n_eval`.
 pub fn is_reward_step(t: isize, n_eval: usize) -> bool {
-    t >= 0 && (t as usize) < EPISODE_STEPS && ((t as usize) + 1) % n_eval.max(1) == 0
+    t >= 0 && (t as usize) < EPISODE_STEPS && ((t as usize) + 1).is_multiple_of(n_eval.max(1))
 }
 
 /// The observation of `world` before step `t`.

@@ -214,6 +214,17 @@ impl Mlp {
     }
 }
 
+/// Actions sampled for a batch of observations, with what PPO needs to remember of them.
+#[derive(Debug, Clone)]
+pub struct Sampled {
+    /// Raw Gaussian samples, env-major.
+    pub actions: Vec<f32>,
+    /// Log-probability of each env's action.
+    pub log_probs: Vec<f32>,
+    /// Critic value of each env's observation.
+    pub values: Vec<f32>,
+}
+
 /// The policy and value function.
 pub struct Agent {
     varmap: VarMap,
@@ -318,12 +329,8 @@ impl Agent {
             .to_vec1()?)
     }
 
-    /// Samples actions for a batch of observations: `(actions, log_probs, values)`.
-    pub fn act(
-        &self,
-        obs: &[f32],
-        rng: &mut StdRng,
-    ) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>), PpoError> {
+    /// Samples actions for a batch of observations.
+    pub fn act(&self, obs: &[f32], rng: &mut StdRng) -> Result<Sampled, PpoError> {
         let mean = self.mean_actions(obs)?;
         let log_std = self.log_std()?;
         let actions: Vec<f32> = mean
@@ -338,7 +345,11 @@ impl Agent {
             .zip(mean.chunks(self.action_dim))
             .map(|(a, m)| gaussian_log_prob(a, m, &log_std))
             .collect();
-        Ok((actions, log_probs, self.values(obs)?))
+        Ok(Sampled {
+            actions,
+            log_probs,
+            values: self.values(obs)?,
+        })
     }
 
     /// Differentiable log-probabilities, entropies and values of `actions` at `obs` (tensors [B, *]).
@@ -445,25 +456,28 @@ pub fn train<E: VecEnv>(
         let (mut b_logp, mut b_val, mut b_rew, mut b_done) = (vec![], vec![], vec![], vec![]);
         let mut ended = Vec::new();
         for _ in 0..t_max {
-            let (actions, logp, values) = agent.act(&obs, &mut rng)?;
-            let step = env.step(&actions)?;
+            let sampled = agent.act(&obs, &mut rng)?;
+            let step = env.step(&sampled.actions)?;
             global_step += n;
             b_obs.extend_from_slice(&obs);
-            b_act.extend_from_slice(&actions);
-            b_logp.extend(logp);
-            b_val.extend(values);
+            b_act.extend_from_slice(&sampled.actions);
+            b_logp.extend(sampled.log_probs);
+            b_val.extend(sampled.values);
             b_rew.extend_from_slice(&step.rewards);
             b_done.extend_from_slice(&step.dones);
-            for e in 0..n {
-                running_return[e] += step.rewards[e];
-                if step.dones[e] {
-                    let ep = Episode {
+            for ((ret, &r), &done) in running_return
+                .iter_mut()
+                .zip(&step.rewards)
+                .zip(&step.dones)
+            {
+                *ret += r;
+                if done {
+                    episodes.push(Episode {
                         global_step,
-                        episode_return: running_return[e],
-                    };
-                    episodes.push(ep);
-                    ended.push(ep.episode_return);
-                    running_return[e] = 0.0;
+                        episode_return: *ret,
+                    });
+                    ended.push(*ret);
+                    *ret = 0.0;
                 }
             }
             obs = env.observations();
@@ -607,7 +621,11 @@ mod tests {
         let agent = Agent::new(3, 2, 8, 0).unwrap();
         let obs = [0.1f32, -0.2, 0.3];
         let mut rng = StdRng::seed_from_u64(0);
-        let (a, lp, _) = agent.act(&obs, &mut rng).unwrap();
+        let Sampled {
+            actions: a,
+            log_probs: lp,
+            ..
+        } = agent.act(&obs, &mut rng).unwrap();
         let (lp_t, ent, _) = agent
             .evaluate(
                 &Tensor::from_slice(&obs, (1, 3), &Device::Cpu).unwrap(),
