@@ -4,7 +4,10 @@
 //! ([`env`]) are client-side: the trainer sends rendered frames to `reward-server` and learns
 //! from the similarities it answers.
 
+pub mod clip_env;
 pub mod env;
+pub mod pendulum;
+pub mod plot;
 pub mod ppo;
 pub mod render;
 pub mod world;

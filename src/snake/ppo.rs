@@ -90,6 +90,9 @@ pub struct VecStep {
     pub rewards: Vec<f32>,
     /// Whether each env's episode ended (it has already reset).
     pub dones: Vec<bool>,
+    /// For episodes cut by a time limit rather than a terminal state: the last observation
+    /// before the reset, so its value can be bootstrapped (as Stable-Baselines3 does).
+    pub truncated_obs: Vec<Option<Vec<f32>>>,
 }
 
 /// Several environments stepped together.
@@ -457,14 +460,35 @@ pub fn train<E: VecEnv>(
         let mut ended = Vec::new();
         for _ in 0..t_max {
             let sampled = agent.act(&obs, &mut rng)?;
-            let step = env.step(&sampled.actions)?;
+            let mut step = env.step(&sampled.actions)?;
             global_step += n;
+            // Time limits are not terminal states: fold gamma * V(last obs) into the reward.
+            let cut: Vec<(usize, &Vec<f32>)> = step
+                .truncated_obs
+                .iter()
+                .enumerate()
+                .filter_map(|(e, o)| o.as_ref().map(|o| (e, o)))
+                .collect();
+            let bootstrap = if cut.is_empty() {
+                Vec::new()
+            } else {
+                agent.values(
+                    &cut.iter()
+                        .flat_map(|(_, o)| o.iter().copied())
+                        .collect::<Vec<_>>(),
+                )?
+            };
+            let mut shaped = step.rewards.clone();
+            for ((e, _), v) in cut.iter().zip(bootstrap) {
+                shaped[*e] += config.gamma * v;
+            }
             b_obs.extend_from_slice(&obs);
             b_act.extend_from_slice(&sampled.actions);
             b_logp.extend(sampled.log_probs);
             b_val.extend(sampled.values);
-            b_rew.extend_from_slice(&step.rewards);
+            b_rew.extend_from_slice(&shaped);
             b_done.extend_from_slice(&step.dones);
+            step.truncated_obs.clear();
             for ((ret, &r), &done) in running_return
                 .iter_mut()
                 .zip(&step.rewards)
@@ -692,6 +716,7 @@ mod tests {
             Ok(VecStep {
                 rewards: actions.iter().map(|a| -(a - 0.7) * (a - 0.7)).collect(),
                 dones: vec![true; self.n],
+                truncated_obs: vec![None; self.n],
             })
         }
     }

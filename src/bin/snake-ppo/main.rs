@@ -1,0 +1,161 @@
+//! `snake-ppo`: train the CLIP Snake with PPO on rewards from `reward-server`, and evaluate it.
+mod run;
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use reward_server::proto::TemplateSet;
+use reward_server::snake::world::Robot;
+
+/// CLIP Snake: a 2D robot learns, with PPO, to look like a sentence.
+#[derive(Parser, Debug)]
+#[command(version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    train: TrainArgs,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Train a policy (the default).
+    Train(TrainArgs),
+    /// Deterministic 30-step roll-outs of a saved policy, mean reward over three seeds.
+    Eval(EvalArgs),
+    /// Train and evaluate the study's Table 1: five prompts; single prompt, ensembling, pixel loss, octopus.
+    Table(TableArgs),
+}
+
+/// Prompt templates, as the server's `TemplateSet`.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum Templates {
+    /// The prompt verbatim.
+    None,
+    /// "a photo of a {}."
+    Photo,
+    /// The 80 ImageNet templates (prompt ensembling).
+    Imagenet80,
+}
+
+impl From<Templates> for TemplateSet {
+    fn from(t: Templates) -> Self {
+        match t {
+            Templates::None => TemplateSet::None,
+            Templates::Photo => TemplateSet::Photo,
+            Templates::Imagenet80 => TemplateSet::Imagenet80,
+        }
+    }
+}
+
+/// Where rewards come from.
+#[derive(Debug, Clone, Copy, ValueEnum, PartialEq)]
+pub enum RewardKind {
+    /// The server's CLIP similarity.
+    Clip,
+    /// Minus the mean squared pixel error to reference images (client-side).
+    Pixel,
+}
+
+/// Settings of one training run.
+#[derive(Args, Debug, Clone)]
+pub struct TrainArgs {
+    /// The reward server.
+    #[arg(long, env = "SNAKE_SERVER", default_value = "http://127.0.0.1:50051")]
+    server: String,
+    /// What the robot should look like.
+    #[arg(long, default_value = "a green snake shaped as the letter L")]
+    prompt: String,
+    /// Which robot.
+    #[arg(long, default_value = "snake")]
+    robot: Robot,
+    /// Prompt templates.
+    #[arg(long, value_enum, default_value = "none")]
+    templates: Templates,
+    /// Score the frame every this many steps (1, 5, 10, 20, 30).
+    #[arg(long, default_value_t = 5)]
+    n_eval: usize,
+    /// Seed of resets, init and sampling.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Total environment steps.
+    #[arg(long, default_value_t = 50_000)]
+    steps: usize,
+    /// Parallel environments.
+    #[arg(long, default_value_t = 8)]
+    envs: usize,
+    /// Steps per environment per PPO rollout.
+    #[arg(long, default_value_t = 120)]
+    rollout: usize,
+    /// Reward source.
+    #[arg(long, value_enum, default_value = "clip")]
+    reward: RewardKind,
+    /// Reference images for `--reward pixel`.
+    #[arg(long)]
+    reference: Option<PathBuf>,
+    /// Weight a of the environment's own reward (0 for the Snake).
+    #[arg(long, default_value_t = 0.0)]
+    env_reward_weight: f32,
+    /// Weight b of the CLIP (or pixel) reward.
+    #[arg(long, default_value_t = 1.0)]
+    clip_reward_weight: f32,
+    /// Output directory: learning curve, frames, policy, summary.
+    #[arg(long, default_value = "runs/snake")]
+    out: PathBuf,
+    /// No progress bar (for logs).
+    #[arg(long)]
+    quiet: bool,
+}
+
+/// Settings of an evaluation.
+#[derive(Args, Debug, Clone)]
+pub struct EvalArgs {
+    /// The policy written by training (policy.safetensors).
+    #[arg(long)]
+    policy: PathBuf,
+    /// The reward server.
+    #[arg(long, env = "SNAKE_SERVER", default_value = "http://127.0.0.1:50051")]
+    server: String,
+    /// The prompt to score against.
+    #[arg(long)]
+    prompt: String,
+    /// Which robot.
+    #[arg(long, default_value = "snake")]
+    robot: Robot,
+    /// Prompt templates.
+    #[arg(long, value_enum, default_value = "none")]
+    templates: Templates,
+    /// Seeds of the roll-outs.
+    #[arg(long, value_delimiter = ',', default_value = "101,102,103")]
+    seeds: Vec<u64>,
+}
+
+/// Settings of the Table 1 reproduction.
+#[derive(Args, Debug, Clone)]
+pub struct TableArgs {
+    /// The reward server.
+    #[arg(long, env = "SNAKE_SERVER", default_value = "http://127.0.0.1:50051")]
+    server: String,
+    /// Training steps per run.
+    #[arg(long, default_value_t = 50_000)]
+    steps: usize,
+    /// Training seeds.
+    #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
+    seeds: Vec<u64>,
+    /// Reference images per prompt for the pixel-loss row: DIR/<prompt with spaces as _>/*.png.
+    #[arg(long)]
+    references: Option<PathBuf>,
+    /// Output directory (one sub-directory per run, table.md and table.json at the top).
+    #[arg(long, default_value = "runs/table1")]
+    out: PathBuf,
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        None => run::train(&cli.train).map(|_| ()),
+        Some(Command::Train(args)) => run::train(&args).map(|_| ()),
+        Some(Command::Eval(args)) => run::eval(&args),
+        Some(Command::Table(args)) => run::table(&args),
+    }
+}
