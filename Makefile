@@ -8,8 +8,18 @@ ORT_STAMP := $(VENV)/.ort-$(ORT_VERSION)
 MODEL ?= models/tiny-clip
 CARGO ?= cargo
 ARGS ?=
+# The Python client and deployment tests: pinned test dependencies plus the client package itself,
+# reinstalled whenever its sources change. They run against the debug server binary, which
+# `cargo test` has just built.
+PY_CLIENT := clients/python
+PY_REQUIREMENTS := $(PY_CLIENT)/requirements-test.txt deploy/requirements-test.txt
+PY_CLIENT_SOURCES := $(PY_CLIENT)/pyproject.toml $(shell find $(PY_CLIENT)/src -name '*.py' -o -name '*.pyi' -o -name py.typed 2>/dev/null)
+PY_STAMP := $(VENV)/.python-tests
+PIP := $(VENV)/bin/pip --quiet --disable-pip-version-check
+PYTEST := $(VENV)/bin/python -m pytest -q -rs -p no:cacheprovider --timeout=300
+TEST_SERVER := target/debug/reward-server
 
-.PHONY: all venv build serve test lint fmt bench bench-model reward-bench clean
+.PHONY: all venv python-venv build serve test test-python test-deploy server-debug lint fmt bench bench-model reward-bench clean
 
 all: build
 
@@ -21,6 +31,16 @@ $(ORT_STAMP):
 ## venv: the project's virtualenv with ONNX Runtime (the server finds it on its own)
 venv: $(ORT_STAMP)
 
+$(PY_STAMP): $(ORT_STAMP) $(PY_REQUIREMENTS) $(PY_CLIENT_SOURCES)
+	$(PIP) install $(addprefix -r ,$(PY_REQUIREMENTS))
+	rm -rf $(PY_CLIENT)/build
+	$(PIP) install --force-reinstall --no-deps ./$(PY_CLIENT)
+	$(VENV)/bin/pip check
+	touch $@
+
+## python-venv: .venv plus the Python client (installed from clients/python) and its test tools
+python-venv: $(PY_STAMP)
+
 build: venv
 	$(CARGO) build --release --bins
 
@@ -28,9 +48,23 @@ build: venv
 serve: build
 	./target/release/reward-server --model $(MODEL) $(ARGS)
 
-## test: every test that runs without a GPU or downloads
+## test: every test that runs without a GPU or downloads (Rust, then Python client and deployment)
 test: venv
 	$(CARGO) test --all-targets
+	$(MAKE) test-python test-deploy
+
+server-debug:
+	$(CARGO) build --bin reward-server
+
+## test-python: the Python client and gym wrappers against a real server (pytest)
+test-python: $(PY_STAMP) server-debug
+	REWARD_SERVER_BIN=$(TEST_SERVER) $(PYTEST) $(PY_CLIENT)/tests
+
+## test-deploy: Dockerfile, Kubernetes manifests, dashboard and alerts against a real Prometheus
+test-deploy: $(PY_STAMP) server-debug
+	@command -v prometheus >/dev/null && command -v promtool >/dev/null || \
+		echo "WARNING: Debian's prometheus package is not installed: the dashboard and alert tests will be SKIPPED (apt-get install prometheus)"
+	REWARD_SERVER_BIN=$(TEST_SERVER) $(PYTEST) deploy/tests
 
 lint:
 	$(CARGO) fmt --check
@@ -39,10 +73,18 @@ lint:
 fmt:
 	$(CARGO) fmt
 
+## demo: serve $(MODEL) and train the Snake for a short run (STEPS=6000, PROMPT="a red snake")
+demo: build
+	MODEL=$(MODEL) ./scripts/demo.sh
+
+## pendulum: check PPO on Pendulum (3 seeds x 150k steps), curves in runs/pendulum.png
+pendulum:
+	$(CARGO) run --release --example pendulum -- --out runs
+
 ## bench: criterion benches of preprocessing and tokenization
 bench: venv
-	$(CARGO) bench --bench preprocess --bench tokenize
+	$(CARGO) bench --bench preprocess --bench tokenize --bench snake
 
 clean:
 	$(CARGO) clean
-	rm -rf $(VENV)
+	rm -rf $(VENV) $(PY_CLIENT)/build $(PY_CLIENT)/src/*.egg-info

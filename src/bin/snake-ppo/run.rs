@@ -124,10 +124,16 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
         .collect();
     plot_curves(
         &args.out.join("learning_curve.png"),
-        &format!(
-            "CLIP Snake: \"{}\" ({:?}, n_eval {})",
-            args.prompt, args.robot, args.n_eval
-        ),
+        &match args.reward {
+            RewardKind::Clip => format!(
+                "CLIP reward: \"{}\" ({:?}, n_eval {})",
+                args.prompt, args.robot, args.n_eval
+            ),
+            RewardKind::Pixel => format!(
+                "pixel-loss reward ({:?}, n_eval {})",
+                args.robot, args.n_eval
+            ),
+        },
         "environment steps",
         "episode reward",
         &[Curve {
@@ -253,6 +259,9 @@ fn mean_sd(v: &[f32]) -> (f32, f32) {
 
 /// `snake-ppo table`: the study's Table 1 on this server's model.
 pub fn table(args: &TableArgs) -> anyhow::Result<()> {
+    if args.seeds.is_empty() {
+        bail!("--seeds is empty");
+    }
     let rows: Vec<(&str, Robot, TemplateSet, RewardKind)> = {
         let mut r = vec![
             (
@@ -288,7 +297,7 @@ pub fn table(args: &TableArgs) -> anyhow::Result<()> {
         r
     };
     let mut table = format!(
-        "| row | {} | random policy |\n|---|{}---:|\n",
+        "| row | {} |\n|---|{}\n",
         TABLE1_PROMPTS.join(" | "),
         "---:|".repeat(TABLE1_PROMPTS.len())
     );
@@ -343,7 +352,7 @@ pub fn table(args: &TableArgs) -> anyhow::Result<()> {
             cells.push(format!("{m:.3} ± {sd:.3}"));
             json.push(serde_json::json!({"row": name, "prompt": prompt, "per_seed": per_seed, "mean": m, "sd": sd}));
         }
-        table += &format!("| {name} | {} | |\n", cells.join(" | "));
+        table += &format!("| {name} | {} |\n", cells.join(" | "));
     }
     // The random-policy baseline: untrained agents, same measure.
     let mut random_cells = Vec::new();
@@ -365,10 +374,7 @@ pub fn table(args: &TableArgs) -> anyhow::Result<()> {
             .collect::<anyhow::Result<_>>()?;
         random_cells.push(format!("{:.3}", mean(&per_seed)));
     }
-    table += &format!("| random policy | {} | |\n", random_cells.join(" | "));
-    if args.seeds.is_empty() {
-        bail!("--seeds is empty");
-    }
+    table += &format!("| random policy | {} |\n", random_cells.join(" | "));
     std::fs::create_dir_all(&args.out)?;
     std::fs::write(args.out.join("table.md"), &table)?;
     std::fs::write(

@@ -1,0 +1,45 @@
+"""Python client of the reward server: CLIP similarities and rewards for robot RL, over gRPC.
+
+    from reward_client import RewardClient
+    with RewardClient("127.0.0.1:50051") as client:
+        result = client.similarity(frames, "a pole standing upright")   # frames: uint8 (N, H, W, 3)
+        result.similarities, result.rewards                             # float32 (N,)
+
+`reward_client.aio.AsyncRewardClient` is the asyncio twin, `reward_client.gym` has the gymnasium
+reward wrappers, and every failure is a `RewardError` subclass carrying the gRPC code.
+"""
+
+from .channel import NO_RETRY, Retry
+from .client import RewardClient
+from .errors import (
+    Cancelled,
+    DeadlineExceeded,
+    Internal,
+    InvalidArgument,
+    NotSupportedByServer,
+    ResourceExhausted,
+    RewardError,
+    Unavailable,
+    Unimplemented,
+)
+from .messages import Embeddings, Similarities, TrajectoryScores
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "NO_RETRY",
+    "Cancelled",
+    "DeadlineExceeded",
+    "Embeddings",
+    "Internal",
+    "InvalidArgument",
+    "NotSupportedByServer",
+    "ResourceExhausted",
+    "Retry",
+    "RewardClient",
+    "RewardError",
+    "Similarities",
+    "TrajectoryScores",
+    "Unavailable",
+    "Unimplemented",
+]

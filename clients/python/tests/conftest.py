@@ -1,0 +1,36 @@
+"""Fixtures: the real reward-server on free loopback ports (see helpers.py for which binary).
+
+Tests that read metrics or need special flags start their own server; the rest share one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+from helpers import start_server
+from reward_client import RewardClient
+from reward_client.testing import LocalServer
+
+
+@pytest.fixture(scope="session")
+def server() -> Iterator[LocalServer]:
+    """One server shared by the tests that only make calls."""
+    s = start_server()
+    yield s
+    s.stop()
+
+
+@pytest.fixture()
+def fresh_server() -> Iterator[LocalServer]:
+    """A server of the test's own, for tests that read its metrics."""
+    s = start_server()
+    yield s
+    s.stop()
+
+
+@pytest.fixture()
+def client(server: LocalServer) -> Iterator[RewardClient]:
+    """A client of the shared server."""
+    with RewardClient(server.address, timeout=60) as c:
+        yield c

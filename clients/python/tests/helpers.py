@@ -1,0 +1,74 @@
+"""Test helpers: the server under test, frames, a minimal PNG encoder, and the server's math.
+
+The binary comes from REWARD_SERVER_BIN (the Makefile passes the debug build) or, failing that,
+target/debug/reward-server, and runs the repository's tiny-clip with one intra-op thread.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from reward_client.testing import LocalServer, repo_root
+
+REPO = repo_root(__file__)
+MODEL = REPO / "models" / "tiny-clip"
+
+
+def server_binary() -> Path:
+    """The reward-server binary under test."""
+    path = Path(os.environ.get("REWARD_SERVER_BIN", REPO / "target" / "debug" / "reward-server"))
+    if not path.is_absolute():
+        path = REPO / path
+    if not path.is_file():
+        pytest.fail(f"{path} is missing: build it with `cargo build --bin reward-server`")
+    return path
+
+
+def start_server(*args: str, listen: str = "127.0.0.1:0") -> LocalServer:
+    """A started LocalServer on tiny-clip with one intra-op thread and `args`."""
+    return LocalServer(
+        server_binary(), MODEL, args=["--threads", "1", *args], listen=listen, cwd=REPO
+    ).start()
+
+
+def frames(n: int, height: int = 64, width: int = 48, seed: int = 0) -> np.ndarray:
+    """n random uint8 RGB frames of shape (n, height, width, 3)."""
+    return np.random.default_rng(seed).integers(0, 256, (n, height, width, 3), dtype=np.uint8)
+
+
+def png(frame: np.ndarray) -> bytes:
+    """frame (H, W, 3) uint8 as PNG file bytes (8-bit RGB, no filtering)."""
+    height, width, _ = frame.shape
+    raw = b"".join(b"\x00" + frame[y].tobytes() for y in range(height))
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return (
+            struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+        )
+
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(raw))
+        + chunk(b"IEND", b"")
+    )
+
+
+def normalize(v: np.ndarray) -> np.ndarray:
+    """v / |v| along the last axis."""
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def vlm_rm_reward(
+    x: np.ndarray, goal: np.ndarray, baseline: np.ndarray, alpha: float
+) -> np.ndarray:
+    """1 - 0.5 |(x - g) P|^2 with P = alpha d d^T / |d|^2 + (1 - alpha) I, d = g - b."""
+    d = goal - baseline
+    p = alpha * np.outer(d, d) / (d @ d) + (1 - alpha) * np.eye(len(d))
+    return 1 - 0.5 * np.sum(((x - goal) @ p) ** 2, axis=-1)

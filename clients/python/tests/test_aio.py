@@ -1,0 +1,75 @@
+"""The asyncio client gives the blocking client's results, errors and retries."""
+
+from __future__ import annotations
+
+import asyncio
+
+import grpc
+import numpy as np
+import pytest
+from helpers import frames
+from reward_client import InvalidArgument, NotSupportedByServer, Retry, RewardClient, Unavailable
+from reward_client.aio import AsyncRewardClient
+from reward_client.testing import LocalServer, free_port
+
+
+def run(coroutine):
+    """Runs a coroutine on a fresh event loop."""
+    return asyncio.run(coroutine)
+
+
+def test_async_calls_match_the_blocking_client(server: LocalServer, client: RewardClient) -> None:
+    batch = frames(3, seed=11)
+
+    async def calls():
+        async with AsyncRewardClient(server.address) as c:
+            return (
+                await c.info(),
+                await c.embed(batch, ["a pole"]),
+                await c.similarity(batch, "a pole", templates="photo"),
+            )
+
+    info, embedded, similar = run(calls())
+    assert info.model_fingerprint == client.info().model_fingerprint
+    np.testing.assert_allclose(embedded.images, client.embed(batch).images, atol=1e-5)
+    expected = client.similarity(batch, "a pole", templates="photo")
+    np.testing.assert_allclose(similar.similarities, expected.similarities, atol=1e-5)
+    np.testing.assert_allclose(similar.rewards, expected.rewards, atol=1e-4)
+
+
+def test_concurrent_async_calls_each_get_their_own_rows(
+    server: LocalServer, client: RewardClient
+) -> None:
+    batch = frames(12, seed=12)
+
+    async def calls():
+        async with AsyncRewardClient(server.address) as c:
+            return await asyncio.gather(*(c.similarity(batch[i], "a cart") for i in range(12)))
+
+    results = run(calls())
+    got = np.concatenate([r.similarities for r in results])
+    np.testing.assert_allclose(got, client.similarity(batch, "a cart").similarities, atol=1e-5)
+
+
+def test_async_errors_are_typed(server: LocalServer) -> None:
+    async def calls():
+        async with AsyncRewardClient(server.address) as c:
+            with pytest.raises(InvalidArgument) as bad:
+                await c.similarity(frames(1), "")
+            with pytest.raises(NotSupportedByServer):
+                await c.score_trajectory([(frames(2), "x")])
+            return bad.value
+
+    error = run(calls())
+    assert error.code == grpc.StatusCode.INVALID_ARGUMENT and "text is empty" in error.message
+
+
+def test_async_unavailable_after_retries() -> None:
+    async def call():
+        retry = Retry(attempts=3, initial_backoff=0.1, jitter=0.0)
+        async with AsyncRewardClient(f"127.0.0.1:{free_port()}", timeout=5, retry=retry) as c:
+            await c.info()
+
+    with pytest.raises(Unavailable) as caught:
+        run(call())
+    assert caught.value.code == grpc.StatusCode.UNAVAILABLE

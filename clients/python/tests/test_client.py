@@ -1,0 +1,201 @@
+"""Every RPC of the blocking client against the real server, checked against the server's math."""
+
+from __future__ import annotations
+
+import grpc
+import numpy as np
+import pytest
+from helpers import frames, normalize, png, start_server, vlm_rm_reward
+from reward_client import (
+    DeadlineExceeded,
+    Embeddings,
+    InvalidArgument,
+    NotSupportedByServer,
+    RewardClient,
+    RewardError,
+    Similarities,
+    Unimplemented,
+)
+from reward_client.testing import LocalServer
+
+TOL = 1e-5
+
+
+def test_info_describes_the_served_model(client: RewardClient) -> None:
+    info = client.info()
+    assert info.embedding_dim == 32
+    assert info.image_size == 224
+    assert info.context_length == 77
+    assert info.model_path.endswith("tiny-clip")
+    assert len(info.model_fingerprint) == 64
+    assert info.max_images_per_request >= 1
+
+
+def test_embed_returns_unit_float32_arrays_in_request_order(client: RewardClient) -> None:
+    batch = frames(3)
+    result = client.embed(batch, ["a pole", "a cart", "a pole"])
+    assert isinstance(result, Embeddings)
+    assert result.images.shape == (3, 32) and result.images.dtype == np.float32
+    assert result.texts.shape == (3, 32) and result.texts.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(result.images, axis=1), 1, atol=TOL)
+    np.testing.assert_allclose(np.linalg.norm(result.texts, axis=1), 1, atol=TOL)
+    np.testing.assert_allclose(result.texts[0], result.texts[2], atol=TOL)
+    assert not np.allclose(result.texts[0], result.texts[1])
+    # Each frame alone gives its row of the batch, in order.
+    for i in range(3):
+        alone = client.embed(batch[i]).images
+        assert alone.shape == (1, 32)
+        np.testing.assert_allclose(alone[0], result.images[i], atol=TOL)
+
+
+def test_embed_texts_only_and_images_only(client: RewardClient) -> None:
+    texts_only = client.embed(texts="a red snake")
+    assert texts_only.texts.shape == (1, 32) and texts_only.images.shape[0] == 0
+    images_only = client.embed(frames(2))
+    assert images_only.images.shape == (2, 32) and images_only.texts.shape[0] == 0
+
+
+def test_raw_frames_png_bytes_and_mixed_sizes_agree(client: RewardClient) -> None:
+    small, large = frames(1, 40, 56, seed=1)[0], frames(1, 120, 90, seed=2)[0]
+    raw = client.embed([small, large]).images
+    encoded = client.embed([png(small), png(large)]).images
+    np.testing.assert_allclose(raw, encoded, atol=TOL)
+
+
+def test_non_contiguous_frames_are_sent_as_their_pixels(client: RewardClient) -> None:
+    batch = frames(2, seed=3)
+    flipped = batch[:, :, ::-1]
+    assert not flipped.flags.c_contiguous
+    np.testing.assert_allclose(
+        client.embed(flipped).images, client.embed(np.ascontiguousarray(flipped)).images, atol=TOL
+    )
+
+
+def test_similarity_is_the_cosine_and_the_snake_reward(client: RewardClient) -> None:
+    batch = frames(4, seed=4)
+    text = "a cart pole balancing"
+    result = client.similarity(batch, text)
+    assert isinstance(result, Similarities)
+    assert result.similarities.shape == (4,) and result.similarities.dtype == np.float32
+    embedded = client.embed(batch, [text])
+    expected = embedded.images @ embedded.texts[0]
+    np.testing.assert_allclose(result.similarities, expected, atol=TOL)
+    np.testing.assert_allclose(result.rewards, (expected - 0.2) / 0.2 - 1, atol=1e-4)
+    custom = client.similarity(batch, text, low=0.0, high=0.5)
+    np.testing.assert_allclose(custom.rewards, expected / 0.5 - 1, atol=1e-4)
+
+
+def test_templates_photo_and_custom_are_applied(client: RewardClient) -> None:
+    frame = frames(1, seed=5)
+    photo = client.similarity(frame, "cart", templates="photo")
+    wrapped = client.embed(frame, ["a photo of a cart."])
+    np.testing.assert_allclose(photo.similarities, wrapped.images @ wrapped.texts[0], atol=TOL)
+    custom = client.similarity(frame, "cart", templates=["a {} on a track", "the {} moves"])
+    prompts = client.embed(frame, ["a cart on a track", "the cart moves"])
+    ensembled = normalize(prompts.texts.mean(axis=0))
+    np.testing.assert_allclose(custom.similarities, prompts.images @ ensembled, atol=TOL)
+    imagenet = client.similarity(frame, "cart", templates="imagenet80")
+    assert np.isfinite(imagenet.similarities).all()
+    assert not np.allclose(imagenet.similarities, photo.similarities)
+
+
+def test_baseline_gives_the_vlm_rm_reward(client: RewardClient) -> None:
+    batch = frames(3, seed=6)
+    result = client.similarity(batch, "pole upright", baseline="pole", alpha=0.5)
+    e = client.embed(batch, ["pole upright", "pole"])
+    expected = vlm_rm_reward(e.images, e.texts[0], e.texts[1], 0.5)
+    np.testing.assert_allclose(result.rewards, expected, atol=1e-4)
+    np.testing.assert_allclose(result.similarities, e.images @ e.texts[0], atol=TOL)
+
+
+@pytest.mark.parametrize(
+    ("call", "message"),
+    [
+        (lambda c: c.similarity(frames(1), ""), "text is empty"),
+        (lambda c: c.embed(), "request is empty"),
+        (lambda c: c.similarity(frames(1), "x", templates=["no placeholder"]), "{}"),
+        (lambda c: c.embed([b"not an image"]), "images[0]"),
+    ],
+    ids=["empty-text", "empty-embed", "template-without-placeholder", "undecodable-bytes"],
+)
+def test_server_rejections_raise_invalid_argument(client: RewardClient, call, message: str) -> None:
+    with pytest.raises(InvalidArgument) as caught:
+        call(client)
+    error = caught.value
+    assert error.code == grpc.StatusCode.INVALID_ARGUMENT
+    assert message in error.message
+    assert isinstance(error, RewardError) and isinstance(error, ValueError)
+    assert "INVALID_ARGUMENT" in str(error)
+
+
+@pytest.mark.parametrize(
+    ("bad", "message"),
+    [
+        (np.zeros((4, 4, 3), dtype=np.float32), "float32"),
+        (np.zeros((4, 4, 4), dtype=np.uint8), "(4, 4, 4)"),
+        (np.zeros((4, 4), dtype=np.uint8), "(4, 4)"),
+        (np.zeros((0, 4, 3), dtype=np.uint8), "empty"),
+    ],
+    ids=["float", "rgba", "grey", "zero-height"],
+)
+def test_bad_frames_raise_invalid_argument_before_sending(
+    client: RewardClient, bad: np.ndarray, message: str
+) -> None:
+    with pytest.raises(InvalidArgument) as caught:
+        client.similarity([frames(1)[0], bad], "x")
+    assert caught.value.code == grpc.StatusCode.INVALID_ARGUMENT
+    assert message in caught.value.message
+
+
+def test_unknown_template_set_is_invalid_argument(client: RewardClient) -> None:
+    with pytest.raises(InvalidArgument, match="unknown template set"):
+        client.similarity(frames(1), "x", templates="imagenet81")
+
+
+def test_too_many_images_is_the_servers_invalid_argument() -> None:
+    server = start_server("--max-images-per-request", "2")
+    try:
+        with RewardClient(server.address) as c:
+            with pytest.raises(InvalidArgument) as caught:
+                c.similarity(frames(3), "x")
+            assert caught.value.code == grpc.StatusCode.INVALID_ARGUMENT
+            assert "3" in caught.value.message and "2" in caught.value.message
+    finally:
+        server.stop()
+
+
+def test_deadline_raises_deadline_exceeded(server: LocalServer) -> None:
+    with RewardClient(server.address, timeout=0.001) as c:
+        with pytest.raises(DeadlineExceeded) as caught:
+            c.similarity(frames(16, 400, 600), "x")
+    assert caught.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
+    assert isinstance(caught.value, TimeoutError)
+
+
+def test_score_trajectory_is_not_supported_yet(client: RewardClient) -> None:
+    assert not client.supports("ScoreTrajectory")
+    with pytest.raises(NotSupportedByServer) as caught:
+        client.score_trajectory([(frames(4), "balance the pole")], head="default")
+    assert caught.value.code == grpc.StatusCode.UNIMPLEMENTED
+    assert "ScoreTrajectory" in str(caught.value)
+    assert isinstance(caught.value, Unimplemented)
+
+
+def test_gzip_compression_works_or_is_a_typed_unimplemented(server: LocalServer) -> None:
+    batch = frames(2, seed=7)
+    with RewardClient(server.address) as plain:
+        expected = plain.similarity(batch, "x").similarities
+    with RewardClient(server.address, compression="gzip") as gzipped:
+        try:
+            got = gzipped.similarity(batch, "x").similarities
+        except Unimplemented as e:
+            # Today's server is built without tonic's gzip support and says so.
+            assert e.code == grpc.StatusCode.UNIMPLEMENTED
+            assert "gzip" in e.message
+        else:
+            np.testing.assert_allclose(got, expected, atol=TOL)
+
+
+def test_unknown_compression_is_rejected_at_construction() -> None:
+    with pytest.raises(ValueError, match="compression"):
+        RewardClient("127.0.0.1:1", compression="brotli")

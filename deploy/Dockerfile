@@ -1,0 +1,56 @@
+# syntax=docker/dockerfile:1
+# The reward-server image: built with cargo, run with the ONNX Runtime library from its PyPI wheel.
+#
+# Build from the repository root (the build context is the repository; see Dockerfile.dockerignore):
+#   docker build -f deploy/Dockerfile -t reward-server .
+#   docker build -f deploy/Dockerfile --build-arg MODEL=models/clip-vit-b32 -t reward-server:vit-b32 .
+# Run with the baked-in model, or mount another model directory over /models/model:
+#   docker run --rm -p 50051:50051 -p 9464:9464 reward-server
+#   docker run --rm -p 50051:50051 -p 9464:9464 -v "$PWD/models/clip-vit-b32:/models/model:ro" reward-server
+# Flags are environment variables (REWARD_THREADS, REWARD_MAX_BATCH, ...; see `reward-server --help`)
+# or arguments after the image name.
+
+ARG RUST_VERSION=1.92
+ARG PYTHON_VERSION=3.11
+# Keep in step with ORT_VERSION in the Makefile (a test checks).
+ARG ORT_VERSION=1.31.1
+
+FROM rust:${RUST_VERSION}-slim-bookworm AS build
+WORKDIR /src
+COPY Cargo.toml Cargo.lock build.rs ./
+COPY proto proto
+COPY src src
+COPY benches benches
+# Files the source embeds at compile time (include_str!/include_bytes!).
+COPY data data
+COPY assets assets
+RUN cargo build --release --locked --bin reward-server \
+    && install -D target/release/reward-server /out/reward-server
+
+# Only the shared library of the onnxruntime wheel is needed, not its Python package.
+FROM python:${PYTHON_VERSION}-slim-bookworm AS onnxruntime
+ARG ORT_VERSION
+RUN pip install --no-cache-dir --no-deps --target /wheel "onnxruntime==${ORT_VERSION}" \
+    && install -D "/wheel/onnxruntime/capi/libonnxruntime.so.${ORT_VERSION}" "/out/libonnxruntime.so.${ORT_VERSION}"
+
+# Python stays in the runtime image for the gRPC health check (grpc.health.v1 over loopback).
+FROM python:${PYTHON_VERSION}-slim-bookworm
+ARG ORT_VERSION
+ARG MODEL=models/tiny-clip
+RUN pip install --no-cache-dir "grpcio==1.85.1" "grpcio-health-checking==1.85.1" "protobuf==7.37.0" \
+    && useradd --system --uid 10001 --user-group --no-create-home --home-dir /nonexistent \
+        --shell /usr/sbin/nologin reward
+COPY --from=onnxruntime /out/ /opt/onnxruntime/lib/
+COPY --from=build /out/reward-server /usr/local/bin/reward-server
+COPY deploy/healthcheck.py /usr/local/bin/reward-healthcheck
+COPY ${MODEL} /models/model
+ENV ORT_DYLIB_PATH=/opt/onnxruntime/lib/libonnxruntime.so.${ORT_VERSION} \
+    REWARD_MODEL=/models/model \
+    REWARD_LISTEN=0.0.0.0:50051 \
+    REWARD_METRICS_LISTEN=0.0.0.0:9464 \
+    RUST_LOG=info
+USER 10001:10001
+EXPOSE 50051 9464
+HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
+    CMD ["python3", "/usr/local/bin/reward-healthcheck", "127.0.0.1:50051"]
+ENTRYPOINT ["reward-server"]

@@ -1,0 +1,106 @@
+# The server pods. CPU requests equal limits in whole cores (Guaranteed QoS, so a static CPU
+# manager can pin them), and REWARD_THREADS is read from limits.cpu: ONNX Runtime's intra-op
+# threads always match the cores the pod may use. Probes use Kubernetes' built-in gRPC probe
+# against grpc.health.v1, which reports SERVING once both towers have loaded.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: reward-server
+  labels:
+    app: reward-server
+spec:
+  replicas: 2
+  revisionHistoryLimit: 3
+  selector:
+    matchLabels:
+      app: reward-server
+  strategy:
+    type: RollingUpdate
+    rollingUpdate:
+      maxSurge: 1
+      maxUnavailable: 0
+  template:
+    metadata:
+      labels:
+        app: reward-server
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9464"
+        prometheus.io/path: /metrics
+    spec:
+      # SIGTERM drains in-flight requests; readiness drops first, so clients move on.
+      terminationGracePeriodSeconds: 30
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        seccompProfile:
+          type: RuntimeDefault
+      topologySpreadConstraints:
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels:
+              app: reward-server
+      containers:
+        - name: reward-server
+          image: reward-server
+          imagePullPolicy: IfNotPresent
+          ports:
+            - name: grpc
+              containerPort: 50051
+              protocol: TCP
+            - name: metrics
+              containerPort: 9464
+              protocol: TCP
+          env:
+            - name: REWARD_THREADS
+              valueFrom:
+                resourceFieldRef:
+                  containerName: reward-server
+                  resource: limits.cpu
+                  divisor: "1"
+            - name: REWARD_MAX_BATCH
+              value: "32"
+            - name: REWARD_MAX_DELAY
+              value: 5ms
+            - name: REWARD_QUEUE_SIZE
+              value: "1024"
+            # Idle ONNX Runtime threads spin briefly for new work: lower latency on dedicated
+            # cores, but the spinning counts as CPU use for the HPA. Set "false" on shared cores.
+            - name: REWARD_ORT_SPINNING
+              value: "true"
+            - name: REWARD_LISTEN
+              value: 0.0.0.0:50051
+            - name: REWARD_METRICS_LISTEN
+              value: 0.0.0.0:9464
+          resources:
+            requests:
+              cpu: "2"
+              memory: 2Gi
+            limits:
+              cpu: "2"
+              memory: 2Gi
+          startupProbe:
+            grpc:
+              port: 50051
+            periodSeconds: 2
+            failureThreshold: 60
+          readinessProbe:
+            grpc:
+              port: 50051
+            periodSeconds: 5
+            timeoutSeconds: 2
+            failureThreshold: 2
+          livenessProbe:
+            grpc:
+              port: 50051
+            periodSeconds: 10
+            timeoutSeconds: 5
+            failureThreshold: 3
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: ["ALL"]

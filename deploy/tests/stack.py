@@ -1,0 +1,230 @@
+"""A real monitoring stack on loopback: reward-server, a Prometheus scraping it, and the PromQL of
+the dashboard and the alert rules.
+
+The dashboard and the rules are only worth something if their expressions are valid and find the
+series the server really exports, so the tests (and render_preview.py, which draws the README's
+picture) run Debian's `prometheus` against the real binary and ask its query API. Prometheus
+gets a throwaway config, data directory and port; it scrapes every second.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+import urllib.error
+import urllib.parse
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+from reward_client.testing import LocalServer, free_port, repo_root, wait_for
+
+REPO = repo_root(__file__)
+MODEL = REPO / "models" / "tiny-clip"
+DASHBOARD = REPO / "deploy" / "grafana" / "reward-server.json"
+ALERTS = REPO / "deploy" / "prometheus" / "alerts.yml"
+ALERTS_TEST = REPO / "deploy" / "prometheus" / "alerts_test.yml"
+RATE_INTERVAL = "15s"
+"""What Grafana's $__rate_interval stands for here (at least 4 scrapes of 1 s)."""
+
+
+def server_binary() -> Path:
+    """The reward-server binary: REWARD_SERVER_BIN, else the debug build."""
+    path = Path(os.environ.get("REWARD_SERVER_BIN", REPO / "target" / "debug" / "reward-server"))
+    return path if path.is_absolute() else REPO / path
+
+
+def start_server(*args: str) -> LocalServer:
+    """reward-server on tiny-clip, free loopback ports, one intra-op thread, and `args`."""
+    return LocalServer(server_binary(), MODEL, args=["--threads", "1", *args], cwd=REPO).start()
+
+
+@dataclass(frozen=True)
+class Query:
+    """One PromQL expression and where it comes from (a panel target or an alert rule)."""
+
+    source: str
+    expr: str
+
+
+def dashboard_queries(path: Path = DASHBOARD) -> list[Query]:
+    """Every target expression of the dashboard, with $__rate_interval filled in."""
+    dashboard = json.loads(path.read_text())
+    queries = []
+    for panel in dashboard["panels"]:
+        for target in panel.get("targets", []):
+            expr = target["expr"].replace("$__rate_interval", RATE_INTERVAL)
+            queries.append(Query(f"{panel['title']} [{target['refId']}]", expr))
+    return queries
+
+
+def alert_rules(path: Path = ALERTS) -> list[dict[str, Any]]:
+    """The alerting rules of a rules file."""
+    groups = yaml.safe_load(path.read_text())["groups"]
+    return [rule for group in groups for rule in group["rules"] if "alert" in rule]
+
+
+_COMPARISONS = (">=", "<=", "==", "!=", ">", "<")
+
+
+def split_threshold(expr: str) -> tuple[str, str]:
+    """(signal, "op threshold") of an expression `signal op threshold`, split at its last
+    top-level comparison; raises ValueError when there is none."""
+    depth, quote, cut = 0, "", -1
+    i = 0
+    while i < len(expr):
+        c = expr[i]
+        if quote:
+            if c == "\\":
+                i += 1
+            elif c == quote:
+                quote = ""
+        elif c in "\"'`":
+            quote = c
+        elif c in "([{":
+            depth += 1
+        elif c in ")]}":
+            depth -= 1
+        elif depth == 0:
+            op = next((o for o in _COMPARISONS if expr.startswith(o, i)), "")
+            if op:
+                cut = i
+                i += len(op) - 1
+        i += 1
+    if cut < 0:
+        raise ValueError(f"no top-level comparison in {expr!r}")
+    return expr[:cut].strip(), expr[cut:].strip()
+
+
+def promtool(*args: str) -> subprocess.CompletedProcess[str]:
+    """Runs promtool with `args`."""
+    binary = shutil.which("promtool")
+    if binary is None:
+        raise FileNotFoundError("promtool is not installed (Debian package `prometheus`)")
+    return subprocess.run([binary, *args], capture_output=True, text=True, timeout=60)
+
+
+class Prometheus:
+    """A Prometheus process on a free loopback port, scraping `metrics_url` every second."""
+
+    def __init__(self, metrics_url: str, rule_files: list[Path] | None = None) -> None:
+        self.binary = shutil.which("prometheus")
+        if self.binary is None:
+            raise FileNotFoundError("prometheus is not installed (Debian package `prometheus`)")
+        self.workdir = Path(tempfile.mkdtemp(prefix="reward-prometheus-"))
+        target = urllib.parse.urlparse(metrics_url)
+        config = {
+            "global": {
+                "scrape_interval": "1s",
+                "scrape_timeout": "1s",
+                "evaluation_interval": "1s",
+            },
+            "rule_files": [str(p) for p in rule_files or []],
+            "scrape_configs": [
+                {
+                    "job_name": "reward-server",
+                    "metrics_path": target.path,
+                    "static_configs": [{"targets": [target.netloc]}],
+                }
+            ],
+        }
+        self.config = self.workdir / "prometheus.yml"
+        self.config.write_text(yaml.safe_dump(config))
+        self.url = ""
+        self._process: subprocess.Popen[bytes] | None = None
+        self._log = open(self.workdir / "prometheus.log", "wb")
+
+    def start(self, timeout: float = 30.0) -> Prometheus:
+        """Starts Prometheus and waits until it is ready."""
+        port = free_port()
+        self.url = f"http://127.0.0.1:{port}"
+        assert self.binary is not None
+        self._process = subprocess.Popen(
+            [
+                self.binary,
+                f"--config.file={self.config}",
+                f"--storage.tsdb.path={self.workdir / 'data'}",
+                f"--web.listen-address=127.0.0.1:{port}",
+                "--storage.tsdb.retention.time=1h",
+                "--log.level=warn",
+            ],
+            stdin=subprocess.DEVNULL,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+        )
+        if not wait_for(self._ready, timeout):
+            self.stop()
+            raise RuntimeError(f"prometheus did not become ready:\n{self.log()[-4000:]}")
+        return self
+
+    def _ready(self) -> bool:
+        if self._process is not None and self._process.poll() is not None:
+            raise RuntimeError(f"prometheus exited:\n{self.log()[-4000:]}")
+        try:
+            with urllib.request.urlopen(f"{self.url}/-/ready", timeout=2) as r:
+                return r.status == 200
+        except OSError:
+            return False
+
+    def log(self) -> str:
+        """What Prometheus logged."""
+        self._log.flush()
+        return (self.workdir / "prometheus.log").read_text(errors="replace")
+
+    def api(self, path: str, **params: Any) -> dict[str, Any]:
+        """GET /api/v1/<path>; returns the JSON body, errors included (status "error")."""
+        url = f"{self.url}/api/v1/{path}?{urllib.parse.urlencode(params)}"
+        try:
+            with urllib.request.urlopen(url, timeout=30) as r:
+                return json.loads(r.read())
+        except urllib.error.HTTPError as e:
+            return json.loads(e.read())
+
+    def query(self, expr: str, at: float | None = None) -> dict[str, Any]:
+        """An instant query."""
+        params: dict[str, Any] = {"query": expr}
+        if at is not None:
+            params["time"] = at
+        return self.api("query", **params)
+
+    def query_range(self, expr: str, start: float, end: float, step: float = 1.0) -> dict[str, Any]:
+        """A range query."""
+        return self.api("query_range", query=expr, start=start, end=end, step=step)
+
+    def wait_for_scrape_after(self, moment: float, timeout: float = 20.0) -> bool:
+        """Waits until the reward-server target has been scraped after `moment` (unix time)."""
+
+        def scraped() -> bool:
+            result = self.query('timestamp(up{job="reward-server"} == 1)')["data"]["result"]
+            return bool(result) and float(result[0]["value"][1]) > moment
+
+        return wait_for(scraped, timeout, interval=0.25)
+
+    def stop(self) -> None:
+        """Stops Prometheus and removes its data."""
+        process, self._process = self._process, None
+        if process is not None and process.poll() is None:
+            process.terminate()
+            try:
+                process.wait(15)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+        self._log.close()
+        shutil.rmtree(self.workdir, ignore_errors=True)
+
+
+def finite_points(result: dict[str, Any]) -> int:
+    """How many finite sample values a query or query_range answer holds."""
+    points = 0
+    for series in result.get("data", {}).get("result", []):
+        values = series.get("values") or [series.get("value")]
+        for _, value in filter(None, values):
+            if value not in ("NaN", "+Inf", "-Inf"):
+                points += 1
+    return points
