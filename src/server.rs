@@ -9,6 +9,7 @@ use std::sync::Arc;
 
 use http::HeaderValue;
 use tokio::sync::watch;
+use tonic::codec::CompressionEncoding;
 use tonic::transport::Server;
 use tonic::transport::server::TcpIncoming;
 
@@ -26,6 +27,9 @@ pub struct ServerConfig {
     pub metrics_listen: Option<SocketAddr>,
     /// Largest request message accepted, in bytes.
     pub max_message_bytes: usize,
+    /// Close each client connection after this long (gracefully), so clients re-resolve DNS and
+    /// find replicas added since; `None` keeps connections open indefinitely.
+    pub max_connection_age: Option<std::time::Duration>,
     /// The model and batching settings.
     pub engine: EngineConfig,
 }
@@ -87,7 +91,11 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         .build_v1()
         .map_err(|e| StartupError::Serve(format!("cannot build reflection service: {e}")))?;
     let reward = RewardServiceServer::new(RewardApi::new(engine.clone()))
-        .max_decoding_message_size(config.max_message_bytes);
+        .max_decoding_message_size(config.max_message_bytes)
+        .accept_compressed(CompressionEncoding::Gzip)
+        .accept_compressed(CompressionEncoding::Deflate)
+        .send_compressed(CompressionEncoding::Gzip)
+        .send_compressed(CompressionEncoding::Deflate);
 
     // Small replies must not wait for Nagle's algorithm (40 ms stalls otherwise).
     let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
@@ -104,7 +112,11 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
             .set_service_status("", tonic_health::ServingStatus::NotServing)
             .await;
     };
-    let served = Server::builder()
+    let mut builder = Server::builder();
+    if let Some(age) = config.max_connection_age {
+        builder = builder.max_connection_age(age);
+    }
+    let served = builder
         .layer(tower::util::MapResponseLayer::new(
             oversize_is_invalid_argument,
         ))

@@ -838,6 +838,34 @@ async fn sigterm_drains_in_flight_requests_and_exits_zero() {
 }
 
 #[tokio::test]
+async fn gzip_compressed_requests_and_replies_give_the_same_results() {
+    use tonic::codec::CompressionEncoding::Gzip;
+    let server = TestServer::start(&[]);
+    let request = || similarity(vec![frame(64, 64, 5), frame(30, 40, 6)], "a blue circle");
+    let plain = server
+        .client()
+        .await
+        .similarity(request())
+        .await
+        .unwrap()
+        .into_inner();
+    let mut gz = server
+        .client()
+        .await
+        .send_compressed(Gzip)
+        .accept_compressed(Gzip);
+    let zipped = gz.similarity(request()).await.unwrap();
+    assert_eq!(
+        zipped
+            .metadata()
+            .get("grpc-encoding")
+            .map(|v| v.to_str().unwrap()),
+        Some("gzip")
+    );
+    assert_eq!(zipped.into_inner().similarities, plain.similarities);
+}
+
+#[tokio::test]
 async fn quantized_graphs_serve_unit_embeddings() {
     let server = TestServer::start(&["--quantized"]);
     let mut client = server.client().await;

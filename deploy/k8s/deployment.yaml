@@ -61,6 +61,8 @@ spec:
                   containerName: reward-server
                   resource: limits.cpu
                   divisor: "1"
+            - name: REWARD_MAX_CONNECTION_AGE
+              value: "5m"
             - name: REWARD_MAX_BATCH
               value: "32"
             - name: REWARD_MAX_DELAY

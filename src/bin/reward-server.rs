@@ -56,6 +56,10 @@ struct Args {
     /// Largest request message in bytes (gRPC's usual default is 4 MiB).
     #[arg(long, env = "REWARD_MAX_MESSAGE_BYTES", default_value_t = 64 * 1024 * 1024)]
     max_message_bytes: usize,
+    /// Close client connections after this long (e.g. "5m") so clients re-resolve DNS and spread
+    /// over replicas added since; off by default.
+    #[arg(long, env = "REWARD_MAX_CONNECTION_AGE", value_parser = humantime::parse_duration)]
+    max_connection_age: Option<Duration>,
     /// Prompts kept in the text-embedding cache (0 disables it).
     #[arg(long, env = "REWARD_TEXT_CACHE", default_value_t = 4096)]
     text_cache: usize,
@@ -88,6 +92,7 @@ impl Args {
             listen: self.listen,
             metrics_listen: (!self.no_metrics).then_some(self.metrics_listen),
             max_message_bytes: self.max_message_bytes,
+            max_connection_age: self.max_connection_age,
             engine,
         }
     }

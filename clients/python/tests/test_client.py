@@ -181,19 +181,13 @@ def test_score_trajectory_is_not_supported_yet(client: RewardClient) -> None:
     assert isinstance(caught.value, Unimplemented)
 
 
-def test_gzip_compression_works_or_is_a_typed_unimplemented(server: LocalServer) -> None:
+def test_gzip_compression_gives_the_same_results(server: LocalServer) -> None:
     batch = frames(2, seed=7)
     with RewardClient(server.address) as plain:
         expected = plain.similarity(batch, "x").similarities
     with RewardClient(server.address, compression="gzip") as gzipped:
-        try:
-            got = gzipped.similarity(batch, "x").similarities
-        except Unimplemented as e:
-            # Today's server is built without tonic's gzip support and says so.
-            assert e.code == grpc.StatusCode.UNIMPLEMENTED
-            assert "gzip" in e.message
-        else:
-            np.testing.assert_allclose(got, expected, atol=TOL)
+        got = gzipped.similarity(batch, "x").similarities
+    np.testing.assert_allclose(got, expected, atol=TOL)
 
 
 def test_unknown_compression_is_rejected_at_construction() -> None:
