@@ -5,6 +5,7 @@
 //! from the similarities it answers.
 
 pub mod clip_env;
+pub mod dataset;
 pub mod env;
 pub mod pendulum;
 pub mod plot;

@@ -41,7 +41,12 @@ impl Renderer {
 
     /// Draws `parts` and returns the frame as packed RGB rows.
     pub fn render(&mut self, parts: &[Part]) -> Vec<u8> {
-        let [r, g, b] = BACKGROUND;
+        self.render_on(parts, BACKGROUND)
+    }
+
+    /// Draws `parts` on a plain `background` colour and returns packed RGB rows.
+    pub fn render_on(&mut self, parts: &[Part], background: [u8; 3]) -> Vec<u8> {
+        let [r, g, b] = background;
         self.pixmap.fill(Color::from_rgba8(r, g, b, 255));
         let scale = self.size as f32 / (2.0 * ARENA);
         let mut paint = Paint {

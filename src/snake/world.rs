@@ -249,6 +249,26 @@ fn motor(anchor1: Vector, anchor2: Vector, limits: [f32; 2]) -> RevoluteJointBui
         .contacts_enabled(false)
 }
 
+/// Segment centres and angles `(x, y, angle)` of a Snake with the first segment pointing along
+/// `heading` and each joint bent by `bends`, centred on the origin (the mean of the centres).
+pub fn snake_layout(heading: f32, bends: &[f32; JOINTS], length: f32) -> [(f32, f32, f32); PARTS] {
+    let mut angles = [heading; PARTS];
+    for i in 1..PARTS {
+        angles[i] = angles[i - 1] + bends[i - 1];
+    }
+    let mut centres = [(0.0f32, 0.0f32); PARTS];
+    let (mut jx, mut jy) = (0.0f32, 0.0f32);
+    for (centre, angle) in centres.iter_mut().zip(&angles) {
+        let (s, c) = angle.sin_cos();
+        *centre = (jx + c * length / 2.0, jy + s * length / 2.0);
+        jx += c * length;
+        jy += s * length;
+    }
+    let mx = centres.iter().map(|c| c.0).sum::<f32>() / PARTS as f32;
+    let my = centres.iter().map(|c| c.1).sum::<f32>() / PARTS as f32;
+    std::array::from_fn(|i| (centres[i].0 - mx, centres[i].1 - my, angles[i]))
+}
+
 fn build_snake(
     physics: &mut PhysicsWorld,
     rng: &mut StdRng,
@@ -256,27 +276,18 @@ fn build_snake(
     use std::f32::consts::PI;
     let limit = 0.85 * PI;
     // A random heading and bends, laid out head to tail, then centred in the arena.
-    let mut angles = [0.0f32; PARTS];
-    angles[0] = rng.random_range(-PI..PI);
-    for i in 1..PARTS {
-        angles[i] = angles[i - 1] + rng.random_range(-0.6..0.6);
-    }
-    let mut centres = [(0.0f32, 0.0f32); PARTS];
-    let (mut jx, mut jy) = (0.0f32, 0.0f32);
-    for i in 0..PARTS {
-        let (s, c) = angles[i].sin_cos();
-        let h = SEGMENT_LENGTH / 2.0;
-        centres[i] = (jx + c * h, jy + s * h);
-        jx += c * SEGMENT_LENGTH;
-        jy += s * SEGMENT_LENGTH;
-    }
-    let mx = centres.iter().map(|c| c.0).sum::<f32>() / PARTS as f32 + rng.random_range(-0.4..0.4);
-    let my = centres.iter().map(|c| c.1).sum::<f32>() / PARTS as f32 + rng.random_range(-0.4..0.4);
+    let heading = rng.random_range(-PI..PI);
+    let bends: [f32; JOINTS] = std::array::from_fn(|_| rng.random_range(-0.6..0.6));
+    let layout = snake_layout(heading, &bends, SEGMENT_LENGTH);
+    let (ox, oy) = (rng.random_range(-0.4..0.4), rng.random_range(-0.4..0.4));
+    let centres: [(f32, f32); PARTS] =
+        std::array::from_fn(|i| (layout[i].0 + ox, layout[i].1 + oy));
+    let angles: [f32; PARTS] = std::array::from_fn(|i| layout[i].2);
     let bodies: [RigidBodyHandle; PARTS] = std::array::from_fn(|i| {
         part_body(
             physics,
-            centres[i].0 - mx,
-            centres[i].1 - my,
+            centres[i].0,
+            centres[i].1,
             angles[i],
             SEGMENT_LENGTH / 2.0,
             SEGMENT_WIDTH / 2.0,

@@ -23,6 +23,8 @@ enum Command {
     Train(TrainArgs),
     /// Deterministic 30-step roll-outs of a saved policy, mean reward over three seeds.
     Eval(EvalArgs),
+    /// Write captioned pictures of the Snake world (images/*.png + captions.jsonl) for training a CLIP.
+    Dataset(DatasetArgs),
     /// Train and evaluate the study's Table 1: five prompts; single prompt, ensembling, pixel loss, octopus.
     Table(TableArgs),
 }
@@ -130,6 +132,23 @@ pub struct EvalArgs {
     seeds: Vec<u64>,
 }
 
+/// Settings of the dataset generator.
+#[derive(Args, Debug, Clone)]
+pub struct DatasetArgs {
+    /// Output directory.
+    #[arg(long, default_value = "data/snake-captions")]
+    out: PathBuf,
+    /// Pictures to write.
+    #[arg(long, default_value_t = 100_000)]
+    count: u64,
+    /// Seed (the same seed writes the same dataset).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Fraction held out as the test split.
+    #[arg(long, default_value_t = 0.1)]
+    test_fraction: f64,
+}
+
 /// Settings of the Table 1 reproduction.
 #[derive(Args, Debug, Clone)]
 pub struct TableArgs {
@@ -157,5 +176,6 @@ fn main() -> anyhow::Result<()> {
         Some(Command::Train(args)) => run::train(&args).map(|_| ()),
         Some(Command::Eval(args)) => run::eval(&args),
         Some(Command::Table(args)) => run::table(&args),
+        Some(Command::Dataset(args)) => run::dataset(&args),
     }
 }

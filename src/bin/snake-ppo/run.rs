@@ -14,7 +14,7 @@ use reward_server::snake::render::{FRAME_SIZE, save_png};
 use reward_server::snake::world::Robot;
 use serde::{Deserialize, Serialize};
 
-use crate::{EvalArgs, RewardKind, TableArgs, TrainArgs};
+use crate::{DatasetArgs, EvalArgs, RewardKind, TableArgs, TrainArgs};
 
 /// The study's five prompts.
 pub const TABLE1_PROMPTS: [&str; 5] = [
@@ -382,5 +382,46 @@ pub fn table(args: &TableArgs) -> anyhow::Result<()> {
         serde_json::to_string_pretty(&json)?,
     )?;
     println!("{table}");
+    Ok(())
+}
+
+/// `snake-ppo dataset`: captioned pictures for training a Snake CLIP.
+pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
+    use std::io::Write;
+    let images = args.out.join("images");
+    std::fs::create_dir_all(&images)
+        .with_context(|| format!("cannot create {}", images.display()))?;
+    let bar = ProgressBar::new(args.count);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} pictures, {per_sec}, eta {eta}")
+            .expect("valid template"),
+    );
+    let mut renderer = reward_server::snake::render::Renderer::default();
+    // The manifest is written to a temporary name and renamed at the end: never half-written.
+    let partial = args.out.join("captions.jsonl.partial");
+    let mut manifest = std::io::BufWriter::new(std::fs::File::create(&partial)?);
+    let started = Instant::now();
+    for i in 0..args.count {
+        let (sample, rgb) = reward_server::snake::dataset::generate(
+            args.seed,
+            i,
+            &mut renderer,
+            args.test_fraction,
+        );
+        save_png(&args.out.join(&sample.image), renderer.size(), &rgb)?;
+        serde_json::to_writer(&mut manifest, &sample)?;
+        manifest.write_all(b"\n")?;
+        bar.inc(1);
+    }
+    manifest.flush()?;
+    drop(manifest);
+    std::fs::rename(&partial, args.out.join("captions.jsonl"))?;
+    bar.finish();
+    println!(
+        "{} pictures in {:.1} s: {}",
+        args.count,
+        started.elapsed().as_secs_f64(),
+        args.out.join("captions.jsonl").display()
+    );
     Ok(())
 }
