@@ -41,11 +41,13 @@ $(PY_STAMP): $(ORT_STAMP) $(PY_REQUIREMENTS) $(PY_CLIENT_SOURCES)
 ## python-venv: .venv plus the Python client (installed from clients/python) and its test tools
 python-venv: $(PY_STAMP)
 
+## build: every binary in release mode (reward-server, reward-bench, snake-ppo)
 build: venv
 	$(CARGO) build --release --bins
 
 ## serve: build and serve $(MODEL) on 127.0.0.1:50051 (metrics on 127.0.0.1:9464)
-serve: build
+serve: venv
+	$(CARGO) build --release --bin reward-server
 	./target/release/reward-server --model $(MODEL) $(ARGS)
 
 ## test: every test that runs without a GPU or downloads (Rust, then Python client and deployment)
