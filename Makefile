@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV := .venv
 ORT_VERSION ?= 1.31.1
 ORT_STAMP := $(VENV)/.ort-$(ORT_VERSION)
-MODEL ?= models/tiny-clip
+MODEL ?= models/snake-clip
 CARGO ?= cargo
 ARGS ?=
 # The Python client and deployment tests: pinned test dependencies plus the client package itself,
