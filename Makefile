@@ -6,6 +6,9 @@ VENV := .venv
 ORT_VERSION ?= 1.31.1
 ORT_STAMP := $(VENV)/.ort-$(ORT_VERSION)
 MODEL ?= models/snake-clip
+# The trajectory reward head served with the default model (trained by `reward-head train`); a
+# head only works with the CLIP it was trained on, so another MODEL serves no head unless HEADS says.
+HEADS ?= $(if $(filter models/snake-clip,$(MODEL)),--head synth=models/snake-clip/heads/synth/head.safetensors)
 CARGO ?= cargo
 ARGS ?=
 # The Python client and deployment tests: pinned test dependencies plus the client package itself,
@@ -45,10 +48,10 @@ python-venv: $(PY_STAMP)
 build: venv
 	$(CARGO) build --release --bins
 
-## serve: build and serve $(MODEL) on 127.0.0.1:50051 (metrics on 127.0.0.1:9464)
+## serve: build and serve $(MODEL) and its reward head on 127.0.0.1:50051 (metrics on 127.0.0.1:9464)
 serve: venv
 	$(CARGO) build --release --bin reward-server
-	./target/release/reward-server --model $(MODEL) $(ARGS)
+	./target/release/reward-server --model $(MODEL) $(HEADS) $(ARGS)
 
 ## test: every test that runs without a GPU or downloads (Rust, then Python client and deployment)
 test: venv

@@ -11,6 +11,7 @@ use std::time::Instant;
 
 use crate::batcher::{Batcher, BatcherConfig};
 use crate::error::{ServiceError, StartupError};
+use crate::head_registry::{Heads, LoadedHead};
 use crate::model_dir::ModelDir;
 use crate::preprocess::{ImageData, Preprocessor};
 use crate::similarity::{GoalBaseline, dot, ensemble, scaled_reward};
@@ -18,9 +19,13 @@ use crate::templates::Templates;
 use crate::text_cache::TextCache;
 use crate::tokenize::ClipTokenizer;
 use crate::tower::{SessionOptions, TextTower, VisionTower};
+use crate::trajectory::{features, sample_indices};
 
 /// Longest text accepted, in bytes (CLIP sees at most 77 tokens of it anyway).
 pub const MAX_TEXT_BYTES: usize = 16 * 1024;
+
+/// Most frames a request may ask to sample from one trajectory.
+pub const MAX_SAMPLED_FRAMES: usize = 1024;
 
 /// Everything needed to load an engine.
 #[derive(Debug, Clone)]
@@ -45,6 +50,8 @@ pub struct EngineConfig {
     pub text_cache_size: usize,
     /// Pad every text batch to the full context instead of its longest row.
     pub pad_text_to_context: bool,
+    /// Trajectory reward heads to serve, `(name, file)`.
+    pub heads: Vec<(String, PathBuf)>,
 }
 
 impl EngineConfig {
@@ -64,6 +71,7 @@ impl EngineConfig {
             max_pixels_per_image: 4096 * 4096,
             text_cache_size: 4096,
             pad_text_to_context: false,
+            heads: Vec::new(),
         }
     }
 }
@@ -113,6 +121,26 @@ pub struct SimilarityResult {
     pub rewards: Vec<f32>,
 }
 
+/// A trajectory-scoring query (the `ScoreTrajectory` RPC after conversion of its fields).
+#[derive(Debug, Clone)]
+pub struct TrajectoryQuery {
+    /// Each trajectory's frames, in time order, and its instruction.
+    pub trajectories: Vec<(Vec<ImageData>, String)>,
+    /// The head's name; empty picks the only head.
+    pub head: String,
+    /// Frames sampled per trajectory; `None` uses the head's own number.
+    pub num_frames: Option<usize>,
+}
+
+/// Trajectory rewards, one per trajectory.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrajectoryScores {
+    /// Rewards on the training data's scale.
+    pub rewards: Vec<f32>,
+    /// The head's z-scored outputs.
+    pub normalized: Vec<f32>,
+}
+
 /// The loaded model behind its batchers.
 pub struct Engine {
     info: EngineInfo,
@@ -121,6 +149,7 @@ pub struct Engine {
     vision: Batcher<Vec<f32>>,
     text: Batcher<Vec<i64>>,
     cache: TextCache,
+    heads: Heads,
 }
 
 impl Engine {
@@ -174,6 +203,7 @@ impl Engine {
             );
         }
         let fingerprint = model.fingerprint()?;
+        let heads = Heads::load(&config.heads, &fingerprint, image_dim)?;
         let spawn_failed =
             |e: std::io::Error| StartupError::Serve(format!("cannot start batcher thread: {e}"));
         let info = EngineInfo {
@@ -192,6 +222,7 @@ impl Engine {
             preprocessor,
             tokenizer,
             cache: TextCache::new(config.text_cache_size),
+            heads,
         })
     }
 
@@ -237,6 +268,15 @@ impl Engine {
         images: Vec<ImageData>,
     ) -> Result<Vec<Vec<f32>>, ServiceError> {
         self.check_images(&images, true)?;
+        self.embed_checked(images, |i| format!("images[{i}]")).await
+    }
+
+    /// Embeds images that passed their checks; `name(i)` names item `i` in errors.
+    async fn embed_checked(
+        &self,
+        images: Vec<ImageData>,
+        name: impl Fn(usize) -> String,
+    ) -> Result<Vec<Vec<f32>>, ServiceError> {
         if images.is_empty() {
             return Ok(Vec::new());
         }
@@ -259,7 +299,7 @@ impl Engine {
             let tensor = task
                 .await
                 .map_err(|e| ServiceError::Unavailable(format!("preprocessing stopped: {e}")))?
-                .map_err(|e| ServiceError::invalid(format!("images[{i}]: {e}")))?;
+                .map_err(|e| ServiceError::invalid(format!("{}: {e}", name(i))))?;
             tensors.push(tensor);
         }
         let pending = self.vision.submit_all(tensors)?;
@@ -373,8 +413,107 @@ impl Engine {
         })
     }
 
+    /// The trajectory reward heads.
+    pub fn heads(&self) -> &Heads {
+        &self.heads
+    }
+
+    /// Rewards of whole trajectories from a reward head (the RoboReward recipe).
+    ///
+    /// Each trajectory's frames are sampled with [`sample_indices`]; only the sampled frames are
+    /// decoded, and those of every trajectory go to the vision batcher together. Instructions are
+    /// embedded verbatim (cached). [`features`] builds the head's input, as in training.
+    pub async fn score_trajectories(
+        &self,
+        q: TrajectoryQuery,
+    ) -> Result<TrajectoryScores, ServiceError> {
+        if q.trajectories.is_empty() {
+            return Err(ServiceError::invalid(
+                "trajectories is empty: send at least one trajectory",
+            ));
+        }
+        if let Some(n) = q.num_frames.filter(|&n| n > MAX_SAMPLED_FRAMES) {
+            return Err(ServiceError::invalid(format!(
+                "num_frames is {n}, more than the limit of {MAX_SAMPLED_FRAMES}"
+            )));
+        }
+        let (_, loaded) = self.heads.get(&q.head)?;
+        let n = q.num_frames.unwrap_or(loaded.head.meta.num_frames);
+        // Which frames each trajectory contributes, in sampled order (repeats included), as
+        // positions into one list of distinct frames to embed.
+        let mut images = Vec::new();
+        let mut names = Vec::new();
+        let mut picks: Vec<Vec<usize>> = Vec::with_capacity(q.trajectories.len());
+        let mut instructions = Vec::with_capacity(q.trajectories.len());
+        for (t, (frames, instruction)) in q.trajectories.into_iter().enumerate() {
+            if frames.is_empty() {
+                return Err(ServiceError::invalid(format!(
+                    "trajectories[{t}].frames is empty: send at least one frame"
+                )));
+            }
+            Self::check_text(&format!("trajectories[{t}].instruction"), &instruction)?;
+            let sampled = sample_indices(frames.len(), n);
+            let mut distinct: Vec<usize> = sampled.clone();
+            distinct.dedup();
+            let mut frames: Vec<Option<ImageData>> = frames.into_iter().map(Some).collect();
+            let base = images.len();
+            for &f in &distinct {
+                let image = frames[f].take().expect("distinct indices");
+                self.preprocessor.check(&image).map_err(|e| {
+                    ServiceError::invalid(format!("trajectories[{t}].frames[{f}]: {e}"))
+                })?;
+                images.push(image);
+                names.push(format!("trajectories[{t}].frames[{f}]"));
+            }
+            picks.push(
+                sampled
+                    .iter()
+                    .map(|f| base + distinct.binary_search(f).expect("sampled frame"))
+                    .collect(),
+            );
+            instructions.push(instruction);
+        }
+        if images.len() > self.info.max_images_per_request {
+            return Err(ServiceError::invalid(format!(
+                "the trajectories' sampled frames number {}, more than the limit of {} images per request; send fewer trajectories per request",
+                images.len(),
+                self.info.max_images_per_request
+            )));
+        }
+        let (rows, texts) = tokio::try_join!(
+            self.embed_checked(images, |i| names[i].clone()),
+            self.embed_prompts(&instructions)
+        )?;
+        Ok(score_with(&loaded, &rows, &picks, &texts))
+    }
+
     /// Jobs waiting in the vision and text queues.
     pub fn queue_depths(&self) -> (usize, usize) {
         (self.vision.queue_depth(), self.text.queue_depth())
+    }
+}
+
+/// Runs `head` over each trajectory's sampled rows (`picks` index into `rows`) and instruction.
+fn score_with(
+    head: &LoadedHead,
+    rows: &[Vec<f32>],
+    picks: &[Vec<usize>],
+    instructions: &[Arc<[f32]>],
+) -> TrajectoryScores {
+    let normalized: Vec<f32> = picks
+        .iter()
+        .zip(instructions)
+        .map(|(pick, text)| {
+            let z = features(pick.iter().map(|&i| &rows[i][..]), text)
+                .expect("every trajectory has a frame");
+            head.head.forward(&z)
+        })
+        .collect();
+    TrajectoryScores {
+        rewards: normalized
+            .iter()
+            .map(|&r| head.head.denormalize(r))
+            .collect(),
+        normalized,
     }
 }

@@ -49,6 +49,9 @@ pub enum ServiceError {
     /// The request itself is wrong (INVALID_ARGUMENT); the message names the item and the problem.
     #[error("{0}")]
     InvalidArgument(String),
+    /// What the request names does not exist (NOT_FOUND), e.g. an unknown reward head.
+    #[error("{0}")]
+    NotFound(String),
     /// A tower's queue is full (RESOURCE_EXHAUSTED); the caller should back off and retry.
     #[error("{tower} queue is full ({capacity} jobs waiting); retry later")]
     Overloaded {
@@ -80,6 +83,7 @@ impl ServiceError {
     pub fn code_label(&self) -> &'static str {
         match self {
             Self::InvalidArgument(_) => "invalid_argument",
+            Self::NotFound(_) => "not_found",
             Self::Overloaded { .. } => "resource_exhausted",
             Self::Unavailable(_) => "unavailable",
             Self::Inference { .. } => "internal",
@@ -92,6 +96,7 @@ impl From<ServiceError> for tonic::Status {
         let message = e.to_string();
         match e {
             ServiceError::InvalidArgument(_) => tonic::Status::invalid_argument(message),
+            ServiceError::NotFound(_) => tonic::Status::not_found(message),
             ServiceError::Overloaded { .. } => tonic::Status::resource_exhausted(message),
             ServiceError::Unavailable(_) => tonic::Status::unavailable(message),
             ServiceError::Inference { .. } => tonic::Status::internal(message),

@@ -7,13 +7,17 @@
 
 #![warn(missing_docs)]
 
+pub mod atomic;
 pub mod batcher;
 pub mod codec;
 pub mod engine;
 pub mod error;
+pub mod head;
+pub mod head_registry;
 pub mod metrics;
 pub mod model_dir;
 pub mod preprocess;
+pub mod roboreward;
 pub mod runtime;
 pub mod server;
 pub mod service;
@@ -23,6 +27,7 @@ pub mod templates;
 pub mod text_cache;
 pub mod tokenize;
 pub mod tower;
+pub mod trajectory;
 
 /// Generated gRPC types and stubs of `proto/reward/v1/reward.proto`.
 #[allow(missing_docs)]

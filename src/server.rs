@@ -30,6 +30,8 @@ pub struct ServerConfig {
     /// Close each client connection after this long (gracefully), so clients re-resolve DNS and
     /// find replicas added since; `None` keeps connections open indefinitely.
     pub max_connection_age: Option<std::time::Duration>,
+    /// How often head files are checked for changes; `None` never reloads them.
+    pub head_reload_interval: Option<std::time::Duration>,
     /// The model and batching settings.
     pub engine: EngineConfig,
 }
@@ -57,6 +59,17 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         async move {
             let _ = rx.wait_for(|s| *s).await;
         }
+    };
+
+    for (name, path, loaded) in engine.heads().list() {
+        tracing::info!(head = %name, path = %path.display(), sha256 = %loaded.sha256,
+            num_frames = loaded.head.meta.num_frames, "reward head loaded");
+    }
+    let reload_task = match config.head_reload_interval {
+        Some(every) if !engine.heads().is_empty() => {
+            Some(tokio::spawn(watch_heads(engine.clone(), every, stopped())))
+        }
+        _ => None,
     };
 
     let metrics_task = match config.metrics_listen {
@@ -126,12 +139,35 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         .serve_with_incoming_shutdown(incoming, shutdown)
         .await;
     let _ = stop_tx.send(true);
+    if let Some(task) = reload_task {
+        let _ = task.await;
+    }
     if let Some(task) = metrics_task {
         let _ = task.await;
     }
     served.map_err(|e| StartupError::Serve(format!("gRPC server failed: {e}")))?;
     tracing::info!("stopped");
     Ok(())
+}
+
+/// Reloads changed head files every `every` until `stop` completes.
+async fn watch_heads(
+    engine: Arc<Engine>,
+    every: std::time::Duration,
+    stop: impl Future<Output = ()>,
+) {
+    let mut ticks = tokio::time::interval(every);
+    ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    tokio::pin!(stop);
+    loop {
+        tokio::select! {
+            _ = &mut stop => return,
+            _ = ticks.tick() => {
+                let engine = engine.clone();
+                let _ = tokio::task::spawn_blocking(move || engine.heads().reload_changed()).await;
+            }
+        }
+    }
 }
 
 /// tonic answers a request over the size limit with OUT_OF_RANGE before any handler runs; the

@@ -10,12 +10,13 @@ use std::time::Instant;
 use tonic::{Request, Response, Status};
 use tracing::Instrument;
 
-use crate::engine::{Engine, SimilarityQuery};
+use crate::engine::{Engine, SimilarityQuery, TrajectoryQuery};
 use crate::error::ServiceError;
 use crate::preprocess::ImageData;
 use crate::proto::{
-    self, EmbedRequest, EmbedResponse, Embedding, InfoRequest, InfoResponse, SimilarityRequest,
-    SimilarityResponse, TemplateSet, TowerInfo, image::Data,
+    self, EmbedRequest, EmbedResponse, Embedding, HeadInfo, InfoRequest, InfoResponse,
+    ScoreTrajectoryRequest, ScoreTrajectoryResponse, SimilarityRequest, SimilarityResponse,
+    TemplateSet, TowerInfo, image::Data,
 };
 use crate::similarity::{DEFAULT_HIGH, DEFAULT_LOW};
 use crate::templates::Templates;
@@ -35,6 +36,11 @@ impl RewardApi {
 
 /// Converts proto images, naming the first one that carries no data.
 pub fn images_from_proto(images: Vec<proto::Image>) -> Result<Vec<ImageData>, ServiceError> {
+    images_named(images, "images")
+}
+
+/// Converts proto images of the list called `field` in error messages.
+fn images_named(images: Vec<proto::Image>, field: &str) -> Result<Vec<ImageData>, ServiceError> {
     images
         .into_iter()
         .enumerate()
@@ -46,7 +52,7 @@ pub fn images_from_proto(images: Vec<proto::Image>) -> Result<Vec<ImageData>, Se
                 rgb: raw.rgb,
             }),
             None => Err(ServiceError::invalid(format!(
-                "images[{i}] has no data: set `encoded` (PNG/JPEG bytes) or `raw` (RGB pixels)"
+                "{field}[{i}] has no data: set `encoded` (PNG/JPEG bytes) or `raw` (RGB pixels)"
             ))),
         })
         .collect()
@@ -182,6 +188,60 @@ impl proto::reward_service_server::RewardService for RewardApi {
                 max_images_per_request: info.max_images_per_request as u32,
                 max_pixels_per_image: info.max_pixels_per_image,
                 model_fingerprint: info.fingerprint.clone(),
+                heads: self
+                    .engine
+                    .heads()
+                    .list()
+                    .into_iter()
+                    .map(|(name, path, loaded)| {
+                        let m = &loaded.head.meta;
+                        HeadInfo {
+                            name,
+                            path: path.display().to_string(),
+                            num_frames: m.num_frames as u32,
+                            pooling: m.pooling.clone(),
+                            reward_mean: m.reward_mean,
+                            reward_std: m.reward_std,
+                            hidden: loaded.head.hidden as u32,
+                            sha256: loaded.sha256.clone(),
+                            clip_fingerprint: m.clip_fingerprint.clone(),
+                        }
+                    })
+                    .collect(),
+            })
+        })
+        .await
+    }
+
+    async fn score_trajectory(
+        &self,
+        request: Request<ScoreTrajectoryRequest>,
+    ) -> Result<Response<ScoreTrajectoryResponse>, Status> {
+        let req = request.into_inner();
+        let span = tracing::info_span!(
+            "score_trajectory",
+            trajectories = req.trajectories.len(),
+            head = %req.head
+        );
+        observe("ScoreTrajectory", span, async {
+            let trajectories = req
+                .trajectories
+                .into_iter()
+                .enumerate()
+                .map(|(t, traj)| {
+                    let frames = images_named(traj.frames, &format!("trajectories[{t}].frames"))?;
+                    Ok((frames, traj.instruction))
+                })
+                .collect::<Result<Vec<_>, ServiceError>>()?;
+            let query = TrajectoryQuery {
+                trajectories,
+                head: req.head,
+                num_frames: (req.num_frames > 0).then_some(req.num_frames as usize),
+            };
+            let scores = self.engine.score_trajectories(query).await?;
+            Ok(ScoreTrajectoryResponse {
+                rewards: scores.rewards,
+                normalized: scores.normalized,
             })
         })
         .await

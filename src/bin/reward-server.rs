@@ -66,6 +66,17 @@ struct Args {
     /// Pad text batches to the full context length instead of their longest row.
     #[arg(long, env = "REWARD_PAD_TEXT_TO_CONTEXT")]
     pad_text_to_context: bool,
+    /// A trajectory reward head to serve as NAME=PATH (a `reward-head train` file); repeatable,
+    /// or comma-separated in REWARD_HEADS.
+    #[arg(long = "head", env = "REWARD_HEADS", value_delimiter = ',', value_parser = parse_head)]
+    heads: Vec<(String, PathBuf)>,
+    /// How often head files are checked for changes and reloaded (e.g. "1s"; "0s" never).
+    #[arg(long, env = "REWARD_HEAD_RELOAD_INTERVAL", default_value = "1s", value_parser = humantime::parse_duration)]
+    head_reload_interval: Duration,
+}
+
+fn parse_head(spec: &str) -> Result<(String, PathBuf), String> {
+    reward_server::head_registry::parse_spec(spec)
 }
 
 impl Args {
@@ -88,7 +99,10 @@ impl Args {
         engine.max_pixels_per_image = self.max_pixels_per_image;
         engine.text_cache_size = self.text_cache;
         engine.pad_text_to_context = self.pad_text_to_context;
+        engine.heads = self.heads;
         ServerConfig {
+            head_reload_interval: (!self.head_reload_interval.is_zero())
+                .then_some(self.head_reload_interval),
             listen: self.listen,
             metrics_listen: (!self.no_metrics).then_some(self.metrics_listen),
             max_message_bytes: self.max_message_bytes,

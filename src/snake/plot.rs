@@ -56,6 +56,18 @@ pub fn plot_curves(
     y_label: &str,
     curves: &[Curve],
 ) -> Result<(), PlotError> {
+    plot_curves_smoothed(path, title, x_label, y_label, curves, 10)
+}
+
+/// Draws `curves`, each smoothed over `window` points (1: as they are), into a PNG at `path`.
+pub fn plot_curves_smoothed(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    curves: &[Curve],
+    window: usize,
+) -> Result<(), PlotError> {
     register_fonts();
     let all: Vec<(f64, f64)> = curves
         .iter()
@@ -94,7 +106,7 @@ pub fn plot_curves(
             let color = Palette99::pick(i).to_rgba();
             chart
                 .draw_series(LineSeries::new(
-                    smooth(&curve.points, 10),
+                    smooth(&curve.points, window),
                     color.stroke_width(2),
                 ))
                 .map_err(|x| e(&x))?

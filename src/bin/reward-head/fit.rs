@@ -1,0 +1,477 @@
+//! `reward-head synth`, `train`, `eval` and `ablate`: everything that runs on cached embeddings
+//! (or, for `synth`, makes the data to embed).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use reward_server::head::RewardHead;
+use reward_server::roboreward::cache::{Cache, CachedTrajectory};
+use reward_server::roboreward::evaluate::{Metrics, Prediction, evaluate, split};
+use reward_server::roboreward::stats::mean_and_spread;
+use reward_server::roboreward::train::{EpochLoss, TrainConfig, Trained, train as fit};
+use reward_server::roboreward::{synth as bench, train::TrainError};
+use reward_server::snake::plot::{Curve, plot_curves_smoothed};
+use reward_server::trajectory::DEFAULT_FRAMES;
+use serde::Serialize;
+
+use crate::Frames;
+
+/// Runs `synth`.
+pub fn synth(out: &Path, count: usize, seed: u64, test_fraction: f64) -> anyhow::Result<()> {
+    if !(0.0..1.0).contains(&test_fraction) {
+        bail!("--test-fraction {test_fraction} must be in [0, 1)");
+    }
+    let bar = ProgressBar::new(count as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} episodes, {per_sec}, eta {eta}")
+            .expect("valid template"),
+    );
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let started = std::time::Instant::now();
+    let summary = bench::write(out, count, seed, test_fraction, threads, &|| bar.inc(1))
+        .with_context(|| format!("cannot write the benchmark under {}", out.display()))?;
+    bar.finish_and_clear();
+    println!(
+        "wrote {} trajectories ({} test, {} successes, mean reward {:.3}) in {:.1} s: {}",
+        summary.trajectories,
+        summary.test,
+        summary.successes,
+        summary.mean_reward,
+        started.elapsed().as_secs_f64(),
+        summary.manifest.display()
+    );
+    Ok(())
+}
+
+/// Training settings shared by `train` and `ablate`.
+#[derive(Args, Debug, Clone)]
+pub struct FitArgs {
+    /// Passes over the training set
+    #[arg(long, default_value_t = 25)]
+    epochs: usize,
+    /// Trajectories per step
+    #[arg(long, default_value_t = 32)]
+    batch_size: usize,
+    /// Adam's learning rate
+    #[arg(long, default_value_t = 5e-5)]
+    lr: f64,
+    /// Hidden width of the MLP
+    #[arg(long, default_value_t = 512)]
+    hidden: usize,
+}
+
+impl FitArgs {
+    fn config(&self, seed: u64) -> TrainConfig {
+        TrainConfig {
+            epochs: self.epochs,
+            batch_size: self.batch_size,
+            lr: self.lr,
+            hidden: self.hidden,
+            seed,
+        }
+    }
+}
+
+/// `reward-head train` arguments.
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// The embedding cache (from `reward-head embed`)
+    cache: PathBuf,
+    /// Output folder: head.safetensors, loss_curve.png, report.json
+    #[arg(long)]
+    out: PathBuf,
+    /// Frames per trajectory (default: the cache's, or 8 when it kept all)
+    #[arg(long)]
+    frames: Option<Frames>,
+    /// Seed of the weights, the shuffling and (without a manifest split) the 80:20 split
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    #[command(flatten)]
+    fit: FitArgs,
+}
+
+/// `reward-head eval` arguments.
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// The embedding cache
+    cache: PathBuf,
+    /// The head file
+    #[arg(long)]
+    head: PathBuf,
+    /// Frames per trajectory (default: the head's)
+    #[arg(long)]
+    frames: Option<Frames>,
+    /// Which trajectories: the held-out "test" split, "train" or "all"
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Write each trajectory's prediction here (JSONL)
+    #[arg(long)]
+    predictions: Option<PathBuf>,
+    /// Write the figures here (JSON)
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+/// `reward-head ablate` arguments.
+#[derive(Args, Debug)]
+pub struct AblateArgs {
+    /// The embedding cache (embedded with --frames all)
+    cache: PathBuf,
+    /// Frame counts to compare
+    #[arg(long, value_delimiter = ',', default_value = "4,8,all")]
+    frames: Vec<Frames>,
+    /// Seeds of each setting
+    #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
+    seeds: Vec<u64>,
+    /// Output folder: ablation.md, ablation.json, loss_curves.png and every head
+    #[arg(long, default_value = "runs/roboreward/ablation")]
+    out: PathBuf,
+    #[command(flatten)]
+    fit: FitArgs,
+}
+
+fn default_frames(cache: &Cache) -> usize {
+    match cache.meta.frames {
+        0 => DEFAULT_FRAMES,
+        n => n,
+    }
+}
+
+/// Features and rewards of `items` with `n` frames.
+fn design(items: &[&CachedTrajectory], n: usize) -> anyhow::Result<(Vec<Vec<f32>>, Vec<f32>)> {
+    let x = items
+        .iter()
+        .map(|t| t.features(n))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok((x, items.iter().map(|t| t.record.reward).collect()))
+}
+
+/// One trained and evaluated head.
+struct Run {
+    trained: Trained,
+    figures: Vec<(String, Metrics)>,
+    train_n: usize,
+    test_n: usize,
+}
+
+fn train_one(
+    cache: &Cache,
+    n: usize,
+    seed: u64,
+    fit_args: &FitArgs,
+    mut on_epoch: impl FnMut(&EpochLoss),
+) -> anyhow::Result<Run> {
+    let (train_idx, test_idx) = split(&cache.trajectories, seed);
+    if test_idx.is_empty() {
+        bail!("no held-out trajectories: the cache needs at least 5 trajectories or a test split");
+    }
+    let pick = |idx: &[usize]| -> Vec<&CachedTrajectory> {
+        idx.iter().map(|&i| &cache.trajectories[i]).collect()
+    };
+    let (train_items, test_items) = (pick(&train_idx), pick(&test_idx));
+    let (tx, ty) = design(&train_items, n)?;
+    let (ex, ey) = design(&test_items, n)?;
+    let mut trained =
+        fit(&tx, &ty, &ex, &ey, &fit_args.config(seed), &mut on_epoch).map_err(|e| match e {
+            TrainError::Data(m) => anyhow::anyhow!("{m}"),
+            other => anyhow::Error::new(other),
+        })?;
+    let meta = &mut trained.head.meta;
+    meta.num_frames = n;
+    meta.clip_fingerprint = cache.meta.clip_fingerprint.clone();
+    meta.extra = HashMap::from([
+        ("trained_on".to_string(), cache.meta.manifest.clone()),
+        (
+            "manifest_sha256".to_string(),
+            cache.meta.manifest_sha256.clone(),
+        ),
+        ("seed".to_string(), seed.to_string()),
+        ("epochs".to_string(), fit_args.epochs.to_string()),
+        ("lr".to_string(), fit_args.lr.to_string()),
+        ("batch_size".to_string(), fit_args.batch_size.to_string()),
+        (
+            "train_trajectories".to_string(),
+            train_idx.len().to_string(),
+        ),
+    ]);
+    let (figures, _) = evaluate(&trained.head, &test_items, n)?;
+    Ok(Run {
+        trained,
+        figures,
+        train_n: train_idx.len(),
+        test_n: test_idx.len(),
+    })
+}
+
+fn fmt_opt(v: Option<f64>) -> String {
+    v.map_or("-".into(), |v| format!("{v:.3}"))
+}
+
+fn print_figures(figures: &[(String, Metrics)]) {
+    println!(
+        "{:<12} {:>6} {:>10} {:>8} {:>9} {:>7} {:>14} {:>13}",
+        "dataset", "n", "MSE(norm)", "RMSE", "Pearson", "AUROC", "zero-shot r", "zero-shot AUC"
+    );
+    for (name, m) in figures {
+        println!(
+            "{:<12} {:>6} {:>10.4} {:>8.4} {:>9} {:>7} {:>14} {:>13}",
+            name,
+            m.n,
+            m.mse_normalized,
+            m.rmse,
+            fmt_opt(m.pearson),
+            fmt_opt(m.auroc),
+            fmt_opt(m.zero_shot_pearson),
+            fmt_opt(m.zero_shot_auroc)
+        );
+    }
+}
+
+#[derive(Serialize)]
+struct TrainReport<'a> {
+    cache: String,
+    manifest: &'a str,
+    num_frames: usize,
+    seed: u64,
+    config: TrainConfig,
+    train_trajectories: usize,
+    test_trajectories: usize,
+    seconds: f64,
+    epochs: &'a [EpochLoss],
+    test: HashMap<&'a str, &'a Metrics>,
+    head_sha256: String,
+}
+
+fn loss_curves(path: &Path, title: &str, curves: Vec<Curve>) -> anyhow::Result<()> {
+    plot_curves_smoothed(path, title, "epoch", "MSE (z-scored rewards)", &curves, 1)?;
+    Ok(())
+}
+
+/// Runs `train`.
+pub fn train(args: TrainArgs) -> anyhow::Result<()> {
+    let cache = Cache::open(&args.cache)?;
+    let n = args.frames.map_or(default_frames(&cache), |f| f.0);
+    println!(
+        "training on {} trajectories of {} with {} frames each",
+        cache.trajectories.len(),
+        args.cache.display(),
+        Frames(n)
+    );
+    let epochs = args.fit.epochs;
+    let run = train_one(&cache, n, args.seed, &args.fit, |e| {
+        println!(
+            "epoch {:>3}/{epochs}  train loss {:.4}  eval loss {:.4}",
+            e.epoch, e.train, e.eval
+        );
+    })?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let head_path = args.out.join("head.safetensors");
+    run.trained.head.save(&head_path)?;
+    let (_, sha) = RewardHead::load(&head_path)?;
+    let e = &run.trained.epochs;
+    loss_curves(
+        &args.out.join("loss_curve.png"),
+        &format!("reward head, {} frames, seed {}", Frames(n), args.seed),
+        vec![
+            Curve {
+                label: "train".into(),
+                points: e.iter().map(|e| (e.epoch as f64, e.train)).collect(),
+            },
+            Curve {
+                label: "held out".into(),
+                points: e.iter().map(|e| (e.epoch as f64, e.eval)).collect(),
+            },
+        ],
+    )?;
+    let report = TrainReport {
+        cache: args.cache.display().to_string(),
+        manifest: &cache.meta.manifest,
+        num_frames: n,
+        seed: args.seed,
+        config: args.fit.config(args.seed),
+        train_trajectories: run.train_n,
+        test_trajectories: run.test_n,
+        seconds: run.trained.seconds,
+        epochs: e,
+        test: run.figures.iter().map(|(k, m)| (k.as_str(), m)).collect(),
+        head_sha256: sha,
+    };
+    reward_server::atomic::write(
+        &args.out.join("report.json"),
+        &serde_json::to_vec_pretty(&report)?,
+    )?;
+    println!(
+        "trained in {:.2} s ({} train, {} held out); held-out figures:",
+        run.trained.seconds, run.train_n, run.test_n
+    );
+    print_figures(&run.figures);
+    println!("wrote {}", head_path.display());
+    Ok(())
+}
+
+/// Runs `eval`.
+pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
+    let cache = Cache::open(&args.cache)?;
+    let (head, _) = RewardHead::load(&args.head)?;
+    head.check_model(
+        &args.head,
+        &cache.meta.clip_fingerprint,
+        cache.meta.embedding_dim,
+    )
+    .context("the head and the cache come from different CLIPs")?;
+    let n = args.frames.map_or(head.meta.num_frames, |f| f.0);
+    let seed: u64 = head
+        .meta
+        .extra
+        .get("seed")
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1);
+    let (train_idx, test_idx) = split(&cache.trajectories, seed);
+    let idx: Vec<usize> = match args.split.as_str() {
+        "test" => test_idx,
+        "train" => train_idx,
+        "all" => (0..cache.trajectories.len()).collect(),
+        other => bail!("--split {other:?} is not test, train or all"),
+    };
+    let items: Vec<&CachedTrajectory> = idx.iter().map(|&i| &cache.trajectories[i]).collect();
+    if items.is_empty() {
+        bail!("the {} split has no trajectories", args.split);
+    }
+    let (figures, predictions) = evaluate(&head, &items, n)?;
+    println!(
+        "{} trajectories ({} split), {} frames each:",
+        items.len(),
+        args.split,
+        Frames(n)
+    );
+    print_figures(&figures);
+    if let Some(path) = &args.predictions {
+        reward_server::atomic::write_with(path, |w| {
+            for p in &predictions {
+                writeln!(w, "{}", serde_json::to_string::<Prediction>(p)?)?;
+            }
+            Ok(())
+        })?;
+    }
+    if let Some(path) = &args.json {
+        let map: HashMap<&str, &Metrics> = figures.iter().map(|(k, m)| (k.as_str(), m)).collect();
+        reward_server::atomic::write(path, &serde_json::to_vec_pretty(&map)?)?;
+    }
+    Ok(())
+}
+
+#[derive(Serialize)]
+struct AblationRow {
+    frames: String,
+    seeds: Vec<u64>,
+    pearson: (f64, f64),
+    mse_normalized: (f64, f64),
+    rmse: (f64, f64),
+    auroc: Option<(f64, f64)>,
+    zero_shot_pearson: (f64, f64),
+    train_seconds: (f64, f64),
+    test_trajectories: usize,
+}
+
+/// Runs `ablate`.
+pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
+    let cache = Cache::open(&args.cache)?;
+    if args.seeds.is_empty() || args.frames.is_empty() {
+        bail!("--frames and --seeds need at least one value each");
+    }
+    std::fs::create_dir_all(&args.out)?;
+    let bar = ProgressBar::new((args.frames.len() * args.seeds.len()) as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} heads, eta {eta} {msg}")
+            .expect("valid template"),
+    );
+    let mut rows = Vec::new();
+    let mut curves = Vec::new();
+    for &Frames(n) in &args.frames {
+        let mut figures: Vec<Metrics> = Vec::new();
+        let mut seconds = Vec::new();
+        let mut test_n = 0;
+        for &seed in &args.seeds {
+            bar.set_message(format!("{} frames, seed {seed}", Frames(n)));
+            let run = train_one(&cache, n, seed, &args.fit, |_| {})?;
+            let dir = args.out.join(format!("frames-{}-seed-{seed}", Frames(n)));
+            run.trained.head.save(&dir.join("head.safetensors"))?;
+            if seed == args.seeds[0] {
+                curves.push(Curve {
+                    label: format!("{} frames (held out)", Frames(n)),
+                    points: run
+                        .trained
+                        .epochs
+                        .iter()
+                        .map(|e| (e.epoch as f64, e.eval))
+                        .collect(),
+                });
+            }
+            seconds.push(run.trained.seconds);
+            test_n = run.test_n;
+            figures.push(run.figures[0].1.clone());
+            bar.inc(1);
+        }
+        let stat = |f: &dyn Fn(&Metrics) -> f64| {
+            mean_and_spread(&figures.iter().map(f).collect::<Vec<_>>())
+        };
+        let aurocs: Option<Vec<f64>> = figures.iter().map(|m| m.auroc).collect();
+        rows.push(AblationRow {
+            frames: Frames(n).to_string(),
+            seeds: args.seeds.clone(),
+            pearson: stat(&|m| m.pearson.unwrap_or(f64::NAN)),
+            mse_normalized: stat(&|m| m.mse_normalized),
+            rmse: stat(&|m| m.rmse),
+            auroc: aurocs.map(|a| mean_and_spread(&a)),
+            zero_shot_pearson: stat(&|m| m.zero_shot_pearson.unwrap_or(f64::NAN)),
+            train_seconds: mean_and_spread(&seconds),
+            test_trajectories: test_n,
+        });
+    }
+    bar.finish_and_clear();
+    let pm = |(m, s): (f64, f64)| format!("{m:.3} ± {s:.3}");
+    let pm_time = |(m, s): (f64, f64)| format!("{m:.2} ± {s:.2}");
+    let mut md = format!(
+        "Held-out figures ({} test trajectories), mean ± standard deviation over seeds {:?}; \
+         {} epochs, batch {}, lr {}.\n\n\
+         | frames | Pearson r | MSE (z-scored) | RMSE | AUROC (success) | zero-shot CLIP r | training time (s) |\n\
+         |---|---|---|---|---|---|---|\n",
+        rows.first().map_or(0, |r| r.test_trajectories),
+        args.seeds,
+        args.fit.epochs,
+        args.fit.batch_size,
+        args.fit.lr
+    );
+    for r in &rows {
+        md.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} |\n",
+            r.frames,
+            pm(r.pearson),
+            pm(r.mse_normalized),
+            pm(r.rmse),
+            r.auroc.map_or("-".into(), pm),
+            pm(r.zero_shot_pearson),
+            pm_time(r.train_seconds)
+        ));
+    }
+    print!("{md}");
+    reward_server::atomic::write(&args.out.join("ablation.md"), md.as_bytes())?;
+    reward_server::atomic::write(
+        &args.out.join("ablation.json"),
+        &serde_json::to_vec_pretty(&rows)?,
+    )?;
+    loss_curves(
+        &args.out.join("loss_curves.png"),
+        &format!(
+            "held-out loss by frames per trajectory, seed {}",
+            args.seeds[0]
+        ),
+        curves,
+    )?;
+    println!("wrote {}", args.out.display());
+    Ok(())
+}

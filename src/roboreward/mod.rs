@@ -1,0 +1,13 @@
+//! The RoboReward recipe's offline half: datasets of trajectories, their frozen-CLIP embeddings,
+//! training and evaluating a reward head, and a synthetic benchmark from the Snake world.
+//!
+//! The online half (sampling, pooling, the head's forward pass) lives in [`crate::trajectory`]
+//! and [`crate::head`], which the server and these tools share.
+
+pub mod cache;
+pub mod evaluate;
+pub mod manifest;
+pub mod stats;
+pub mod synth;
+pub mod train;
+pub mod video;

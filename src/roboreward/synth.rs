@@ -1,0 +1,464 @@
+//! A synthetic trajectory-reward benchmark from the Snake world.
+//!
+//! Each episode gives the Snake an instruction ("turn the snake red", "curl into a circle"), runs
+//! 30 frames under a scripted policy (an expert with noise, one that gives up part way, one that
+//! pursues another goal, or random moves) and scores the robot's state at the end: the colour
+//! distance of its segments to the named colour, or how closely its joint angles match the named
+//! shape, each mapped into [0, 1]. A reward above [`SUCCESS_THRESHOLD`] is a success. Frames are
+//! drawn by the trainer's own renderer, so `models/snake-clip` sees what it was trained on.
+
+use std::f32::consts::{FRAC_PI_2, PI};
+use std::path::{Path, PathBuf};
+
+use rand::{Rng, SeedableRng, rngs::StdRng, seq::IndexedRandom};
+use serde::Serialize;
+
+use crate::snake::dataset::COLORS;
+use crate::snake::render::Renderer;
+use crate::snake::world::{JOINTS, MAX_COLOR_DELTA, PARTS, Robot, World, wrap_angle};
+
+/// Frames in one episode.
+pub const FRAMES: usize = 30;
+/// Rewards at or above this count as success.
+pub const SUCCESS_THRESHOLD: f32 = 0.8;
+/// Mean RGB distance (per segment) at which a colour task scores 0.
+pub const COLOR_SCALE: f32 = 200.0;
+/// Mean joint-angle error (radians) at which a shape task scores 0.
+pub const SHAPE_SCALE: f32 = 0.8;
+
+/// The shapes instructions name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Shape {
+    /// All joints straight.
+    Line,
+    /// One right-angle bend at a middle joint.
+    L,
+    /// Four equal bends adding up to half a turn.
+    U,
+    /// Alternating sharp bends.
+    Zigzag,
+    /// Four bends of a fifth of a turn: a closed curl.
+    Circle,
+}
+
+const SHAPES: [Shape; 5] = [
+    Shape::Line,
+    Shape::L,
+    Shape::U,
+    Shape::Zigzag,
+    Shape::Circle,
+];
+
+impl Shape {
+    fn name(self) -> &'static str {
+        match self {
+            Shape::Line => "line",
+            Shape::L => "L",
+            Shape::U => "U",
+            Shape::Zigzag => "zigzag",
+            Shape::Circle => "circle",
+        }
+    }
+
+    fn phrasings(self) -> &'static [&'static str] {
+        match self {
+            Shape::Line => &["straighten into a line", "make a straight line"],
+            Shape::L => &["bend into the letter L", "make an L shape"],
+            Shape::U => &["bend into a U", "make a U shape"],
+            Shape::Zigzag => &["form a zigzag", "make a zigzag"],
+            Shape::Circle => &["curl into a circle", "curl the snake into a circle"],
+        }
+    }
+
+    /// Every joint-angle pattern that shows this shape (mirror images and bend positions).
+    fn variants(self) -> Vec<[f32; JOINTS]> {
+        let base: Vec<[f32; JOINTS]> = match self {
+            Shape::Line => vec![[0.0; JOINTS]],
+            Shape::L => vec![[0.0, FRAC_PI_2, 0.0, 0.0], [0.0, 0.0, FRAC_PI_2, 0.0]],
+            Shape::U => vec![[PI / 4.0; JOINTS]],
+            Shape::Zigzag => vec![[0.975, -1.95, 1.95, -1.95]],
+            Shape::Circle => vec![[2.0 * PI / PARTS as f32; JOINTS]],
+        };
+        let mut out = base.clone();
+        if self != Shape::Line {
+            out.extend(base.iter().map(|v| v.map(|a| -a)));
+        }
+        out
+    }
+}
+
+/// What an instruction asks for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Goal {
+    /// Every segment the named colour (index into [`COLORS`]).
+    Color(usize),
+    /// The named shape.
+    Shape(Shape),
+}
+
+impl Goal {
+    /// The goal's short name ("red", "circle").
+    pub fn name(self) -> &'static str {
+        match self {
+            Goal::Color(c) => COLORS[c].0,
+            Goal::Shape(s) => s.name(),
+        }
+    }
+
+    fn instruction(self, rng: &mut StdRng) -> String {
+        match self {
+            Goal::Color(c) => {
+                let verb = ["turn the snake", "make the snake", "paint the snake"]
+                    .choose(rng)
+                    .expect("phrasings");
+                format!("{verb} {}", COLORS[c].0)
+            }
+            Goal::Shape(s) => s.phrasings().choose(rng).expect("phrasings").to_string(),
+        }
+    }
+
+    /// The ground-truth reward of a final state, in [0, 1].
+    pub fn reward(self, colors: &[[f32; 3]; PARTS], angles: &[f32; JOINTS]) -> f32 {
+        match self {
+            Goal::Color(c) => {
+                let target = COLORS[c].1;
+                let d = colors
+                    .iter()
+                    .map(|col| {
+                        col.iter()
+                            .zip(&target)
+                            .map(|(a, b)| (a - b).powi(2))
+                            .sum::<f32>()
+                            .sqrt()
+                    })
+                    .sum::<f32>()
+                    / PARTS as f32;
+                (1.0 - d / COLOR_SCALE).clamp(0.0, 1.0)
+            }
+            Goal::Shape(s) => {
+                let err = s
+                    .variants()
+                    .iter()
+                    .map(|v| {
+                        v.iter()
+                            .zip(angles)
+                            .map(|(t, a)| wrap_angle(a - t).abs())
+                            .sum::<f32>()
+                            / JOINTS as f32
+                    })
+                    .fold(f32::INFINITY, f32::min);
+                (1.0 - err / SHAPE_SCALE).clamp(0.0, 1.0)
+            }
+        }
+    }
+
+    fn other(self, rng: &mut StdRng) -> Goal {
+        loop {
+            let g = match self {
+                Goal::Color(_) => Goal::Color(rng.random_range(0..COLORS.len())),
+                Goal::Shape(_) => Goal::Shape(*SHAPES.choose(rng).expect("shapes")),
+            };
+            if g != self {
+                return g;
+            }
+        }
+    }
+}
+
+/// How an episode's actions are chosen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Policy {
+    /// Pursues the goal, with noise.
+    Expert,
+    /// Pursues the goal, then stops part way.
+    Partial,
+    /// Pursues another goal of the same kind.
+    Distractor,
+    /// Smooth random moves.
+    Random,
+}
+
+/// One generated episode.
+pub struct Episode {
+    /// The instruction given.
+    pub instruction: String,
+    /// What it asks for.
+    pub goal: Goal,
+    /// The policy that acted.
+    pub policy: Policy,
+    /// RGB frames, [`FRAMES`] of them, 64 x 64.
+    pub frames: Vec<Vec<u8>>,
+    /// Ground-truth reward from the final state.
+    pub reward: f32,
+}
+
+/// Generates episode `index` of the benchmark seeded by `seed`.
+pub fn episode(seed: u64, index: u64, renderer: &mut Renderer) -> Episode {
+    let mut rng = StdRng::seed_from_u64(seed.wrapping_mul(0xA24B_AED4_963E_E407) ^ index);
+    let goal = if rng.random_bool(0.5) {
+        Goal::Color(rng.random_range(0..COLORS.len()))
+    } else {
+        Goal::Shape(*SHAPES.choose(&mut rng).expect("shapes"))
+    };
+    let instruction = goal.instruction(&mut rng);
+    let policy = *[
+        Policy::Expert,
+        Policy::Expert,
+        Policy::Partial,
+        Policy::Distractor,
+        Policy::Random,
+    ]
+    .choose(&mut rng)
+    .expect("policies");
+    let pursued = if policy == Policy::Distractor {
+        goal.other(&mut rng)
+    } else {
+        goal
+    };
+    let color_target = match pursued {
+        Goal::Color(c) => Some(COLORS[c].1),
+        Goal::Shape(_) => None,
+    };
+    let shape_target = match pursued {
+        Goal::Shape(s) => Some(*s.variants().choose(&mut rng).expect("variants")),
+        Goal::Color(_) => None,
+    };
+    let gain = rng.random_range(0.4..1.5f32);
+    let noise = rng.random_range(0.0..0.4f32);
+    let start = rng.random_range(0..8usize);
+    let stop = match policy {
+        Policy::Partial => rng.random_range(start + 1..FRAMES - 5),
+        _ => FRAMES,
+    };
+
+    let mut world = World::new(Robot::Snake, &mut StdRng::seed_from_u64(rng.random()));
+    let mut frames = Vec::with_capacity(FRAMES);
+    frames.push(renderer.render(&world.parts()));
+    let mut wander = [0.0f32; JOINTS + PARTS * 3];
+    for t in 1..FRAMES {
+        for w in &mut wander {
+            *w = 0.8 * *w + 0.2 * rng.random_range(-1.0..1.0f32);
+        }
+        let acting = policy != Policy::Random && t >= start && t < stop;
+        let angles = world.joint_angles();
+        let parts = world.parts();
+        let mut speeds = [0.0f32; JOINTS];
+        let mut deltas = [[0.0f32; 3]; PARTS];
+        for j in 0..JOINTS {
+            speeds[j] = match (acting, shape_target) {
+                (true, Some(target)) => {
+                    (gain * 1.5 * wrap_angle(target[j] - angles[j])).clamp(-1.0, 1.0)
+                        + noise * rng.random_range(-1.0..1.0f32)
+                }
+                (false, _) if policy != Policy::Random && t >= stop => 0.0,
+                _ => 0.6 * wander[j],
+            };
+        }
+        for (i, d) in deltas.iter_mut().enumerate() {
+            for (c, v) in d.iter_mut().enumerate() {
+                *v = match (acting, color_target) {
+                    (true, Some(target)) => {
+                        (gain * (target[c] - parts[i].color[c]) / (3.0 * MAX_COLOR_DELTA))
+                            .clamp(-1.0, 1.0)
+                            + noise * rng.random_range(-1.0..1.0f32)
+                    }
+                    (false, _) if policy != Policy::Random && t >= stop => 0.0,
+                    _ => 0.3 * wander[JOINTS + i * 3 + c],
+                };
+            }
+        }
+        world.step(&speeds, &deltas);
+        frames.push(renderer.render(&world.parts()));
+    }
+    let colors = world.parts().map(|p| p.color);
+    let reward = goal.reward(&colors, &world.joint_angles());
+    Episode {
+        instruction,
+        goal,
+        policy,
+        frames,
+        reward,
+    }
+}
+
+/// One line of the benchmark's manifest.
+#[derive(Debug, Serialize)]
+struct Line<'a> {
+    instruction: &'a str,
+    reward: f32,
+    success: bool,
+    frames: Vec<String>,
+    split: &'static str,
+    task: &'static str,
+    goal: &'static str,
+    policy: Policy,
+}
+
+/// One episode as written: index, manifest line, reward, whether held out.
+type Written = (usize, String, f32, bool);
+
+/// Counts of a written benchmark.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    /// Trajectories written.
+    pub trajectories: usize,
+    /// Of those, held out.
+    pub test: usize,
+    /// Successes.
+    pub successes: usize,
+    /// Mean reward.
+    pub mean_reward: f64,
+    /// The manifest.
+    pub manifest: PathBuf,
+}
+
+/// Writes `count` episodes under `out` (`frames/NNNNN/TT.png` and `manifest.jsonl`), with
+/// `test_fraction` of them marked "test"; `progress` is called once per episode written.
+///
+/// The manifest is written last, under a temporary name and renamed, so a benchmark folder either
+/// has a complete manifest or none.
+pub fn write(
+    out: &Path,
+    count: usize,
+    seed: u64,
+    test_fraction: f64,
+    threads: usize,
+    progress: &(dyn Fn() + Sync),
+) -> std::io::Result<Summary> {
+    let threads = threads.max(1);
+    let results: Vec<std::io::Result<Vec<Written>>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads)
+            .map(|w| {
+                scope.spawn(move || {
+                    let mut renderer = Renderer::default();
+                    let mut lines = Vec::new();
+                    for i in (w..count).step_by(threads) {
+                        let ep = episode(seed, i as u64, &mut renderer);
+                        let dir = out.join("frames").join(format!("{i:05}"));
+                        std::fs::create_dir_all(&dir)?;
+                        let mut frames = Vec::with_capacity(FRAMES);
+                        for (t, rgb) in ep.frames.iter().enumerate() {
+                            let name = format!("{t:02}.png");
+                            crate::snake::render::save_png(&dir.join(&name), renderer.size(), rgb)
+                                .map_err(std::io::Error::other)?;
+                            frames.push(format!("frames/{i:05}/{name}"));
+                        }
+                        let mut split_rng = StdRng::seed_from_u64(seed ^ 0x7e57 ^ (i as u64) << 8);
+                        let test = split_rng.random_bool(test_fraction);
+                        let line = Line {
+                            instruction: &ep.instruction,
+                            reward: ep.reward,
+                            success: ep.reward >= SUCCESS_THRESHOLD,
+                            frames,
+                            split: if test { "test" } else { "train" },
+                            task: match ep.goal {
+                                Goal::Color(_) => "color",
+                                Goal::Shape(_) => "shape",
+                            },
+                            goal: ep.goal.name(),
+                            policy: ep.policy,
+                        };
+                        let json = serde_json::to_string(&line).expect("a line serialises");
+                        lines.push((i, json, ep.reward, test));
+                        progress();
+                    }
+                    Ok(lines)
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("a synth worker panicked"))
+            .collect()
+    });
+    let mut lines = Vec::with_capacity(count);
+    for r in results {
+        lines.extend(r?);
+    }
+    lines.sort_by_key(|l| l.0);
+    let manifest = out.join("manifest.jsonl");
+    crate::atomic::write_with(&manifest, |w| {
+        for l in &lines {
+            writeln!(w, "{}", l.1)?;
+        }
+        Ok(())
+    })?;
+    let rewards: Vec<f32> = lines.iter().map(|l| l.2).collect();
+    Ok(Summary {
+        trajectories: lines.len(),
+        test: lines.iter().filter(|l| l.3).count(),
+        successes: rewards.iter().filter(|&&r| r >= SUCCESS_THRESHOLD).count(),
+        mean_reward: super::stats::mean(&rewards),
+        manifest,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rewards_score_the_final_state() {
+        let red = COLORS[0].1;
+        assert_eq!(Goal::Color(0).reward(&[red; PARTS], &[0.0; JOINTS]), 1.0);
+        let blue = COLORS[4].1;
+        assert!(Goal::Color(0).reward(&[blue; PARTS], &[0.0; JOINTS]) < 0.1);
+        // Half the segments red, half 100 away: mean distance 60 (3 of 5 at 100) -> 0.7.
+        let off = [red[0] - 100.0, red[1], red[2]];
+        let colors = [red, red, off, off, off];
+        assert!((Goal::Color(0).reward(&colors, &[0.0; JOINTS]) - 0.7).abs() < 1e-5);
+        let circle = [2.0 * PI / 5.0; JOINTS];
+        assert_eq!(Goal::Shape(Shape::Circle).reward(&colors, &circle), 1.0);
+        // The mirror image is the same shape.
+        assert_eq!(
+            Goal::Shape(Shape::Circle).reward(&colors, &circle.map(|a| -a)),
+            1.0
+        );
+        assert_eq!(Goal::Shape(Shape::Line).reward(&colors, &circle), 0.0);
+        let l = [0.0, 0.0, -FRAC_PI_2, 0.0];
+        assert_eq!(Goal::Shape(Shape::L).reward(&colors, &l), 1.0);
+        // 0.4 rad mean error -> 0.5.
+        assert!((Goal::Shape(Shape::Line).reward(&colors, &[0.4; JOINTS]) - 0.5).abs() < 1e-5);
+    }
+
+    #[test]
+    fn episodes_are_seeded_and_experts_beat_random_moves() {
+        let mut r = Renderer::default();
+        let a = episode(7, 3, &mut r);
+        let b = episode(7, 3, &mut r);
+        assert_eq!(a.frames, b.frames);
+        assert_eq!(a.instruction, b.instruction);
+        assert_eq!(a.frames.len(), FRAMES);
+        let (mut expert, mut random) = (Vec::new(), Vec::new());
+        for i in 0..120 {
+            let e = episode(1, i, &mut r);
+            match e.policy {
+                Policy::Expert => expert.push(e.reward),
+                Policy::Random => random.push(e.reward),
+                _ => {}
+            }
+        }
+        let (me, mr) = (
+            super::super::stats::mean(&expert),
+            super::super::stats::mean(&random),
+        );
+        assert!(me > mr + 0.2, "expert {me} vs random {mr}");
+    }
+
+    #[test]
+    fn write_gives_a_manifest_the_reader_accepts() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = write(dir.path(), 12, 5, 0.25, 2, &|| {}).unwrap();
+        assert_eq!(s.trajectories, 12);
+        let m = super::super::manifest::Manifest::read(&s.manifest, None).unwrap();
+        assert_eq!(m.entries.len(), 12);
+        assert!(m.entries.iter().all(|e| e.split.is_some()));
+        let again = tempfile::tempdir().unwrap();
+        write(again.path(), 12, 5, 0.25, 1, &|| {}).unwrap();
+        assert_eq!(
+            std::fs::read(dir.path().join("manifest.jsonl")).unwrap(),
+            std::fs::read(again.path().join("manifest.jsonl")).unwrap()
+        );
+    }
+}

@@ -1,0 +1,508 @@
+//! The RoboReward pipeline end to end against real servers on `models/snake-clip`: a small
+//! synthetic benchmark is embedded through `Embed`, a head is trained, and the served
+//! `ScoreTrajectory` must give exactly the trainer's own predictions; heads for another model are
+//! refused, changed head files are swapped in, and bad manifests and requests are named.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use common::{TestServer, encoded, repo};
+use reward_server::proto::{InfoRequest, ScoreTrajectoryRequest, Trajectory};
+use serde_json::Value;
+
+fn snake_clip() -> PathBuf {
+    repo().join("models/snake-clip")
+}
+
+/// Runs `reward-head` with `args`; returns success, stdout and stderr.
+fn reward_head(args: &[&str], path_env: Option<&str>) -> (bool, String, String) {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_reward-head"));
+    cmd.args(args).current_dir(repo());
+    if let Some(p) = path_env {
+        cmd.env("PATH", p);
+    }
+    let out = cmd.output().expect("run reward-head");
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(!stderr.contains("panicked"), "panic: {stderr}");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).to_string(),
+        stderr,
+    )
+}
+
+fn ok(args: &[&str]) -> String {
+    let (success, stdout, stderr) = reward_head(args, None);
+    assert!(success, "reward-head {args:?} failed: {stderr}");
+    stdout
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn manifest_lines(path: &Path) -> Vec<Value> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn jsonl(path: &Path) -> Vec<Value> {
+    manifest_lines(path)
+}
+
+/// The trajectory of a manifest line as a request message (every frame, PNG bytes).
+fn trajectory(root: &Path, line: &Value) -> Trajectory {
+    Trajectory {
+        frames: line["frames"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|f| encoded(std::fs::read(root.join(f.as_str().unwrap())).unwrap()))
+            .collect(),
+        instruction: line["instruction"].as_str().unwrap().to_string(),
+    }
+}
+
+fn train(cache: &Path, out: &Path, seed: &str) {
+    ok(&[
+        "train",
+        s(cache),
+        "--out",
+        s(out),
+        "--epochs",
+        "3",
+        "--lr",
+        "1e-3",
+        "--hidden",
+        "64",
+        "--seed",
+        seed,
+    ]);
+}
+
+/// `reward-head eval --split all` predictions, by manifest line.
+fn predictions(cache: &Path, head: &Path, out: &Path) -> Vec<Value> {
+    ok(&[
+        "eval",
+        s(cache),
+        "--head",
+        s(head),
+        "--split",
+        "all",
+        "--predictions",
+        s(out),
+    ]);
+    jsonl(out)
+}
+
+#[tokio::test]
+async fn served_trajectory_rewards_equal_the_trainers_and_heads_reload() {
+    let dir = tempfile::tempdir().unwrap();
+    let synth = dir.path().join("synth");
+    ok(&["synth", "--out", s(&synth), "--count", "120", "--seed", "3"]);
+    let manifest = synth.join("manifest.jsonl");
+    let lines = manifest_lines(&manifest);
+    assert_eq!(lines.len(), 120);
+
+    let embedder = TestServer::start_with_model(&snake_clip(), &[]);
+    let cache = dir.path().join("cache");
+    let url = format!("http://{}", embedder.addr);
+    let out = ok(&["embed", s(&manifest), "--server", &url, "--out", s(&cache)]);
+    assert!(
+        out.contains("960 frames"),
+        "8 frames of 120 trajectories: {out}"
+    );
+    // A second run finds every chunk done and embeds nothing.
+    let again = ok(&["embed", s(&manifest), "--server", &url, "--out", s(&cache)]);
+    assert!(again.contains(": 0 frames"), "{again}");
+    drop(embedder);
+
+    let head_a = dir.path().join("a");
+    train(&cache, &head_a, "1");
+    let report: Value =
+        serde_json::from_str(&std::fs::read_to_string(head_a.join("report.json")).unwrap())
+            .unwrap();
+    let epochs = report["epochs"].as_array().unwrap();
+    assert_eq!(epochs.len(), 3);
+    let loss = |e: &Value, k: &str| e[k].as_f64().unwrap();
+    assert!(
+        loss(&epochs[2], "train") < loss(&epochs[0], "train"),
+        "training loss does not fall: {epochs:?}"
+    );
+    assert!(
+        loss(&epochs[2], "eval") < loss(&epochs[0], "eval"),
+        "{epochs:?}"
+    );
+    assert!(head_a.join("loss_curve.png").is_file());
+    let head_b = dir.path().join("b");
+    train(&cache, &head_b, "2");
+    let pred_a = predictions(
+        &cache,
+        &head_a.join("head.safetensors"),
+        &dir.path().join("pa"),
+    );
+    let pred_b = predictions(
+        &cache,
+        &head_b.join("head.safetensors"),
+        &dir.path().join("pb"),
+    );
+
+    // Serve a copy of head a, under the name "synth".
+    let served = dir.path().join("served.safetensors");
+    std::fs::copy(head_a.join("head.safetensors"), &served).unwrap();
+    let spec = format!("synth={}", s(&served));
+    let server = TestServer::start_with_model(
+        &snake_clip(),
+        &["--head", &spec, "--head-reload-interval", "100ms"],
+    );
+    let mut client = server.client().await;
+    let picked = [0usize, 7, 42, 119];
+    let request = || ScoreTrajectoryRequest {
+        trajectories: picked
+            .iter()
+            .map(|&i| trajectory(&synth, &lines[i]))
+            .collect(),
+        head: "synth".into(),
+        num_frames: 0,
+    };
+    let check = |rewards: &[f32], normalized: &[f32], preds: &[Value]| {
+        for (k, &i) in picked.iter().enumerate() {
+            let p = &preds[i];
+            assert_eq!(p["line"].as_u64().unwrap() as usize, i + 1);
+            let want = p["predicted"].as_f64().unwrap() as f32;
+            let want_n = p["normalized"].as_f64().unwrap() as f32;
+            assert!(
+                (rewards[k] - want).abs() <= 1e-5 && (normalized[k] - want_n).abs() <= 1e-5,
+                "trajectory {i}: served {} / {}, trainer {want} / {want_n}",
+                rewards[k],
+                normalized[k]
+            );
+        }
+    };
+    let resp = client
+        .score_trajectory(request())
+        .await
+        .unwrap()
+        .into_inner();
+    check(&resp.rewards, &resp.normalized, &pred_a);
+    // The empty head name picks the only head.
+    let mut anon = request();
+    anon.head.clear();
+    let resp = client.score_trajectory(anon).await.unwrap().into_inner();
+    check(&resp.rewards, &resp.normalized, &pred_a);
+
+    let info = client.info(InfoRequest {}).await.unwrap().into_inner();
+    assert_eq!(info.heads.len(), 1);
+    let h = &info.heads[0];
+    assert_eq!((h.name.as_str(), h.num_frames, h.hidden), ("synth", 8, 64));
+    assert_eq!(h.clip_fingerprint, info.model_fingerprint);
+    let sha_a = h.sha256.clone();
+
+    // Replace the file atomically with head b: the server swaps it in.
+    let tmp = dir.path().join("incoming.safetensors");
+    std::fs::copy(head_b.join("head.safetensors"), &tmp).unwrap();
+    std::fs::rename(&tmp, &served).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let info = client.info(InfoRequest {}).await.unwrap().into_inner();
+        if info.heads[0].sha256 != sha_a {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the changed head was not reloaded"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let resp = client
+        .score_trajectory(request())
+        .await
+        .unwrap()
+        .into_inner();
+    check(&resp.rewards, &resp.normalized, &pred_b);
+
+    // A broken file keeps the head that works.
+    std::fs::write(&served, b"not a head").unwrap();
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    let resp = client
+        .score_trajectory(request())
+        .await
+        .unwrap()
+        .into_inner();
+    check(&resp.rewards, &resp.normalized, &pred_b);
+    assert!(
+        server
+            .stderr()
+            .iter()
+            .any(|l| l.contains("cannot be used; keeping the old head")),
+        "the failed reload is logged"
+    );
+
+    // Bad requests are named and the server stays up.
+    let code = |r: Result<tonic::Response<_>, tonic::Status>| {
+        let s = r.unwrap_err();
+        (s.code(), s.message().to_string())
+    };
+    let mut unknown = request();
+    unknown.head = "nope".into();
+    let (c, m) = code(client.score_trajectory(unknown).await);
+    assert_eq!(c, tonic::Code::NotFound);
+    assert!(m.contains("nope") && m.contains("synth"), "{m}");
+    let (c, m) = code(
+        client
+            .score_trajectory(ScoreTrajectoryRequest::default())
+            .await,
+    );
+    assert_eq!(c, tonic::Code::InvalidArgument);
+    assert!(m.contains("trajectories is empty"), "{m}");
+    let mut empty_frames = request();
+    empty_frames.trajectories[1].frames.clear();
+    let (c, m) = code(client.score_trajectory(empty_frames).await);
+    assert_eq!(c, tonic::Code::InvalidArgument);
+    assert!(m.contains("trajectories[1].frames is empty"), "{m}");
+    let mut bad_frame = request();
+    bad_frame.trajectories[0].frames[29] = encoded(b"not an image".to_vec());
+    let (c, m) = code(client.score_trajectory(bad_frame).await);
+    assert_eq!(c, tonic::Code::InvalidArgument);
+    assert!(m.contains("trajectories[0].frames[29]"), "{m}");
+    let mut no_instruction = request();
+    no_instruction.trajectories[2].instruction.clear();
+    let (c, m) = code(client.score_trajectory(no_instruction).await);
+    assert_eq!(c, tonic::Code::InvalidArgument);
+    assert!(m.contains("trajectories[2].instruction is empty"), "{m}");
+    let mut huge = request();
+    huge.num_frames = 1 << 30;
+    let (c, _) = code(client.score_trajectory(huge).await);
+    assert_eq!(c, tonic::Code::InvalidArgument);
+    let resp = client
+        .score_trajectory(request())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(resp.rewards.len(), picked.len());
+
+    // Another N than the head's own is honoured (the first and last frames only, here).
+    let mut two = request();
+    two.num_frames = 2;
+    let r2 = client.score_trajectory(two).await.unwrap().into_inner();
+    assert_ne!(r2.rewards, resp.rewards);
+}
+
+#[test]
+fn a_head_for_another_model_is_refused_at_start() {
+    let dir = tempfile::tempdir().unwrap();
+    // A committed head is trained on snake-clip; tiny-clip must refuse it.
+    let head = repo().join("models/snake-clip/heads/synth/head.safetensors");
+    let copy = dir.path().join("h.safetensors");
+    std::fs::copy(&head, &copy).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_reward-server"))
+        .args([
+            "--model",
+            "models/tiny-clip",
+            "--listen",
+            "127.0.0.1:0",
+            "--no-metrics",
+        ])
+        .args(["--threads", "1", "--head", &format!("synth={}", s(&copy))])
+        .current_dir(repo())
+        .env("RUST_LOG", "error")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    let last = stderr.lines().last().unwrap_or_default();
+    assert!(
+        last.contains("cannot load head synth") && last.contains("does not match the loaded model"),
+        "{stderr}"
+    );
+}
+
+#[tokio::test]
+async fn the_shipped_head_serves_out_of_the_box_and_a_server_without_heads_says_so() {
+    let head = repo().join("models/snake-clip/heads/synth/head.safetensors");
+    let spec = format!("synth={}", s(&head));
+    let server = TestServer::start_with_model(
+        &snake_clip(),
+        &["--head", &spec, "--max-images-per-request", "512"],
+    );
+    let mut client = server.client().await;
+    let dir = tempfile::tempdir().unwrap();
+    ok(&[
+        "synth",
+        "--out",
+        s(dir.path()),
+        "--count",
+        "60",
+        "--seed",
+        "11",
+    ]);
+    let lines = manifest_lines(&dir.path().join("manifest.jsonl"));
+    let resp = client
+        .score_trajectory(ScoreTrajectoryRequest {
+            trajectories: lines.iter().map(|l| trajectory(dir.path(), l)).collect(),
+            head: "synth".into(),
+            num_frames: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let truth: Vec<f32> = lines
+        .iter()
+        .map(|l| l["reward"].as_f64().unwrap() as f32)
+        .collect();
+    let r = reward_server::roboreward::stats::pearson(&resp.rewards, &truth).unwrap();
+    assert!(
+        r > 0.6,
+        "the shipped head's rewards correlate with the truth: r = {r}"
+    );
+
+    let bare = TestServer::start_with_model(&snake_clip(), &[]);
+    let mut client = bare.client().await;
+    let e = client
+        .score_trajectory(ScoreTrajectoryRequest {
+            trajectories: vec![trajectory(dir.path(), &lines[0])],
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::NotFound);
+    assert!(e.message().contains("--head NAME=PATH"), "{}", e.message());
+}
+
+#[test]
+fn a_malformed_manifest_line_is_named_and_nothing_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("f.png"), b"x").unwrap();
+    let manifest = dir.path().join("m.jsonl");
+    std::fs::write(
+        &manifest,
+        "{\"instruction\": \"turn red\", \"reward\": 1, \"frames\": [\"f.png\"]}\n\
+         {\"instruction\": \"turn blue\", \"frames\": [\"f.png\"]}\n",
+    )
+    .unwrap();
+    let cache = dir.path().join("cache");
+    // No server is needed: the manifest is checked before anything else.
+    let (success, _, stderr) = reward_head(
+        &[
+            "embed",
+            s(&manifest),
+            "--server",
+            "http://127.0.0.1:9",
+            "--out",
+            s(&cache),
+        ],
+        None,
+    );
+    assert!(!success);
+    assert!(
+        stderr.contains("m.jsonl:2: \"reward\" is missing"),
+        "{stderr}"
+    );
+    assert!(!cache.exists(), "nothing is written for a bad manifest");
+}
+
+/// Whether the ffmpeg tools are installed (CI installs them; see `.ci/run`).
+fn have_ffmpeg() -> bool {
+    ["ffmpeg", "ffprobe"].iter().all(|t| {
+        Command::new(t)
+            .arg("-version")
+            .output()
+            .is_ok_and(|o| o.status.success())
+    })
+}
+
+#[test]
+fn videos_are_sampled_with_ffmpeg_like_their_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let synth = dir.path().join("synth");
+    ok(&["synth", "--out", s(&synth), "--count", "3", "--seed", "5"]);
+    let lines = manifest_lines(&synth.join("manifest.jsonl"));
+
+    // Without ffmpeg on PATH, a video manifest gets a clear error.
+    let video_manifest = synth.join("video.jsonl");
+    std::fs::write(synth.join("0.mkv"), b"placeholder").unwrap();
+    std::fs::write(
+        &video_manifest,
+        "{\"instruction\": \"turn red\", \"reward\": 1, \"video\": \"0.mkv\"}\n",
+    )
+    .unwrap();
+    let server = TestServer::start_with_model(&snake_clip(), &[]);
+    let url = format!("http://{}", server.addr);
+    let empty_path = dir.path().join("empty-path");
+    std::fs::create_dir_all(&empty_path).unwrap();
+    let (success, _, stderr) = reward_head(
+        &[
+            "embed",
+            s(&video_manifest),
+            "--server",
+            &url,
+            "--out",
+            s(&dir.path().join("c0")),
+        ],
+        Some(s(&empty_path)),
+    );
+    assert!(!success);
+    assert!(
+        stderr.contains("line 1") && stderr.contains("`ffprobe` command-line tool"),
+        "{stderr}"
+    );
+
+    if !have_ffmpeg() {
+        eprintln!("SKIPPED the video half: ffmpeg is not installed (apt-get install ffmpeg)");
+        return;
+    }
+    // Lossless videos of the same frames embed exactly as the frames do.
+    let mut video_lines = String::new();
+    for (i, line) in lines.iter().enumerate() {
+        let video = format!("{i}.mkv");
+        let status = Command::new("ffmpeg")
+            .args(["-v", "error", "-y", "-framerate", "10", "-i"])
+            .arg(synth.join(format!("frames/{i:05}/%02d.png")))
+            .args(["-c:v", "ffv1", "-pix_fmt", "bgr0"])
+            .arg(synth.join(&video))
+            .status()
+            .unwrap();
+        assert!(status.success());
+        let mut v = line.clone();
+        v.as_object_mut().unwrap().remove("frames");
+        v["video"] = Value::String(video);
+        video_lines.push_str(&format!("{v}\n"));
+    }
+    std::fs::write(&video_manifest, video_lines).unwrap();
+    let (from_frames, from_video) = (dir.path().join("c1"), dir.path().join("c2"));
+    let manifest = synth.join("manifest.jsonl");
+    ok(&[
+        "embed",
+        s(&manifest),
+        "--server",
+        &url,
+        "--out",
+        s(&from_frames),
+    ]);
+    ok(&[
+        "embed",
+        s(&video_manifest),
+        "--server",
+        &url,
+        "--out",
+        s(&from_video),
+    ]);
+    let a = reward_server::roboreward::cache::Cache::open(&from_frames).unwrap();
+    let b = reward_server::roboreward::cache::Cache::open(&from_video).unwrap();
+    for (x, y) in a.trajectories.iter().zip(&b.trajectories) {
+        assert_eq!(x.record.total_frames, 30);
+        assert_eq!(x.record.frame_indices, y.record.frame_indices);
+        for (fx, fy) in x.frames.iter().zip(&y.frames) {
+            assert!(
+                common::max_diff(fx, fy) < 1e-5,
+                "video frames differ from image frames"
+            );
+        }
+    }
+}
