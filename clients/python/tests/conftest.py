@@ -1,6 +1,7 @@
 """Fixtures: the real reward-server on free loopback ports (see helpers.py for which binary).
 
-Tests that read metrics or need special flags start their own server; the rest share one.
+Tests that read metrics or need special flags start their own server; the rest share one (and
+the trajectory tests share one on snake-clip with its reward head).
 """
 
 from __future__ import annotations
@@ -8,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import pytest
-from helpers import start_server
+from helpers import start_head_server, start_server
 from reward_client import RewardClient
 from reward_client.testing import LocalServer
 
@@ -19,6 +20,21 @@ def server() -> Iterator[LocalServer]:
     s = start_server()
     yield s
     s.stop()
+
+
+@pytest.fixture(scope="session")
+def head_server() -> Iterator[LocalServer]:
+    """One snake-clip server with its reward head, shared by the trajectory tests."""
+    s = start_head_server()
+    yield s
+    s.stop()
+
+
+@pytest.fixture()
+def head_client(head_server: LocalServer) -> Iterator[RewardClient]:
+    """A client of the shared snake-clip server with a reward head."""
+    with RewardClient(head_server.address, timeout=60) as c:
+        yield c
 
 
 @pytest.fixture()

@@ -1,7 +1,9 @@
 """Test helpers: the server under test, frames, a minimal PNG encoder, and the server's math.
 
 The binary comes from REWARD_SERVER_BIN (the Makefile passes the debug build) or, failing that,
-target/debug/reward-server, and runs the repository's tiny-clip with one intra-op thread.
+target/debug/reward-server, and runs the repository's tiny-clip with one intra-op thread; the
+trajectory tests run snake-clip with its shipped reward head instead (a head only fits the CLIP it
+was trained on).
 """
 
 from __future__ import annotations
@@ -17,6 +19,11 @@ from reward_client.testing import LocalServer, repo_root
 
 REPO = repo_root(__file__)
 MODEL = REPO / "models" / "tiny-clip"
+SNAKE_MODEL = "models/snake-clip"
+"""The Snake CLIP, relative to the repository root (the server's working directory)."""
+HEAD_NAME = "synth"
+HEAD_PATH = "models/snake-clip/heads/synth/head.safetensors"
+"""snake-clip's shipped trajectory reward head, trained by `reward-head train`."""
 
 
 def server_binary() -> Path:
@@ -34,6 +41,21 @@ def start_server(*args: str, listen: str = "127.0.0.1:0") -> LocalServer:
     return LocalServer(
         server_binary(), MODEL, args=["--threads", "1", *args], listen=listen, cwd=REPO
     ).start()
+
+
+def start_head_server(*args: str) -> LocalServer:
+    """A started LocalServer on snake-clip serving its head as HEAD_NAME, with `args`."""
+    head = ["--head", f"{HEAD_NAME}={HEAD_PATH}"]
+    return LocalServer(
+        server_binary(), SNAKE_MODEL, args=["--threads", "1", *head, *args], cwd=REPO
+    ).start()
+
+
+def snake_frames(color: tuple[int, int, int], n: int = 8) -> np.ndarray:
+    """n identical 64x64 frames of a straight snake of `color` on the Snake world's white."""
+    frame = np.full((64, 64, 3), 255, dtype=np.uint8)
+    frame[28:36, 10:54] = color
+    return np.stack([frame] * n)
 
 
 def frames(n: int, height: int = 64, width: int = 48, seed: int = 0) -> np.ndarray:

@@ -8,7 +8,7 @@ import grpc
 import numpy as np
 import pytest
 from helpers import frames
-from reward_client import InvalidArgument, NotSupportedByServer, Retry, RewardClient, Unavailable
+from reward_client import InvalidArgument, NotFound, Retry, RewardClient, Unavailable
 from reward_client.aio import AsyncRewardClient
 from reward_client.testing import LocalServer, free_port
 
@@ -56,8 +56,8 @@ def test_async_errors_are_typed(server: LocalServer) -> None:
         async with AsyncRewardClient(server.address) as c:
             with pytest.raises(InvalidArgument) as bad:
                 await c.similarity(frames(1), "")
-            with pytest.raises(NotSupportedByServer):
-                await c.score_trajectory([(frames(2), "x")])
+            with pytest.raises(NotFound, match="--head NAME=PATH"):
+                await c.score_trajectory([(frames(2), "x")])  # tiny-clip is served without heads
             return bad.value
 
     error = run(calls())

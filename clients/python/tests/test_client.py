@@ -10,11 +10,10 @@ from reward_client import (
     DeadlineExceeded,
     Embeddings,
     InvalidArgument,
-    NotSupportedByServer,
+    NotFound,
     RewardClient,
     RewardError,
     Similarities,
-    Unimplemented,
 )
 from reward_client.testing import LocalServer
 
@@ -172,13 +171,13 @@ def test_deadline_raises_deadline_exceeded(server: LocalServer) -> None:
     assert isinstance(caught.value, TimeoutError)
 
 
-def test_score_trajectory_is_not_supported_yet(client: RewardClient) -> None:
-    assert not client.supports("ScoreTrajectory")
-    with pytest.raises(NotSupportedByServer) as caught:
+def test_score_trajectory_without_heads_is_not_found(client: RewardClient) -> None:
+    # The shared server runs tiny-clip without --head; test_trajectory.py scores with a real head.
+    assert client.supports("ScoreTrajectory")
+    with pytest.raises(NotFound) as caught:
         client.score_trajectory([(frames(4), "balance the pole")], head="default")
-    assert caught.value.code == grpc.StatusCode.UNIMPLEMENTED
-    assert "ScoreTrajectory" in str(caught.value)
-    assert isinstance(caught.value, Unimplemented)
+    assert caught.value.code == grpc.StatusCode.NOT_FOUND
+    assert "ScoreTrajectory" in str(caught.value) and "--head NAME=PATH" in caught.value.message
 
 
 def test_gzip_compression_gives_the_same_results(server: LocalServer) -> None:

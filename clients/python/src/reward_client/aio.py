@@ -78,9 +78,16 @@ class AsyncRewardClient:
         return messages.parse_similarity(await self._call("Similarity", request))
 
     async def score_trajectory(
-        self, trajectories: Sequence[Trajectory], head: str = "", num_frames: int = 8
+        self, trajectories: Sequence[Trajectory], head: str = "", num_frames: int = 0
     ) -> TrajectoryScores:
-        """Scores (frames, instruction) trajectories with a reward head; NotSupportedByServer today."""
+        """Rewards of (frames, instruction) trajectories from the reward head `head`.
+
+        The server samples `num_frames` frames uniformly from each trajectory (first and last
+        always in; 0 = the head's own number, see `info().heads`), pools their embeddings and
+        feeds them with the instruction's to the head. An empty `head` picks the server's only
+        head. Raises NotFound for a head the server does not serve, InvalidArgument naming the
+        trajectory for bad input, and NotSupportedByServer when the server predates the RPC.
+        """
         request = messages.trajectory_request(trajectories, head, num_frames)
         try:
             return messages.parse_trajectory(await self._call("ScoreTrajectory", request))
@@ -88,7 +95,8 @@ class AsyncRewardClient:
             raise NotSupportedByServer(e.message, rpc="ScoreTrajectory") from e
 
     async def info(self) -> pb.InfoResponse:
-        """What the server runs (model, embedding size, limits, fingerprint)."""
+        """What the server runs: model, embedding size, limits, fingerprint, and `heads`
+        (one `HeadInfo` per reward head: name, num_frames, reward_mean, reward_std, ...)."""
         return await self._call("Info", pb.InfoRequest())
 
     def supports(self, rpc: str) -> bool:

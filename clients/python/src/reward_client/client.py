@@ -77,9 +77,16 @@ class RewardClient:
         return messages.parse_similarity(self._call("Similarity", request))
 
     def score_trajectory(
-        self, trajectories: Sequence[Trajectory], head: str = "", num_frames: int = 8
+        self, trajectories: Sequence[Trajectory], head: str = "", num_frames: int = 0
     ) -> TrajectoryScores:
-        """Scores (frames, instruction) trajectories with a reward head; NotSupportedByServer today."""
+        """Rewards of (frames, instruction) trajectories from the reward head `head`.
+
+        The server samples `num_frames` frames uniformly from each trajectory (first and last
+        always in; 0 = the head's own number, see `info().heads`), pools their embeddings and
+        feeds them with the instruction's to the head. An empty `head` picks the server's only
+        head. Raises NotFound for a head the server does not serve, InvalidArgument naming the
+        trajectory for bad input, and NotSupportedByServer when the server predates the RPC.
+        """
         request = messages.trajectory_request(trajectories, head, num_frames)
         try:
             return messages.parse_trajectory(self._call("ScoreTrajectory", request))
@@ -87,7 +94,8 @@ class RewardClient:
             raise NotSupportedByServer(e.message, rpc="ScoreTrajectory") from e
 
     def info(self) -> pb.InfoResponse:
-        """What the server runs (model, embedding size, limits, fingerprint)."""
+        """What the server runs: model, embedding size, limits, fingerprint, and `heads`
+        (one `HeadInfo` per reward head: name, num_frames, reward_mean, reward_std, ...)."""
         return self._call("Info", pb.InfoRequest())
 
     def supports(self, rpc: str) -> bool:

@@ -33,6 +33,12 @@ class InvalidArgument(RewardError, ValueError):
     default_code = grpc.StatusCode.INVALID_ARGUMENT
 
 
+class NotFound(RewardError, LookupError):
+    """Something the request names does not exist on the server (NOT_FOUND), e.g. a reward head."""
+
+    default_code = grpc.StatusCode.NOT_FOUND
+
+
 class ResourceExhausted(RewardError):
     """A tower's queue is full (RESOURCE_EXHAUSTED); back off before sending more."""
 
@@ -58,7 +64,8 @@ class Unimplemented(RewardError):
 
 
 class NotSupportedByServer(Unimplemented):
-    """The RPC is missing from these stubs or from the server (e.g. ScoreTrajectory today)."""
+    """The server is older than the RPC (it answers UNIMPLEMENTED, e.g. ScoreTrajectory on a
+    server from before reward heads), or these stubs lack it."""
 
 
 class Internal(RewardError):
@@ -77,6 +84,7 @@ _BY_CODE: dict[grpc.StatusCode, type[RewardError]] = {
     cls.default_code: cls
     for cls in (
         InvalidArgument,
+        NotFound,
         ResourceExhausted,
         Unavailable,
         DeadlineExceeded,

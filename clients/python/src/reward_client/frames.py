@@ -27,36 +27,42 @@ def _describe(array: np.ndarray) -> str:
     return f"{array.dtype} array of shape {tuple(array.shape)}"
 
 
-def frame_to_image(frame: Frame, index: int = 0) -> pb.Image:
-    """One frame as an Image message: raw RGB for arrays, `encoded` for bytes."""
+def frame_to_image(frame: Frame, index: int = 0, field: str = "images") -> pb.Image:
+    """One frame as an Image message: raw RGB for arrays, `encoded` for bytes.
+
+    `field` names the request field in errors, e.g. "trajectories[2].frames".
+    """
     if isinstance(frame, (bytes, bytearray, memoryview)):
         if len(frame) == 0:
-            raise InvalidArgument(f"images[{index}]: encoded image is empty")
+            raise InvalidArgument(f"{field}[{index}]: encoded image is empty")
         return pb.Image(encoded=bytes(frame))
     array = np.asarray(frame)
     if array.dtype != np.uint8 or array.ndim != 3 or array.shape[2] != 3:
         raise InvalidArgument(
-            f"images[{index}]: expected a uint8 RGB array of shape (H, W, 3), got {_describe(array)}"
+            f"{field}[{index}]: expected a uint8 RGB array of shape (H, W, 3), got {_describe(array)}"
         )
     height, width, _ = array.shape
     if height == 0 or width == 0:
-        raise InvalidArgument(f"images[{index}]: image is empty ({width}x{height})")
+        raise InvalidArgument(f"{field}[{index}]: image is empty ({width}x{height})")
     rgb = np.ascontiguousarray(array).tobytes()
     return pb.Image(raw=pb.RawImage(width=width, height=height, rgb=rgb))
 
 
-def to_images(frames: Frames | None) -> list[pb.Image]:
-    """Frames as Image messages, in order; None or an empty sequence gives no images."""
+def to_images(frames: Frames | None, field: str = "images") -> list[pb.Image]:
+    """Frames as Image messages, in order; None or an empty sequence gives no images.
+
+    `field` names the request field in errors, e.g. "trajectories[2].frames".
+    """
     if frames is None:
         return []
     if isinstance(frames, np.ndarray):
         if frames.ndim == 3:
-            return [frame_to_image(frames, 0)]
+            return [frame_to_image(frames, 0, field)]
         if frames.ndim == 4:
-            return [frame_to_image(f, i) for i, f in enumerate(frames)]
+            return [frame_to_image(f, i, field) for i, f in enumerate(frames)]
         raise InvalidArgument(
-            f"images: expected a uint8 array of shape (N, H, W, 3) or (H, W, 3), got {_describe(frames)}"
+            f"{field}: expected a uint8 array of shape (N, H, W, 3) or (H, W, 3), got {_describe(frames)}"
         )
     if isinstance(frames, (bytes, bytearray, memoryview)):
-        return [frame_to_image(frames, 0)]
-    return [frame_to_image(f, i) for i, f in enumerate(frames)]
+        return [frame_to_image(frames, 0, field)]
+    return [frame_to_image(f, i, field) for i, f in enumerate(frames)]

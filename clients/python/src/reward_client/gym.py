@@ -6,8 +6,8 @@ R = env_weight * r_env + clip_weight * R_clip, with R_clip the server's reward o
 and 0 on the others (`info` carries the raw similarity). `ClipRewardVec` does the same for a
 vector environment and sends the due frames of all sub-environments in one call, so the server
 runs them as one batch. `TrajectoryReward` buffers an episode's frames and scores the episode
-with a reward head when it ends (the ScoreTrajectory RPC, which the server does not have yet:
-until it does, constructing the wrapper raises NotSupportedByServer).
+with a reward head when it ends (the ScoreTrajectory RPC; the server must be started with
+`--head NAME=PATH`).
 
 Needs `gymnasium` (`pip install "reward-client[gym]"`).
 """
@@ -23,8 +23,7 @@ import numpy as np
 from gymnasium.vector import VectorEnv, VectorWrapper
 
 from .client import RewardClient
-from .errors import NotSupportedByServer
-from .messages import Similarities, Templates
+from .messages import Similarities, Templates, find_head
 from .trajectory import FrameBuffer
 
 
@@ -191,7 +190,19 @@ class ClipRewardVec(VectorWrapper):
 
 
 class TrajectoryReward(gymnasium.Wrapper):
-    """Scores each finished episode with a reward head (ScoreTrajectory) from its buffered frames."""
+    """Scores each finished episode with a reward head (ScoreTrajectory) from its buffered frames.
+
+    On the step that ends an episode the reward becomes
+    env_weight * r_env + trajectory_weight * R_head, with R_head the head's reward on the
+    training scale (or its z-scored output with `normalized=True`); other steps give
+    env_weight * r_env. `info` of the last step carries `trajectory_reward`,
+    `trajectory_reward_normalized` and `trajectory_steps` (the episode indices scored).
+
+    The constructor asks the server (`info()`) for the head: an unknown name raises NotFound, and
+    `num_frames=0` takes the head's own number of frames. The wrapper samples those frames itself
+    (the server's uniform sampling, from bounded memory) and sends just them. A server older than
+    ScoreTrajectory reports no heads, so the constructor raises NotFound there too.
+    """
 
     def __init__(
         self,
@@ -199,7 +210,7 @@ class TrajectoryReward(gymnasium.Wrapper):
         client: RewardClient,
         instruction: str,
         head: str = "",
-        num_frames: int = 8,
+        num_frames: int = 0,
         env_weight: float = 0.0,
         trajectory_weight: float = 1.0,
         normalized: bool = False,
@@ -207,16 +218,14 @@ class TrajectoryReward(gymnasium.Wrapper):
     ) -> None:
         super().__init__(env)
         _require_rgb(env.render_mode, "TrajectoryReward")
-        if not client.supports("ScoreTrajectory"):
-            raise NotSupportedByServer(
-                "TrajectoryReward needs the ScoreTrajectory RPC, which this reward_client's stubs "
-                "(and the server's proto) do not have yet",
-                rpc="ScoreTrajectory",
-            )
+        if num_frames < 0:
+            raise ValueError(f"num_frames must be 0 (the head's own) or more, got {num_frames}")
         self.client = client
         self.instruction = instruction
-        self.head = head
-        self.num_frames = num_frames
+        self.head_info = find_head(client.info(), head)
+        self.head = self.head_info.name
+        # 0 (from the head too) means every frame: the buffer's, exact up to max_buffered_frames.
+        self.num_frames = num_frames or int(self.head_info.num_frames)
         self.env_weight = env_weight
         self.trajectory_weight = trajectory_weight
         self.normalized = normalized
@@ -235,15 +244,20 @@ class TrajectoryReward(gymnasium.Wrapper):
         self.frames.push(_frame(self.env.render()))
         reward = self.env_weight * float(env_reward)
         if terminated or truncated:
-            _, frames = self.frames.select(self.num_frames)
+            if self.num_frames:
+                steps, frames = self.frames.select(self.num_frames)
+            else:
+                steps, frames = self.frames.held()
+            # The frames sent are the sample already, so the server takes each of them once.
             scores = self.client.score_trajectory(
-                [(frames, self.instruction)], head=self.head, num_frames=self.num_frames
+                [(frames, self.instruction)], head=self.head, num_frames=len(frames)
             )
             head_reward = float((scores.normalized if self.normalized else scores.rewards)[0])
             info = dict(info)
             info.update(
                 trajectory_reward=float(scores.rewards[0]),
                 trajectory_reward_normalized=float(scores.normalized[0]),
+                trajectory_steps=steps,
             )
             reward += self.trajectory_weight * head_reward
         return obs, reward, terminated, truncated, info

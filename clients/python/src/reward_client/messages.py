@@ -2,8 +2,7 @@
 
 Both clients differ only in how they wait, so everything about the wire format lives here: the
 proto messages are built from Python arguments, and responses become frozen dataclasses of numpy
-arrays. ScoreTrajectory is built against the contract a later proto revision adds; while the
-shipped stubs lack it, building its request raises NotSupportedByServer.
+arrays.
 """
 
 from __future__ import annotations
@@ -15,7 +14,7 @@ from typing import Any, Union
 import numpy as np
 
 from ._proto import reward_pb2 as pb
-from .errors import InvalidArgument, NotSupportedByServer
+from .errors import InvalidArgument, NotFound
 from .frames import Frames, to_images
 
 TEMPLATE_SETS: dict[str, Any] = {
@@ -29,7 +28,7 @@ Templates = Union[str, Sequence[str], None]
 """None (the server's default: the text verbatim), a TEMPLATE_SETS name, or custom templates."""
 
 Trajectory = tuple[Frames, str]
-"""One trajectory: its frames and its natural-language instruction."""
+"""One trajectory: its frames in time order and its natural-language instruction (verbatim)."""
 
 
 @dataclass(frozen=True)
@@ -50,7 +49,9 @@ class Similarities:
 
 @dataclass(frozen=True)
 class TrajectoryScores:
-    """Per-trajectory head outputs: `rewards` on the training scale and `normalized` (z-scored), (T,)."""
+    """Per-trajectory head outputs, float32 (T,) in request order: `rewards` on the training
+    data's scale and `normalized`, the head's raw z-scored output
+    (rewards = normalized * reward_std + reward_mean, with the head's `HeadInfo`)."""
 
     rewards: np.ndarray
     normalized: np.ndarray
@@ -124,33 +125,47 @@ def parse_similarity(response: pb.SimilarityResponse) -> Similarities:
     )
 
 
-def stubs_have(message: str) -> bool:
-    """Whether the shipped stubs define the proto message `message` (e.g. "ScoreTrajectoryRequest")."""
-    return hasattr(pb, message)
-
-
 def trajectory_request(
-    trajectories: Sequence[Trajectory], head: str = "", num_frames: int = 8
-) -> Any:
-    """A ScoreTrajectoryRequest; raises NotSupportedByServer while the stubs lack the RPC."""
-    if not (stubs_have("ScoreTrajectoryRequest") and stubs_have("Trajectory")):
-        raise NotSupportedByServer(
-            "this reward_client's stubs have no ScoreTrajectory RPC: the server's proto "
-            "(reward.v1) does not define it yet",
-            rpc="ScoreTrajectory",
-        )
-    if num_frames < 1:
-        raise InvalidArgument(f"num_frames must be at least 1, got {num_frames}")
-    # getattr: the names exist only in stubs generated from a proto that has the RPC.
-    request = getattr(pb, "ScoreTrajectoryRequest")(head=head, num_frames=num_frames)
-    for frames, instruction in trajectories:
-        trajectory = getattr(pb, "Trajectory")(frames=to_images(frames), instruction=instruction)
-        request.trajectories.append(trajectory)
+    trajectories: Sequence[Trajectory], head: str = "", num_frames: int = 0
+) -> pb.ScoreTrajectoryRequest:
+    """A ScoreTrajectoryRequest; num_frames 0 lets the server use the head's own number."""
+    if num_frames < 0:
+        raise InvalidArgument(f"num_frames must be 0 (the head's own) or more, got {num_frames}")
+    request = pb.ScoreTrajectoryRequest(head=head, num_frames=int(num_frames))
+    for t, (frames, instruction) in enumerate(trajectories):
+        images = to_images(frames, field=f"trajectories[{t}].frames")
+        request.trajectories.append(pb.Trajectory(frames=images, instruction=instruction))
     return request
 
 
-def parse_trajectory(response: Any) -> TrajectoryScores:
+def parse_trajectory(response: pb.ScoreTrajectoryResponse) -> TrajectoryScores:
     """TrajectoryScores from a ScoreTrajectoryResponse."""
     return TrajectoryScores(
         rewards=_floats(response.rewards), normalized=_floats(response.normalized)
     )
+
+
+def find_head(info: pb.InfoResponse, head: str = "") -> pb.HeadInfo:
+    """The HeadInfo `head` names in `info` (an empty name: the only head), as the server picks it.
+
+    Raises NotFound for a name the server does not serve (or when it serves no heads) and
+    InvalidArgument for an empty name when it serves several.
+    """
+    heads = list(info.heads)
+    names = ", ".join(h.name for h in heads)
+    if not heads:
+        what = f"no head named {head!r}: " if head else ""
+        raise NotFound(
+            f"{what}the server reports no reward heads (start it with --head NAME=PATH; "
+            "a server older than ScoreTrajectory reports none either)"
+        )
+    if not head:
+        if len(heads) > 1:
+            raise InvalidArgument(
+                f"head is empty but the server has several heads; name one of: {names}"
+            )
+        return heads[0]
+    for h in heads:
+        if h.name == head:
+            return h
+    raise NotFound(f"no head named {head!r}; loaded heads: {names}")

@@ -60,13 +60,23 @@ class FrameBuffer:
             held.append(self._latest[0])
         return held
 
-    def select(self, n: int) -> tuple[list[int], list[np.ndarray]]:
-        """The indices and frames nearest to uniform_indices(length, n)."""
+    def _held(self) -> dict[int, np.ndarray]:
         if self.length == 0:
             raise ValueError("no frames buffered")
         held = dict(self._kept)
         assert self._latest is not None
         held[self._latest[0]] = self._latest[1]
+        return held
+
+    def held(self) -> tuple[list[int], list[np.ndarray]]:
+        """The indices and frames of everything held (every frame of episodes up to `capacity`)."""
+        held = self._held()
+        steps = sorted(held)
+        return steps, [held[s] for s in steps]
+
+    def select(self, n: int) -> tuple[list[int], list[np.ndarray]]:
+        """The indices and frames nearest to uniform_indices(length, n)."""
+        held = self._held()
         steps = sorted(held)
         chosen = [
             min(steps, key=lambda s: (abs(s - target), s))

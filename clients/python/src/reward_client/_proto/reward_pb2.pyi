@@ -103,7 +103,7 @@ class TowerInfo(_message.Message):
     def __init__(self, max_batch: _Optional[int] = ..., max_delay_us: _Optional[int] = ..., queue_size: _Optional[int] = ..., onnx_file: _Optional[str] = ...) -> None: ...
 
 class InfoResponse(_message.Message):
-    __slots__ = ("model_path", "embedding_dim", "image_size", "context_length", "vision", "text", "server_version", "quantized", "max_images_per_request", "max_pixels_per_image", "model_fingerprint")
+    __slots__ = ("model_path", "embedding_dim", "image_size", "context_length", "vision", "text", "server_version", "quantized", "max_images_per_request", "max_pixels_per_image", "model_fingerprint", "heads")
     MODEL_PATH_FIELD_NUMBER: _ClassVar[int]
     EMBEDDING_DIM_FIELD_NUMBER: _ClassVar[int]
     IMAGE_SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -115,6 +115,7 @@ class InfoResponse(_message.Message):
     MAX_IMAGES_PER_REQUEST_FIELD_NUMBER: _ClassVar[int]
     MAX_PIXELS_PER_IMAGE_FIELD_NUMBER: _ClassVar[int]
     MODEL_FINGERPRINT_FIELD_NUMBER: _ClassVar[int]
+    HEADS_FIELD_NUMBER: _ClassVar[int]
     model_path: str
     embedding_dim: int
     image_size: int
@@ -126,4 +127,53 @@ class InfoResponse(_message.Message):
     max_images_per_request: int
     max_pixels_per_image: int
     model_fingerprint: str
-    def __init__(self, model_path: _Optional[str] = ..., embedding_dim: _Optional[int] = ..., image_size: _Optional[int] = ..., context_length: _Optional[int] = ..., vision: _Optional[_Union[TowerInfo, _Mapping]] = ..., text: _Optional[_Union[TowerInfo, _Mapping]] = ..., server_version: _Optional[str] = ..., quantized: _Optional[bool] = ..., max_images_per_request: _Optional[int] = ..., max_pixels_per_image: _Optional[int] = ..., model_fingerprint: _Optional[str] = ...) -> None: ...
+    heads: _containers.RepeatedCompositeFieldContainer[HeadInfo]
+    def __init__(self, model_path: _Optional[str] = ..., embedding_dim: _Optional[int] = ..., image_size: _Optional[int] = ..., context_length: _Optional[int] = ..., vision: _Optional[_Union[TowerInfo, _Mapping]] = ..., text: _Optional[_Union[TowerInfo, _Mapping]] = ..., server_version: _Optional[str] = ..., quantized: _Optional[bool] = ..., max_images_per_request: _Optional[int] = ..., max_pixels_per_image: _Optional[int] = ..., model_fingerprint: _Optional[str] = ..., heads: _Optional[_Iterable[_Union[HeadInfo, _Mapping]]] = ...) -> None: ...
+
+class HeadInfo(_message.Message):
+    __slots__ = ("name", "path", "num_frames", "pooling", "reward_mean", "reward_std", "hidden", "sha256", "clip_fingerprint")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    PATH_FIELD_NUMBER: _ClassVar[int]
+    NUM_FRAMES_FIELD_NUMBER: _ClassVar[int]
+    POOLING_FIELD_NUMBER: _ClassVar[int]
+    REWARD_MEAN_FIELD_NUMBER: _ClassVar[int]
+    REWARD_STD_FIELD_NUMBER: _ClassVar[int]
+    HIDDEN_FIELD_NUMBER: _ClassVar[int]
+    SHA256_FIELD_NUMBER: _ClassVar[int]
+    CLIP_FINGERPRINT_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    path: str
+    num_frames: int
+    pooling: str
+    reward_mean: float
+    reward_std: float
+    hidden: int
+    sha256: str
+    clip_fingerprint: str
+    def __init__(self, name: _Optional[str] = ..., path: _Optional[str] = ..., num_frames: _Optional[int] = ..., pooling: _Optional[str] = ..., reward_mean: _Optional[float] = ..., reward_std: _Optional[float] = ..., hidden: _Optional[int] = ..., sha256: _Optional[str] = ..., clip_fingerprint: _Optional[str] = ...) -> None: ...
+
+class Trajectory(_message.Message):
+    __slots__ = ("frames", "instruction")
+    FRAMES_FIELD_NUMBER: _ClassVar[int]
+    INSTRUCTION_FIELD_NUMBER: _ClassVar[int]
+    frames: _containers.RepeatedCompositeFieldContainer[Image]
+    instruction: str
+    def __init__(self, frames: _Optional[_Iterable[_Union[Image, _Mapping]]] = ..., instruction: _Optional[str] = ...) -> None: ...
+
+class ScoreTrajectoryRequest(_message.Message):
+    __slots__ = ("trajectories", "head", "num_frames")
+    TRAJECTORIES_FIELD_NUMBER: _ClassVar[int]
+    HEAD_FIELD_NUMBER: _ClassVar[int]
+    NUM_FRAMES_FIELD_NUMBER: _ClassVar[int]
+    trajectories: _containers.RepeatedCompositeFieldContainer[Trajectory]
+    head: str
+    num_frames: int
+    def __init__(self, trajectories: _Optional[_Iterable[_Union[Trajectory, _Mapping]]] = ..., head: _Optional[str] = ..., num_frames: _Optional[int] = ...) -> None: ...
+
+class ScoreTrajectoryResponse(_message.Message):
+    __slots__ = ("rewards", "normalized")
+    REWARDS_FIELD_NUMBER: _ClassVar[int]
+    NORMALIZED_FIELD_NUMBER: _ClassVar[int]
+    rewards: _containers.RepeatedScalarFieldContainer[float]
+    normalized: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, rewards: _Optional[_Iterable[float]] = ..., normalized: _Optional[_Iterable[float]] = ...) -> None: ...

@@ -49,6 +49,11 @@ class RewardServiceStub:
                 request_serializer=reward_dot_v1_dot_reward__pb2.InfoRequest.SerializeToString,
                 response_deserializer=reward_dot_v1_dot_reward__pb2.InfoResponse.FromString,
                 _registered_method=True)
+        self.ScoreTrajectory = channel.unary_unary(
+                '/reward.v1.RewardService/ScoreTrajectory',
+                request_serializer=reward_dot_v1_dot_reward__pb2.ScoreTrajectoryRequest.SerializeToString,
+                response_deserializer=reward_dot_v1_dot_reward__pb2.ScoreTrajectoryResponse.FromString,
+                _registered_method=True)
 
 
 class RewardServiceServicer:
@@ -75,6 +80,14 @@ class RewardServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def ScoreTrajectory(self, request, context):
+        """Rewards of whole trajectories from a trained reward head (the RoboReward recipe): frames are
+        sampled and embedded, pooled, joined with the instruction's embedding and fed to the head.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_RewardServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -92,6 +105,11 @@ def add_RewardServiceServicer_to_server(servicer, server):
                     servicer.Info,
                     request_deserializer=reward_dot_v1_dot_reward__pb2.InfoRequest.FromString,
                     response_serializer=reward_dot_v1_dot_reward__pb2.InfoResponse.SerializeToString,
+            ),
+            'ScoreTrajectory': grpc.unary_unary_rpc_method_handler(
+                    servicer.ScoreTrajectory,
+                    request_deserializer=reward_dot_v1_dot_reward__pb2.ScoreTrajectoryRequest.FromString,
+                    response_serializer=reward_dot_v1_dot_reward__pb2.ScoreTrajectoryResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -175,6 +193,33 @@ class RewardService:
             '/reward.v1.RewardService/Info',
             reward_dot_v1_dot_reward__pb2.InfoRequest.SerializeToString,
             reward_dot_v1_dot_reward__pb2.InfoResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ScoreTrajectory(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/reward.v1.RewardService/ScoreTrajectory',
+            reward_dot_v1_dot_reward__pb2.ScoreTrajectoryRequest.SerializeToString,
+            reward_dot_v1_dot_reward__pb2.ScoreTrajectoryResponse.FromString,
             options,
             channel_credentials,
             insecure,
