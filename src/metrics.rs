@@ -88,6 +88,10 @@ fn describe() {
         "reward_jobs_dropped_total",
         "queued jobs skipped because their caller went away"
     );
+    describe_counter!(
+        "reward_head_reloads_total",
+        "changed reward-head files swapped in (ok) or refused (error) by head"
+    );
 }
 
 /// Binds `addr` for `/metrics`; returns the listener and the address actually bound.

@@ -45,8 +45,9 @@ pub struct EmbedArgs {
     /// Images per Embed request (at most the server's limit)
     #[arg(long, default_value_t = 64)]
     batch: usize,
-    /// Embed requests in flight at once
-    #[arg(long, default_value_t = 4)]
+    /// Embed requests in flight at once (8 keeps a 2-core server's batcher full while the
+    /// client reads the next frames)
+    #[arg(long, default_value_t = 8)]
     concurrency: usize,
 }
 

@@ -8,7 +8,7 @@ use anyhow::{Context, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use reward_server::head::RewardHead;
-use reward_server::roboreward::cache::{Cache, CachedTrajectory};
+use reward_server::roboreward::cache::{Cache, CachedTrajectory, frames_to_embed};
 use reward_server::roboreward::evaluate::{Metrics, Prediction, evaluate, split};
 use reward_server::roboreward::stats::mean_and_spread;
 use reward_server::roboreward::train::{EpochLoss, TrainConfig, Trained, train as fit};
@@ -375,6 +375,7 @@ struct AblationRow {
     zero_shot_pearson: (f64, f64),
     train_seconds: (f64, f64),
     test_trajectories: usize,
+    images_to_embed: usize,
 }
 
 /// Runs `ablate`.
@@ -430,6 +431,11 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
             zero_shot_pearson: stat(&|m| m.zero_shot_pearson.unwrap_or(f64::NAN)),
             train_seconds: mean_and_spread(&seconds),
             test_trajectories: test_n,
+            images_to_embed: cache
+                .trajectories
+                .iter()
+                .map(|t| frames_to_embed(t.record.total_frames, n).len())
+                .sum(),
         });
     }
     bar.finish_and_clear();
@@ -438,8 +444,8 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
     let mut md = format!(
         "Held-out figures ({} test trajectories), mean ± standard deviation over seeds {:?}; \
          {} epochs, batch {}, lr {}.\n\n\
-         | frames | Pearson r | MSE (z-scored) | RMSE | AUROC (success) | zero-shot CLIP r | training time (s) |\n\
-         |---|---|---|---|---|---|---|\n",
+         | frames | Pearson r | MSE (z-scored) | RMSE | AUROC (success) | zero-shot CLIP r | training time (s) | images to embed |\n\
+         |---|---|---|---|---|---|---|---|\n",
         rows.first().map_or(0, |r| r.test_trajectories),
         args.seeds,
         args.fit.epochs,
@@ -448,14 +454,15 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
     );
     for r in &rows {
         md.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} | {} |\n",
             r.frames,
             pm(r.pearson),
             pm(r.mse_normalized),
             pm(r.rmse),
             r.auroc.map_or("-".into(), pm),
             pm(r.zero_shot_pearson),
-            pm_time(r.train_seconds)
+            pm_time(r.train_seconds),
+            r.images_to_embed
         ));
     }
     print!("{md}");
