@@ -394,3 +394,65 @@ async fn each_study_prompt_prefers_its_picture_to_random_ones() {
         "matching picture not above the bar: {misses:?}"
     );
 }
+
+/// `snake-ppo` names the final colours of its roll-outs: in the training summary (the prompt
+/// names red) and in `eval`, for the prompt's colour or one asked for.
+#[tokio::test]
+async fn snake_ppo_reports_the_colour_check() {
+    use std::process::Command;
+    let (server, _client) = start().await;
+    let out = tempfile::tempdir().unwrap();
+    let address = format!("http://{}", server.addr);
+    let status = Command::new(env!("CARGO_BIN_EXE_snake-ppo"))
+        .args(["--server", &address, "--steps", "960", "--quiet"])
+        .args(["--prompt", "a red snake", "--out"])
+        .arg(out.path())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.path().join("summary.json")).unwrap())
+            .unwrap();
+    let check = &summary["color_check"];
+    assert_eq!(check["color"], "red", "{summary}");
+    assert_eq!(check["rollouts"], 50, "{summary}");
+    let parts: Vec<u64> = check["matching_parts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect();
+    assert_eq!(parts.len(), 50);
+    assert!(parts.iter().all(|&p| p <= 5));
+    let share = parts.iter().filter(|&&p| p >= 3).count() as f64 / 50.0;
+    assert!((check["share"].as_f64().unwrap() - share).abs() < 1e-9);
+    let grid = image::open(out.path().join("final_frames.png")).unwrap();
+    assert!(grid.width() > 10 * 128 && grid.height() > 5 * 128);
+
+    let policy = out.path().join("policy.safetensors");
+    let eval = |extra: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_snake-ppo"))
+            .args(["eval", "--server", &address, "--prompt", "a red snake"])
+            .arg("--policy")
+            .arg(&policy)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8(o.stdout).unwrap()
+    };
+    // The same 50 roll-outs as the summary's check give the same share.
+    let text = eval(&["--rollouts", "50"]);
+    assert!(
+        text.contains(&format!(
+            "colour check: {:.1}% of 50 roll-outs end mostly red",
+            100.0 * share
+        )),
+        "{text}"
+    );
+    let frames = out.path().join("eval_frames.png");
+    let text = eval(&["--color-check", "blue", "--frames", frames.to_str().unwrap()]);
+    assert!(text.contains("of 3 roll-outs end mostly blue"), "{text}");
+    assert!(frames.is_file());
+    assert!(!eval(&["--color-check", "none"]).contains("colour check"));
+}

@@ -380,6 +380,58 @@ fn box_blur(rgb: &[u8], size: usize) -> Vec<u8> {
     out
 }
 
+/// The palette colour nearest to `rgb` (Euclidean distance in RGB): how captions would name it.
+pub fn color_name(rgb: [f32; 3]) -> &'static str {
+    let d = |c: &[f32; 3]| -> f32 { c.iter().zip(&rgb).map(|(a, b)| (a - b) * (a - b)).sum() };
+    COLORS
+        .iter()
+        .min_by(|a, b| d(&a.1).total_cmp(&d(&b.1)))
+        .expect("a palette")
+        .0
+}
+
+/// The colour names of a robot's body: the Snake's five segments, or the Octopus's four arms (its
+/// hull is always red).
+pub fn body_color_names(robot: Robot, parts: &[Part]) -> Vec<&'static str> {
+    let skip = usize::from(robot == Robot::Octopus);
+    parts
+        .iter()
+        .skip(skip)
+        .map(|p| color_name(p.color))
+        .collect()
+}
+
+/// Whether more than half of `names` are `color` (3 of 5 Snake segments, 3 of 4 Octopus arms).
+pub fn mostly(names: &[&str], color: &str) -> bool {
+    2 * names.iter().filter(|n| **n == color).count() > names.len()
+}
+
+/// The share (0 to 1) of `bodies` (one list of colour names per roll-out) that are mostly `color`.
+pub fn share_mostly(bodies: &[Vec<&str>], color: &str) -> f64 {
+    if bodies.is_empty() {
+        return 0.0;
+    }
+    bodies.iter().filter(|b| mostly(b, color)).count() as f64 / bodies.len() as f64
+}
+
+/// The one palette colour `prompt` names ("a red snake" is red), or `None` when it names none or
+/// several.
+pub fn prompt_color(prompt: &str) -> Option<&'static str> {
+    let mut found: Option<&'static str> = None;
+    for word in prompt
+        .split(|c: char| !c.is_alphanumeric())
+        .map(str::to_lowercase)
+    {
+        if let Some(c) = COLORS.iter().find(|c| c.0 == word) {
+            if found.is_some_and(|f| f != c.0) {
+                return None;
+            }
+            found = Some(c.0);
+        }
+    }
+    found
+}
+
 /// Keeps every sample inside the camera's view (used by tests and as a sanity check).
 pub fn in_view(parts: &[Part]) -> bool {
     parts.iter().all(|p| p.x.abs() < ARENA && p.y.abs() < ARENA)
@@ -433,6 +485,79 @@ mod tests {
         ] {
             assert!(seen.contains(p), "no sample is captioned {p:?}");
         }
+    }
+
+    #[test]
+    fn colours_are_named_by_the_nearest_palette_entry() {
+        for (name, rgb) in COLORS {
+            assert_eq!(color_name(rgb), name);
+            // The dataset's colour noise (up to 18 per channel) keeps the name.
+            assert_eq!(color_name(rgb.map(|v| (v + 17.0).min(255.0))), name);
+            assert_eq!(color_name(rgb.map(|v| (v - 17.0).max(0.0))), name);
+        }
+        assert_eq!(color_name([255.0, 0.0, 0.0]), "red");
+        assert_eq!(color_name([0.0, 0.0, 255.0]), "blue");
+        assert_eq!(color_name([0.0, 0.0, 0.0]), "black");
+        assert_eq!(color_name([0.0, 255.0, 0.0]), "green");
+    }
+
+    #[test]
+    fn most_of_a_body_and_the_share_of_roll_outs() {
+        assert!(mostly(&["red", "red", "red", "blue", "green"], "red"));
+        assert!(!mostly(&["red", "red", "blue", "blue", "green"], "red"));
+        // Octopus arms: 3 of 4 is most, 2 of 4 is not.
+        assert!(mostly(&["blue", "blue", "red", "blue"], "blue"));
+        assert!(!mostly(&["blue", "blue", "red", "red"], "blue"));
+        let bodies = vec![
+            vec!["red"; 5],
+            vec!["red", "red", "red", "pink", "pink"],
+            vec!["red", "red", "pink", "pink", "pink"],
+            vec!["blue"; 5],
+        ];
+        assert_eq!(share_mostly(&bodies, "red"), 0.5);
+        assert_eq!(share_mostly(&bodies, "blue"), 0.25);
+        assert_eq!(share_mostly(&bodies, "green"), 0.0);
+        assert_eq!(share_mostly(&[], "red"), 0.0);
+    }
+
+    #[test]
+    fn body_colours_skip_the_octopus_hull() {
+        let part = |color| Part {
+            x: 0.0,
+            y: 0.0,
+            angle: 0.0,
+            length: 1.0,
+            width: 0.3,
+            color,
+        };
+        let blue = rgb("blue");
+        let parts = [
+            part(HULL_COLOR),
+            part(blue),
+            part(blue),
+            part(blue),
+            part(blue),
+        ];
+        assert_eq!(body_color_names(Robot::Octopus, &parts), vec!["blue"; 4]);
+        assert_eq!(
+            body_color_names(Robot::Snake, &parts),
+            vec!["red", "blue", "blue", "blue", "blue"]
+        );
+    }
+
+    #[test]
+    fn a_prompt_names_at_most_one_colour() {
+        assert_eq!(prompt_color("a red snake"), Some("red"));
+        assert_eq!(
+            prompt_color("a blue snake curled into a circle"),
+            Some("blue")
+        );
+        assert_eq!(prompt_color("A Green L."), Some("green"));
+        assert_eq!(prompt_color("a red and red snake"), Some("red"));
+        assert_eq!(prompt_color("a red and blue snake"), None);
+        assert_eq!(prompt_color("a rainbow"), None);
+        assert_eq!(prompt_color("a vertical line"), None);
+        assert_eq!(prompt_color("a reddish snake"), None);
     }
 
     #[test]

@@ -115,6 +115,11 @@ impl SnakeEnv {
         &self.world
     }
 
+    /// The world, to act on it directly (an evaluation's last step, without the episode's reset).
+    pub fn world_mut(&mut self) -> &mut World {
+        &mut self.world
+    }
+
     /// Renders the current frame.
     pub fn render(&mut self) -> Vec<u8> {
         self.renderer.render(&self.world.parts())

@@ -116,6 +116,92 @@ pub fn plot_curves(
         .map_err(|e| PlotError(e.to_string()))
 }
 
+/// Gap between grid cells, pixels.
+const GAP: u32 = 8;
+
+/// Draws square RGB frames (`frame_size` pixels a side, scaled up `scale` times, nearest
+/// neighbour) in a grid with a title and row and column labels, into a PNG at `path`.
+/// `cells[r][c]` is the frame of row `r`, column `c`; `None` leaves a cell blank.
+pub fn frame_grid(
+    path: &Path,
+    title: &str,
+    row_labels: &[String],
+    col_labels: &[String],
+    cells: &[Vec<Option<Vec<u8>>>],
+    frame_size: u32,
+    scale: u32,
+) -> Result<(), PlotError> {
+    register_fonts();
+    let rows = cells.len() as u32;
+    let cols = cells.iter().map(Vec::len).max().unwrap_or(0) as u32;
+    if rows == 0 || cols == 0 {
+        return Err(PlotError("no frames to draw".into()));
+    }
+    let cell = frame_size * scale;
+    let left = if row_labels.iter().any(|l| !l.is_empty()) {
+        170
+    } else {
+        GAP
+    };
+    let top = 34 + if col_labels.is_empty() { 0 } else { 22 };
+    let (width, height) = (left + cols * (cell + GAP), top + rows * (cell + GAP));
+    let mut buffer = vec![255u8; (width * height * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buffer, (width, height)).into_drawing_area();
+        let e = |e: &dyn std::fmt::Display| PlotError(e.to_string());
+        let font = |size| ("sans-serif", size).into_font().color(&BLACK);
+        root.draw(&Text::new(title.to_string(), (GAP as i32, 8), font(20)))
+            .map_err(|x| e(&x))?;
+        for (c, label) in col_labels.iter().enumerate() {
+            let x = (left + c as u32 * (cell + GAP)) as i32;
+            root.draw(&Text::new(label.clone(), (x, 36), font(15)))
+                .map_err(|x| e(&x))?;
+        }
+        for (r, label) in row_labels.iter().enumerate() {
+            let y = (top + r as u32 * (cell + GAP) + cell / 2) as i32 - 8;
+            root.draw(&Text::new(label.clone(), (GAP as i32, y), font(15)))
+                .map_err(|x| e(&x))?;
+        }
+        root.present().map_err(|x| e(&x))?;
+    }
+    for (r, row) in cells.iter().enumerate() {
+        for (c, frame) in row.iter().enumerate() {
+            let (x0, y0) = (
+                left + c as u32 * (cell + GAP),
+                top + r as u32 * (cell + GAP),
+            );
+            // A light grey outline, in the gap around the cell, so white frames stand out.
+            for i in 0..=cell + 1 {
+                for (x, y) in [
+                    (x0 - 1 + i, y0 - 1),
+                    (x0 - 1 + i, y0 + cell),
+                    (x0 - 1, y0 - 1 + i),
+                    (x0 + cell, y0 - 1 + i),
+                ] {
+                    let dst = ((y * width + x) * 3) as usize;
+                    buffer[dst..dst + 3].copy_from_slice(&[200, 200, 200]);
+                }
+            }
+            let Some(frame) = frame else { continue };
+            if frame.len() != (frame_size * frame_size * 3) as usize {
+                return Err(PlotError(format!(
+                    "frame ({r}, {c}) has {} bytes, not {frame_size}x{frame_size}x3",
+                    frame.len()
+                )));
+            }
+            for y in 0..cell {
+                for x in 0..cell {
+                    let src = (((y / scale) * frame_size + x / scale) * 3) as usize;
+                    let dst = (((y0 + y) * width + x0 + x) * 3) as usize;
+                    buffer[dst..dst + 3].copy_from_slice(&frame[src..src + 3]);
+                }
+            }
+        }
+    }
+    image::save_buffer(path, &buffer, width, height, image::ExtendedColorType::Rgb8)
+        .map_err(|e| PlotError(e.to_string()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -143,5 +229,33 @@ mod tests {
             "the plot is blank"
         );
         assert!(plot_curves(&path, "t", "x", "y", &[]).is_err());
+    }
+    #[test]
+    fn a_frame_grid_places_each_frame_in_its_cell() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("grid.png");
+        let red = [200u8, 10, 10].repeat(4 * 4);
+        let blue = [10u8, 10, 200].repeat(4 * 4);
+        let cells = vec![
+            vec![Some(red.clone()), Some(blue.clone())],
+            vec![None, Some(red.clone())],
+        ];
+        let rows = vec!["row a".to_string(), "row b".to_string()];
+        let cols = vec!["first".to_string(), "second".to_string()];
+        frame_grid(&path, "grid", &rows, &cols, &cells, 4, 10).unwrap();
+        let img = image::open(&path).unwrap().into_rgb8();
+        let (left, top, cell) = (170, 56, 40 + GAP);
+        assert_eq!(img.dimensions(), (left + 2 * cell, top + 2 * cell));
+        assert_eq!(img.get_pixel(left + 20, top + 20).0, [200, 10, 10]);
+        assert_eq!(img.get_pixel(left + cell + 39, top + 39).0, [10, 10, 200]);
+        assert_eq!(img.get_pixel(left + 20, top + cell + 20).0, [255, 255, 255]);
+        assert_eq!(
+            img.get_pixel(left + cell + 5, top + cell + 5).0,
+            [200, 10, 10]
+        );
+        // Labels are drawn: some dark pixels left of the frames.
+        assert!((0..left).any(|x| (0..top + 2 * cell).any(|y| img.get_pixel(x, y).0[0] < 100)));
+        assert!(frame_grid(&path, "t", &[], &[], &[], 4, 1).is_err());
+        assert!(frame_grid(&path, "t", &[], &[], &[vec![Some(vec![0; 5])]], 4, 1).is_err());
     }
 }

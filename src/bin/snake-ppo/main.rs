@@ -21,7 +21,7 @@ struct Cli {
 enum Command {
     /// Train a policy (the default).
     Train(TrainArgs),
-    /// Deterministic 30-step roll-outs of a saved policy, mean reward over three seeds.
+    /// Deterministic 30-step roll-outs of a saved policy: mean reward, and a colour check.
     Eval(EvalArgs),
     /// Write captioned pictures of the Snake world (images/*.png + captions.jsonl) for training a CLIP.
     Dataset(DatasetArgs),
@@ -130,6 +130,16 @@ pub struct EvalArgs {
     /// Seeds of the roll-outs.
     #[arg(long, value_delimiter = ',', default_value = "101,102,103")]
     seeds: Vec<u64>,
+    /// Make this many roll-outs instead, on the training summary's colour-check seeds (1001, 1002, ...).
+    #[arg(long)]
+    rollouts: Option<u64>,
+    /// Report the share of roll-outs whose final body is mostly this colour (one of the 8 colour
+    /// names; by default the colour the prompt names, if any; `none` turns it off).
+    #[arg(long, alias = "colour-check")]
+    color_check: Option<String>,
+    /// Write the roll-outs' final frames as a PNG grid here.
+    #[arg(long)]
+    frames: Option<PathBuf>,
 }
 
 /// Settings of the dataset generator.
@@ -164,9 +174,14 @@ pub struct TableArgs {
     /// Reference images per prompt for the pixel-loss row: DIR/<prompt with spaces as _>/*.png.
     #[arg(long)]
     references: Option<PathBuf>,
-    /// Output directory (one sub-directory per run, table.md and table.json at the top).
+    /// Output directory (one sub-directory per run; table.md, table.json and final_frames.png at
+    /// the top).
     #[arg(long, default_value = "runs/table1")]
     out: PathBuf,
+    /// Reuse runs that already finished under --out (a policy and its summary.json) instead of
+    /// training them again; they are still evaluated.
+    #[arg(long)]
+    resume: bool,
 }
 
 fn main() -> anyhow::Result<()> {

@@ -7,11 +7,12 @@ use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use reward_server::proto::TemplateSet;
 use reward_server::snake::clip_env::{CallStats, ClipVecEnv, RewardSource, load_references};
-use reward_server::snake::env::{ACTION_DIM, EPISODE_STEPS, OBS_DIM, SnakeEnv};
-use reward_server::snake::plot::{Curve, plot_curves};
+use reward_server::snake::dataset::{body_color_names, prompt_color, share_mostly};
+use reward_server::snake::env::{ACTION_DIM, EPISODE_STEPS, OBS_DIM, SnakeEnv, split_action};
+use reward_server::snake::plot::{Curve, frame_grid, plot_curves};
 use reward_server::snake::ppo::{Agent, PpoConfig, train as ppo_train};
 use reward_server::snake::render::{FRAME_SIZE, save_png};
-use reward_server::snake::world::Robot;
+use reward_server::snake::world::{PARTS, Part, Robot};
 use serde::{Deserialize, Serialize};
 
 use crate::{DatasetArgs, EvalArgs, RewardKind, TableArgs, TrainArgs};
@@ -44,6 +45,95 @@ pub struct Summary {
     frames_scored: u64,
     frames_per_call: f64,
     seconds: f64,
+    /// The colour check of the trained policy, when the prompt names one colour.
+    #[serde(default)]
+    color_check: Option<ColorCheck>,
+}
+
+/// Roll-outs of the colour check (seeds `CHECK_SEED_BASE + 1 ..= CHECK_SEED_BASE + n`).
+pub const CHECK_ROLLOUTS: u64 = 50;
+/// The colour check's seeds start after this.
+pub const CHECK_SEED_BASE: u64 = 1000;
+
+/// Whether deterministic roll-outs end mostly in the prompt's colour.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ColorCheck {
+    /// The colour looked for.
+    color: String,
+    /// Roll-outs made.
+    rollouts: usize,
+    /// Share of roll-outs whose final body is mostly `color` (3 of 5 segments, 3 of 4 arms).
+    share: f64,
+    /// Per roll-out: how many body parts end `color`.
+    matching_parts: Vec<usize>,
+}
+
+/// The seeds of `n` colour-check roll-outs.
+pub fn check_seeds(n: u64) -> Vec<u64> {
+    (CHECK_SEED_BASE + 1..=CHECK_SEED_BASE + n).collect()
+}
+
+/// A deterministic 30-step roll-out: the frame after every step, and the final parts.
+///
+/// The last step is applied to the world directly: `SnakeEnv::step` would reset the world after
+/// the episode's last step, and the last frame must show where the episode ended.
+fn rollout(
+    agent: &Agent,
+    robot: Robot,
+    n_eval: usize,
+    seed: u64,
+) -> anyhow::Result<(Vec<Vec<u8>>, [Part; PARTS])> {
+    let mut env = SnakeEnv::new(robot, n_eval, seed);
+    let mut frames = Vec::with_capacity(EPISODE_STEPS);
+    for t in 0..EPISODE_STEPS {
+        let action = agent.mean_actions(&env.obs())?;
+        if t + 1 < EPISODE_STEPS {
+            env.step(&action);
+        } else {
+            let (speeds, deltas) = split_action(&action);
+            env.world_mut().step(&speeds, &deltas);
+        }
+        frames.push(env.render());
+    }
+    Ok((frames, env.world().parts()))
+}
+
+/// The colour check over `seeds`: the share of roll-outs that end mostly `color`, and their final
+/// frames.
+fn color_check(
+    agent: &Agent,
+    robot: Robot,
+    n_eval: usize,
+    color: &str,
+    seeds: &[u64],
+) -> anyhow::Result<(ColorCheck, Vec<Vec<u8>>)> {
+    let mut bodies = Vec::new();
+    let mut finals = Vec::new();
+    for &seed in seeds {
+        let (frames, parts) = rollout(agent, robot, n_eval, seed)?;
+        bodies.push(body_color_names(robot, &parts));
+        finals.push(frames.last().cloned().expect("a 30-step roll-out"));
+    }
+    let check = ColorCheck {
+        color: color.to_string(),
+        rollouts: seeds.len(),
+        share: share_mostly(&bodies, color),
+        matching_parts: bodies
+            .iter()
+            .map(|b| b.iter().filter(|n| **n == color).count())
+            .collect(),
+    };
+    Ok((check, finals))
+}
+
+/// Writes final frames as a grid of up to 10 columns, scaled up 2 times.
+fn save_frames(path: &Path, title: &str, frames: Vec<Vec<u8>>) -> anyhow::Result<()> {
+    let cells: Vec<Vec<Option<Vec<u8>>>> = frames
+        .chunks(10)
+        .map(|row| row.iter().cloned().map(Some).collect())
+        .collect();
+    frame_grid(path, title, &[], &[], &cells, FRAME_SIZE, 2)?;
+    Ok(())
 }
 
 fn mean(v: &[f32]) -> f32 {
@@ -146,6 +236,30 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
     if let Some((_, best)) = env.best() {
         save_png(&args.out.join("best_frame.png"), FRAME_SIZE, best)?;
     }
+    // The colour check: deterministic roll-outs of the trained policy, named client-side.
+    let color_check = match prompt_color(&args.prompt) {
+        Some(color) => {
+            let (check, finals) = color_check(
+                &agent,
+                args.robot,
+                args.n_eval,
+                color,
+                &check_seeds(CHECK_ROLLOUTS),
+            )?;
+            save_frames(
+                &args.out.join("final_frames.png"),
+                &format!(
+                    "\"{}\": final frames of {} roll-outs, {:.0}% mostly {color}",
+                    args.prompt,
+                    check.rollouts,
+                    100.0 * check.share
+                ),
+                finals,
+            )?;
+            Some(check)
+        }
+        None => None,
+    };
     let returns: Vec<f32> = episodes.iter().map(|e| e.episode_return).collect();
     let tenth = (returns.len() / 10).max(1);
     let CallStats { calls, frames } = env.stats();
@@ -170,6 +284,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
             frames as f64 / calls as f64
         },
         seconds,
+        color_check,
     };
     std::fs::write(
         args.out.join("summary.json"),
@@ -186,30 +301,35 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
         "  learning curve: {}",
         args.out.join("learning_curve.png").display()
     );
+    if let Some(c) = &summary.color_check {
+        println!(
+            "  colour check: {:.0}% of {} roll-outs end mostly {} (final frames: {})",
+            100.0 * c.share,
+            c.rollouts,
+            c.color,
+            args.out.join("final_frames.png").display()
+        );
+    }
     Ok(summary)
 }
 
-/// Mean scaled CLIP reward of every frame of deterministic 30-step roll-outs, one per seed.
-fn rollout_rewards(
+/// Mean scaled CLIP reward of every frame of deterministic 30-step roll-outs, one per seed, and
+/// the final frame of each roll-out.
+fn rollouts_scored(
     agent: &Agent,
     robot: Robot,
     n_eval: usize,
     scorer: &mut ClipVecEnv,
     seeds: &[u64],
-) -> anyhow::Result<Vec<f32>> {
-    let mut out = Vec::new();
+) -> anyhow::Result<(Vec<f32>, Vec<Vec<u8>>)> {
+    let (mut rewards, mut finals) = (Vec::new(), Vec::new());
     for &seed in seeds {
-        let mut env = SnakeEnv::new(robot, n_eval, seed);
-        let mut frames = Vec::with_capacity(EPISODE_STEPS);
-        for _ in 0..EPISODE_STEPS {
-            let action = agent.mean_actions(&env.obs())?;
-            env.step(&action);
-            frames.push(env.render());
-        }
-        let (rewards, _) = scorer.score(frames)?;
-        out.push(mean(&rewards));
+        let (frames, _) = rollout(agent, robot, n_eval, seed)?;
+        finals.push(frames.last().cloned().expect("a 30-step roll-out"));
+        let (r, _) = scorer.score(frames)?;
+        rewards.push(mean(&r));
     }
-    Ok(out)
+    Ok((rewards, finals))
 }
 
 fn load_agent(path: &Path) -> anyhow::Result<Agent> {
@@ -233,16 +353,58 @@ fn scorer(server: &str, prompt: &str, templates: TemplateSet) -> anyhow::Result<
 pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let agent = load_agent(&args.policy)?;
     let n_eval = summary_of(&args.policy).map_or(5, |s| s.n_eval);
+    let seeds = match args.rollouts {
+        Some(n) => check_seeds(n),
+        None => args.seeds.clone(),
+    };
+    if seeds.is_empty() {
+        bail!("no roll-outs: --seeds is empty or --rollouts is 0");
+    }
     let mut scorer = scorer(&args.server, &args.prompt, args.templates.into())?;
-    let rewards = rollout_rewards(&agent, args.robot, n_eval, &mut scorer, &args.seeds)?;
+    let (rewards, finals) = rollouts_scored(&agent, args.robot, n_eval, &mut scorer, &seeds)?;
     let (m, sd) = mean_sd(&rewards);
-    println!("| policy | prompt | robot | mean reward (3 seeds) |\n|---|---|---|---:|");
+    println!(
+        "| policy | prompt | robot | mean reward ({} roll-outs) |\n|---|---|---|---:|",
+        seeds.len()
+    );
     println!(
         "| {} | {} | {:?} | {m:.3} ± {sd:.3} |",
         args.policy.display(),
         args.prompt,
         args.robot
     );
+    let color = match args.color_check.as_deref() {
+        Some("none") => None,
+        Some(c) => Some(
+            reward_server::snake::dataset::COLORS
+                .iter()
+                .find(|p| p.0 == c)
+                .map(|p| p.0)
+                .with_context(|| format!("--color-check {c:?} is not one of the 8 colour names"))?,
+        ),
+        None => prompt_color(&args.prompt),
+    };
+    if let Some(color) = color {
+        let (check, _) = color_check(&agent, args.robot, n_eval, color, &seeds)?;
+        println!(
+            "colour check: {:.1}% of {} roll-outs end mostly {color} (parts {color} per roll-out: {:?})",
+            100.0 * check.share,
+            check.rollouts,
+            check.matching_parts
+        );
+    }
+    if let Some(path) = &args.frames {
+        save_frames(
+            path,
+            &format!(
+                "\"{}\": final frames of {} roll-outs",
+                args.prompt,
+                seeds.len()
+            ),
+            finals,
+        )?;
+        println!("final frames: {}", path.display());
+    }
     Ok(())
 }
 
@@ -302,8 +464,13 @@ pub fn table(args: &TableArgs) -> anyhow::Result<()> {
         "---:|".repeat(TABLE1_PROMPTS.len())
     );
     let mut json = Vec::new();
+    // Final frames of the first seed's evaluation roll-out, per row and prompt; and row means.
+    let mut frames: Vec<Vec<Option<Vec<u8>>>> = Vec::new();
+    let mut means: Vec<Vec<f32>> = Vec::new();
     for (name, robot, templates, reward) in &rows {
         let mut cells = Vec::new();
+        let mut frames_row = Vec::new();
+        let mut means_row = Vec::new();
         for prompt in TABLE1_PROMPTS {
             let mut per_seed = Vec::new();
             for &seed in &args.seeds {
@@ -335,46 +502,87 @@ pub fn table(args: &TableArgs) -> anyhow::Result<()> {
                     out: out.clone(),
                     quiet: true,
                 };
-                eprintln!("training {name} / {prompt} / seed {seed} ...");
-                train(&train_args)?;
+                let done = out.join("policy.safetensors").exists()
+                    && summary_of(&out.join("policy.safetensors")).is_some();
+                if args.resume && done {
+                    eprintln!(
+                        "reusing {name} / {prompt} / seed {seed} ({})",
+                        out.display()
+                    );
+                } else {
+                    eprintln!("training {name} / {prompt} / seed {seed} ...");
+                    train(&train_args)?;
+                }
                 let agent = load_agent(&out.join("policy.safetensors"))?;
                 // Every row is judged by the same measure: the single-prompt CLIP reward.
                 let mut s = scorer(&args.server, prompt, TemplateSet::None)?;
-                per_seed.push(mean(&rollout_rewards(
-                    &agent,
-                    *robot,
-                    5,
-                    &mut s,
-                    &[100 + seed],
-                )?));
+                let (rewards, finals) = rollouts_scored(&agent, *robot, 5, &mut s, &[100 + seed])?;
+                per_seed.push(mean(&rewards));
+                if seed == args.seeds[0] {
+                    frames_row.push(finals.into_iter().next());
+                }
             }
             let (m, sd) = mean_sd(&per_seed);
+            means_row.push(m);
             cells.push(format!("{m:.3} ± {sd:.3}"));
             json.push(serde_json::json!({"row": name, "prompt": prompt, "per_seed": per_seed, "mean": m, "sd": sd}));
         }
         table += &format!("| {name} | {} |\n", cells.join(" | "));
+        frames.push(frames_row);
+        means.push(means_row);
     }
     // The random-policy baseline: untrained agents, same measure.
     let mut random_cells = Vec::new();
+    let mut random_means = Vec::new();
+    let mut random_frames = Vec::new();
     for prompt in TABLE1_PROMPTS {
         let mut s = scorer(&args.server, prompt, TemplateSet::None)?;
-        let per_seed: Vec<f32> = args
-            .seeds
-            .iter()
-            .map(|&seed| {
-                let agent = Agent::new(OBS_DIM, ACTION_DIM, 64, seed)?;
-                Ok(mean(&rollout_rewards(
-                    &agent,
-                    Robot::Snake,
-                    5,
-                    &mut s,
-                    &[100 + seed],
-                )?))
-            })
-            .collect::<anyhow::Result<_>>()?;
+        let mut per_seed = Vec::new();
+        for &seed in &args.seeds {
+            let agent = Agent::new(OBS_DIM, ACTION_DIM, 64, seed)?;
+            let (rewards, finals) =
+                rollouts_scored(&agent, Robot::Snake, 5, &mut s, &[100 + seed])?;
+            per_seed.push(mean(&rewards));
+            if seed == args.seeds[0] {
+                random_frames.push(finals.into_iter().next());
+            }
+        }
         random_cells.push(format!("{:.3}", mean(&per_seed)));
+        random_means.push(mean(&per_seed));
+        json.push(serde_json::json!({"row": "random policy", "prompt": prompt, "per_seed": per_seed, "mean": mean(&per_seed)}));
     }
     table += &format!("| random policy | {} |\n", random_cells.join(" | "));
+    // How far each row's mean is above the random policy's.
+    table += &format!(
+        "\nMargin over the random policy (row mean minus random-policy mean):\n\n| row | {} |\n|---|{}\n",
+        TABLE1_PROMPTS.join(" | "),
+        "---:|".repeat(TABLE1_PROMPTS.len())
+    );
+    for ((name, ..), row) in rows.iter().zip(&means) {
+        let cells: Vec<String> = row
+            .iter()
+            .zip(&random_means)
+            .map(|(m, r)| format!("{:+.3}", m - r))
+            .collect();
+        table += &format!("| {name} | {} |\n", cells.join(" | "));
+    }
+    frames.push(random_frames);
+    let mut row_labels: Vec<String> = rows.iter().map(|r| r.0.to_string()).collect();
+    row_labels.push("random policy".into());
+    std::fs::create_dir_all(&args.out)?;
+    frame_grid(
+        &args.out.join("final_frames.png"),
+        &format!(
+            "Table 1: last frame of each evaluation roll-out (training seed {}, roll-out seed {})",
+            args.seeds[0],
+            100 + args.seeds[0]
+        ),
+        &row_labels,
+        &TABLE1_PROMPTS.map(String::from),
+        &frames,
+        FRAME_SIZE,
+        2,
+    )?;
     std::fs::create_dir_all(&args.out)?;
     std::fs::write(args.out.join("table.md"), &table)?;
     std::fs::write(
