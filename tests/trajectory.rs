@@ -185,12 +185,18 @@ async fn served_trajectory_rewards_equal_the_trainers_and_heads_reload() {
             );
         }
     };
+    let vision = |m: &str| server.metric(&format!("reward_batch_size_{m}{{tower=\"vision\"}}"));
+    let (runs, items) = (vision("count"), vision("sum"));
     let resp = client
         .score_trajectory(request())
         .await
         .unwrap()
         .into_inner();
     check(&resp.rewards, &resp.normalized, &pred_a);
+    // The 4 x 8 sampled frames went to the vision batcher together, not one run each.
+    let (runs, items) = (vision("count") - runs, vision("sum") - items);
+    assert_eq!(items, 32.0);
+    assert!(runs <= 4.0, "32 frames took {runs} ONNX runs");
     // The empty head name picks the only head.
     let mut anon = request();
     anon.head.clear();
