@@ -451,7 +451,12 @@ async fn snake_ppo_reports_the_colour_check() {
         "{text}"
     );
     let frames = out.path().join("eval_frames.png");
-    let text = eval(&["--color-check", "blue", "--frames", frames.to_str().unwrap()]);
+    let text = eval(&[
+        "--color-check",
+        "blue",
+        "--frames",
+        frames.to_str().unwrap(),
+    ]);
     assert!(text.contains("of 3 roll-outs end mostly blue"), "{text}");
     assert!(frames.is_file());
     assert!(!eval(&["--color-check", "none"]).contains("colour check"));

@@ -178,6 +178,10 @@ pub struct TableArgs {
     /// the top).
     #[arg(long, default_value = "runs/table1")]
     out: PathBuf,
+    /// Deterministic evaluation roll-outs per trained policy (seeds 100 + seed, 1100 + seed, ...);
+    /// a cell is the mean over training seeds of each policy's mean over its roll-outs.
+    #[arg(long, default_value_t = 10)]
+    eval_rollouts: u64,
     /// Reuse runs that already finished under --out (a policy and its summary.json) instead of
     /// training them again; they are still evaluated.
     #[arg(long)]

@@ -419,6 +419,21 @@ fn mean_sd(v: &[f32]) -> (f32, f32) {
     (m, var.sqrt())
 }
 
+/// The evaluation roll-outs of training seed `seed`: seeds 100 + seed, 1100 + seed, ...
+pub fn eval_seeds(seed: u64, rollouts: u64) -> Vec<u64> {
+    (0..rollouts.max(1))
+        .map(|k| 100 + seed + 1000 * k)
+        .collect()
+}
+
+/// The table's name of the random-policy row of `robot`.
+fn random_row(robot: Robot) -> String {
+    match robot {
+        Robot::Snake => "random policy".into(),
+        Robot::Octopus => "random policy (octopus)".into(),
+    }
+}
+
 /// `snake-ppo table`: the study's Table 1 on this server's model.
 pub fn table(args: &TableArgs) -> anyhow::Result<()> {
     if args.seeds.is_empty() {
@@ -516,7 +531,13 @@ pub fn table(args: &TableArgs) -> anyhow::Result<()> {
                 let agent = load_agent(&out.join("policy.safetensors"))?;
                 // Every row is judged by the same measure: the single-prompt CLIP reward.
                 let mut s = scorer(&args.server, prompt, TemplateSet::None)?;
-                let (rewards, finals) = rollouts_scored(&agent, *robot, 5, &mut s, &[100 + seed])?;
+                let (rewards, finals) = rollouts_scored(
+                    &agent,
+                    *robot,
+                    5,
+                    &mut s,
+                    &eval_seeds(seed, args.eval_rollouts),
+                )?;
                 per_seed.push(mean(&rewards));
                 if seed == args.seeds[0] {
                     frames_row.push(finals.into_iter().next());
@@ -531,49 +552,64 @@ pub fn table(args: &TableArgs) -> anyhow::Result<()> {
         frames.push(frames_row);
         means.push(means_row);
     }
-    // The random-policy baseline: untrained agents, same measure.
-    let mut random_cells = Vec::new();
+    // The random-policy baselines, one per robot: untrained agents, same measure.
     let mut random_means = Vec::new();
-    let mut random_frames = Vec::new();
-    for prompt in TABLE1_PROMPTS {
-        let mut s = scorer(&args.server, prompt, TemplateSet::None)?;
-        let mut per_seed = Vec::new();
-        for &seed in &args.seeds {
-            let agent = Agent::new(OBS_DIM, ACTION_DIM, 64, seed)?;
-            let (rewards, finals) =
-                rollouts_scored(&agent, Robot::Snake, 5, &mut s, &[100 + seed])?;
-            per_seed.push(mean(&rewards));
-            if seed == args.seeds[0] {
-                random_frames.push(finals.into_iter().next());
+    for robot in [Robot::Snake, Robot::Octopus] {
+        let mut cells = Vec::new();
+        let mut row_means = Vec::new();
+        let mut row_frames = Vec::new();
+        for prompt in TABLE1_PROMPTS {
+            let mut s = scorer(&args.server, prompt, TemplateSet::None)?;
+            let mut per_seed = Vec::new();
+            for &seed in &args.seeds {
+                let agent = Agent::new(OBS_DIM, ACTION_DIM, 64, seed)?;
+                let (rewards, finals) = rollouts_scored(
+                    &agent,
+                    robot,
+                    5,
+                    &mut s,
+                    &eval_seeds(seed, args.eval_rollouts),
+                )?;
+                per_seed.push(mean(&rewards));
+                if seed == args.seeds[0] {
+                    row_frames.push(finals.into_iter().next());
+                }
             }
+            let (m, sd) = mean_sd(&per_seed);
+            cells.push(format!("{m:.3} ± {sd:.3}"));
+            row_means.push(m);
+            json.push(serde_json::json!({"row": random_row(robot), "prompt": prompt, "per_seed": per_seed, "mean": m, "sd": sd}));
         }
-        random_cells.push(format!("{:.3}", mean(&per_seed)));
-        random_means.push(mean(&per_seed));
-        json.push(serde_json::json!({"row": "random policy", "prompt": prompt, "per_seed": per_seed, "mean": mean(&per_seed)}));
+        table += &format!("| {} | {} |\n", random_row(robot), cells.join(" | "));
+        frames.push(row_frames);
+        random_means.push((robot, row_means));
     }
-    table += &format!("| random policy | {} |\n", random_cells.join(" | "));
-    // How far each row's mean is above the random policy's.
+    // How far each row's mean is above the random policy's of the same robot.
     table += &format!(
-        "\nMargin over the random policy (row mean minus random-policy mean):\n\n| row | {} |\n|---|{}\n",
+        "\nMargin over the random policy of the same robot (row mean minus random-policy mean):\n\n| row | {} |\n|---|{}\n",
         TABLE1_PROMPTS.join(" | "),
         "---:|".repeat(TABLE1_PROMPTS.len())
     );
-    for ((name, ..), row) in rows.iter().zip(&means) {
+    for ((name, robot, ..), row) in rows.iter().zip(&means) {
+        let random = &random_means
+            .iter()
+            .find(|r| r.0 == *robot)
+            .expect("a baseline per robot")
+            .1;
         let cells: Vec<String> = row
             .iter()
-            .zip(&random_means)
+            .zip(random)
             .map(|(m, r)| format!("{:+.3}", m - r))
             .collect();
         table += &format!("| {name} | {} |\n", cells.join(" | "));
     }
-    frames.push(random_frames);
     let mut row_labels: Vec<String> = rows.iter().map(|r| r.0.to_string()).collect();
-    row_labels.push("random policy".into());
+    row_labels.extend([Robot::Snake, Robot::Octopus].map(random_row));
     std::fs::create_dir_all(&args.out)?;
     frame_grid(
         &args.out.join("final_frames.png"),
         &format!(
-            "Table 1: last frame of each evaluation roll-out (training seed {}, roll-out seed {})",
+            "Table 1: the last frame of one evaluation roll-out per cell (training seed {}, roll-out seed {})",
             args.seeds[0],
             100 + args.seeds[0]
         ),
