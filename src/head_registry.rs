@@ -97,6 +97,11 @@ impl Heads {
             let seen = stamp(path);
             let loaded = load_checked(path, fingerprint, embedding_dim)
                 .map_err(|e| StartupError::Serve(format!("cannot load head {name}: {e}")))?;
+            // Export the reload counters from the start, so dashboards see 0, not "no data".
+            for result in ["ok", "error"] {
+                metrics::counter!("reward_head_reloads_total", "head" => name.clone(), "result" => result)
+                    .increment(0);
+            }
             slots.insert(
                 name.clone(),
                 Slot {

@@ -26,6 +26,8 @@ from reward_client.testing import LocalServer, free_port, repo_root, wait_for
 
 REPO = repo_root(__file__)
 MODEL = REPO / "models" / "tiny-clip"
+# A head trained on tiny-clip (plumbing only), so the reward-head series exist.
+HEAD = MODEL / "heads" / "synth" / "head.safetensors"
 DASHBOARD = REPO / "deploy" / "grafana" / "reward-server.json"
 ALERTS = REPO / "deploy" / "prometheus" / "alerts.yml"
 ALERTS_TEST = REPO / "deploy" / "prometheus" / "alerts_test.yml"
@@ -40,8 +42,12 @@ def server_binary() -> Path:
 
 
 def start_server(*args: str) -> LocalServer:
-    """reward-server on tiny-clip, free loopback ports, one intra-op thread, and `args`."""
-    return LocalServer(server_binary(), MODEL, args=["--threads", "1", *args], cwd=REPO).start()
+    """reward-server on tiny-clip with its reward head, free loopback ports, one intra-op thread,
+    and `args`."""
+    head = ["--head", f"synth={HEAD.relative_to(REPO)}"]
+    return LocalServer(
+        server_binary(), MODEL, args=["--threads", "1", *head, *args], cwd=REPO
+    ).start()
 
 
 @dataclass(frozen=True)

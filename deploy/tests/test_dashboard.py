@@ -25,6 +25,7 @@ REQUIRED_PANELS = {
         "reward_inference_duration_seconds",
     ],
     "Text-cache hit rate": ["reward_text_cache_hits_total", "reward_text_cache_misses_total"],
+    "Reward-head reloads": ["reward_head_reloads_total"],
 }
 
 
