@@ -1,21 +1,7 @@
 //! Preprocessing cost per frame: a 640x480 JPEG and a 64x64 raw frame to a 224 tensor.
-use std::io::Cursor;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use reward_server::preprocess::{ImageConfig, ImageData, Preprocessor};
-
-fn jpeg_640x480() -> Vec<u8> {
-    // A photo-like gradient with texture, so the JPEG carries real detail.
-    let img = image::RgbImage::from_fn(640, 480, |x, y| {
-        let n = ((x * 7919 + y * 104_729) % 61) as u8;
-        image::Rgb([(x / 3) as u8 ^ n, (y / 2) as u8, ((x + y) / 5) as u8 | n])
-    });
-    let mut out = Vec::new();
-    image::DynamicImage::ImageRgb8(img)
-        .write_to(&mut Cursor::new(&mut out), image::ImageFormat::Jpeg)
-        .unwrap();
-    out
-}
+use reward_server::preprocess::{ImageConfig, ImageData, Preprocessor, synthetic_jpeg_640x480};
 
 fn frame_64() -> ImageData {
     let rgb = (0..64 * 64)
@@ -30,7 +16,7 @@ fn frame_64() -> ImageData {
 
 fn bench(c: &mut Criterion) {
     let pre = Preprocessor::new(ImageConfig::default(), u64::MAX);
-    let jpeg = ImageData::Encoded(jpeg_640x480());
+    let jpeg = ImageData::Encoded(synthetic_jpeg_640x480());
     let raw = frame_64();
     c.bench_function("preprocess jpeg 640x480 -> 224", |b| {
         b.iter(|| pre.preprocess(&jpeg).unwrap())

@@ -19,7 +19,7 @@ use crate::templates::Templates;
 use crate::text_cache::TextCache;
 use crate::tokenize::ClipTokenizer;
 use crate::tower::{SessionOptions, TextTower, VisionTower};
-use crate::trajectory::{features, sample_indices};
+use crate::trajectory::{distinct_indices, features, sample_indices};
 
 /// Longest text accepted, in bytes (CLIP sees at most 77 tokens of it anyway).
 pub const MAX_TEXT_BYTES: usize = 16 * 1024;
@@ -453,8 +453,7 @@ impl Engine {
             }
             Self::check_text(&format!("trajectories[{t}].instruction"), &instruction)?;
             let sampled = sample_indices(frames.len(), n);
-            let mut distinct: Vec<usize> = sampled.clone();
-            distinct.dedup();
+            let distinct = distinct_indices(frames.len(), n);
             let mut frames: Vec<Option<ImageData>> = frames.into_iter().map(Some).collect();
             let base = images.len();
             for &f in &distinct {

@@ -10,9 +10,11 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+use safetensors::SafeTensors;
 use sha2::{Digest, Sha256};
 use thiserror::Error;
+
+use crate::f32_tensors::{read, to_le_bytes, view};
 
 /// The `format` metadata value of head files this version reads and writes.
 pub const FORMAT: &str = "reward-head/1";
@@ -139,12 +141,9 @@ impl RewardHead {
 
     /// The file's bytes: safetensors with the weights and metadata.
     pub fn to_bytes(&self) -> Vec<u8> {
-        let le = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
-        let (w1, b1, w2, b2) = (le(&self.w1), le(&self.b1), le(&self.w2), le(&[self.b2]));
+        let (w1, b1) = (to_le_bytes(&self.w1), to_le_bytes(&self.b1));
+        let (w2, b2) = (to_le_bytes(&self.w2), to_le_bytes(&[self.b2]));
         let (h, d) = (self.hidden, self.input_dim());
-        fn view(bytes: &[u8], shape: Vec<usize>) -> TensorView<'_> {
-            TensorView::new(Dtype::F32, shape, bytes).expect("sizes match the shapes")
-        }
         let tensors = vec![
             ("fc1.weight", view(&w1, vec![h, d])),
             ("fc1.bias", view(&b1, vec![h])),
@@ -226,20 +225,7 @@ impl RewardHead {
         let clip_fingerprint = take("clip_fingerprint")?;
         let _ = extra.remove("hidden");
         let _ = extra.remove("instruction");
-        let tensor = |name: &str| -> Result<(Vec<usize>, Vec<f32>), String> {
-            let t = st
-                .tensor(name)
-                .map_err(|_| format!("tensor {name:?} is missing"))?;
-            if t.dtype() != Dtype::F32 {
-                return Err(format!("tensor {name:?} is {:?}, not F32", t.dtype()));
-            }
-            let values = t
-                .data()
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect();
-            Ok((t.shape().to_vec(), values))
-        };
+        let tensor = |name: &str| read(&st, name);
         let (s1, w1) = tensor("fc1.weight")?;
         let (sb1, b1) = tensor("fc1.bias")?;
         let (s2, w2) = tensor("fc2.weight")?;

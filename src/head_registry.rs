@@ -118,15 +118,6 @@ impl Heads {
         })
     }
 
-    /// No heads.
-    pub fn empty() -> Self {
-        Self {
-            slots: BTreeMap::new(),
-            fingerprint: String::new(),
-            embedding_dim: 0,
-        }
-    }
-
     /// The head called `name`; an empty name picks the only head when there is exactly one.
     pub fn get(&self, name: &str) -> Result<(String, Arc<LoadedHead>), ServiceError> {
         let known = || self.slots.keys().cloned().collect::<Vec<_>>().join(", ");
@@ -268,7 +259,7 @@ mod tests {
             Heads::load(&[("a".into(), p.clone()), ("b".into(), p.clone())], "fp", 1).unwrap();
         assert!(matches!(two.get(""), Err(ServiceError::InvalidArgument(_))));
         assert!(matches!(
-            Heads::empty().get(""),
+            Heads::load(&[], "fp", 1).unwrap().get(""),
             Err(ServiceError::NotFound(_))
         ));
         let dup = Heads::load(&[("a".into(), p.clone()), ("a".into(), p)], "fp", 1);

@@ -12,6 +12,7 @@ pub mod batcher;
 pub mod codec;
 pub mod engine;
 pub mod error;
+pub mod f32_tensors;
 pub mod head;
 pub mod head_registry;
 pub mod metrics;

@@ -32,6 +32,13 @@ pub fn sample_indices(total: usize, n: usize) -> Vec<usize> {
     }
 }
 
+/// The frames [`sample_indices`] picks, each once, increasing: the ones to decode and embed.
+pub fn distinct_indices(total: usize, n: usize) -> Vec<usize> {
+    let mut idx = sample_indices(total, n);
+    idx.dedup();
+    idx
+}
+
 /// The pooled, L2-normalised mean of frame embeddings (each normalised first); `None` when empty.
 ///
 /// It is the same normalised mean as prompt ensembling ([`ensemble`]), over frames.
@@ -93,6 +100,8 @@ mod tests {
         assert_eq!(sample_indices(5, 1), vec![4]);
         // Halves round up: 1 * 3 / 2 = 1.5 -> 2.
         assert_eq!(sample_indices(4, 3), vec![0, 2, 3]);
+        assert_eq!(distinct_indices(3, 8), vec![0, 1, 2]);
+        assert_eq!(distinct_indices(30, 4), vec![0, 10, 19, 29]);
     }
 
     #[test]

@@ -10,7 +10,9 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use common::{TestServer, encoded, repo};
-use reward_server::proto::{InfoRequest, ScoreTrajectoryRequest, Trajectory};
+use reward_server::proto::{
+    InfoRequest, ScoreTrajectoryRequest, ScoreTrajectoryResponse, Trajectory,
+};
 use serde_json::Value;
 
 fn snake_clip() -> PathBuf {
@@ -50,10 +52,6 @@ fn manifest_lines(path: &Path) -> Vec<Value> {
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect()
-}
-
-fn jsonl(path: &Path) -> Vec<Value> {
-    manifest_lines(path)
 }
 
 /// The trajectory of a manifest line as a request message (every frame, PNG bytes).
@@ -98,7 +96,7 @@ fn predictions(cache: &Path, head: &Path, out: &Path) -> Vec<Value> {
         "--predictions",
         s(out),
     ]);
-    jsonl(out)
+    manifest_lines(out)
 }
 
 #[tokio::test]
@@ -171,7 +169,8 @@ async fn served_trajectory_rewards_equal_the_trainers_and_heads_reload() {
         head: "synth".into(),
         num_frames: 0,
     };
-    let check = |rewards: &[f32], normalized: &[f32], preds: &[Value]| {
+    let check = |resp: ScoreTrajectoryResponse, preds: &[Value]| {
+        let (rewards, normalized) = (resp.rewards, resp.normalized);
         for (k, &i) in picked.iter().enumerate() {
             let p = &preds[i];
             assert_eq!(p["line"].as_u64().unwrap() as usize, i + 1);
@@ -187,12 +186,14 @@ async fn served_trajectory_rewards_equal_the_trainers_and_heads_reload() {
     };
     let vision = |m: &str| server.metric(&format!("reward_batch_size_{m}{{tower=\"vision\"}}"));
     let (runs, items) = (vision("count"), vision("sum"));
-    let resp = client
-        .score_trajectory(request())
-        .await
-        .unwrap()
-        .into_inner();
-    check(&resp.rewards, &resp.normalized, &pred_a);
+    check(
+        client
+            .score_trajectory(request())
+            .await
+            .unwrap()
+            .into_inner(),
+        &pred_a,
+    );
     // The 4 x 8 sampled frames went to the vision batcher together, not one run each.
     let (runs, items) = (vision("count") - runs, vision("sum") - items);
     assert_eq!(items, 32.0);
@@ -200,8 +201,10 @@ async fn served_trajectory_rewards_equal_the_trainers_and_heads_reload() {
     // The empty head name picks the only head.
     let mut anon = request();
     anon.head.clear();
-    let resp = client.score_trajectory(anon).await.unwrap().into_inner();
-    check(&resp.rewards, &resp.normalized, &pred_a);
+    check(
+        client.score_trajectory(anon).await.unwrap().into_inner(),
+        &pred_a,
+    );
 
     let info = client.info(InfoRequest {}).await.unwrap().into_inner();
     assert_eq!(info.heads.len(), 1);
@@ -226,22 +229,26 @@ async fn served_trajectory_rewards_equal_the_trainers_and_heads_reload() {
         );
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
-    let resp = client
-        .score_trajectory(request())
-        .await
-        .unwrap()
-        .into_inner();
-    check(&resp.rewards, &resp.normalized, &pred_b);
+    check(
+        client
+            .score_trajectory(request())
+            .await
+            .unwrap()
+            .into_inner(),
+        &pred_b,
+    );
 
     // A broken file keeps the head that works.
     std::fs::write(&served, b"not a head").unwrap();
     tokio::time::sleep(Duration::from_millis(600)).await;
-    let resp = client
-        .score_trajectory(request())
-        .await
-        .unwrap()
-        .into_inner();
-    check(&resp.rewards, &resp.normalized, &pred_b);
+    check(
+        client
+            .score_trajectory(request())
+            .await
+            .unwrap()
+            .into_inner(),
+        &pred_b,
+    );
     assert!(
         server
             .stderr()
@@ -251,41 +258,49 @@ async fn served_trajectory_rewards_equal_the_trainers_and_heads_reload() {
     );
 
     // Bad requests are named and the server stays up.
-    let code = |r: Result<tonic::Response<_>, tonic::Status>| {
-        let s = r.unwrap_err();
-        (s.code(), s.message().to_string())
+    let edited = |edit: &dyn Fn(&mut ScoreTrajectoryRequest)| {
+        let mut r = request();
+        edit(&mut r);
+        r
     };
-    let mut unknown = request();
-    unknown.head = "nope".into();
-    let (c, m) = code(client.score_trajectory(unknown).await);
-    assert_eq!(c, tonic::Code::NotFound);
-    assert!(m.contains("nope") && m.contains("synth"), "{m}");
-    let (c, m) = code(
-        client
-            .score_trajectory(ScoreTrajectoryRequest::default())
-            .await,
-    );
-    assert_eq!(c, tonic::Code::InvalidArgument);
-    assert!(m.contains("trajectories is empty"), "{m}");
-    let mut empty_frames = request();
-    empty_frames.trajectories[1].frames.clear();
-    let (c, m) = code(client.score_trajectory(empty_frames).await);
-    assert_eq!(c, tonic::Code::InvalidArgument);
-    assert!(m.contains("trajectories[1].frames is empty"), "{m}");
-    let mut bad_frame = request();
-    bad_frame.trajectories[0].frames[29] = encoded(b"not an image".to_vec());
-    let (c, m) = code(client.score_trajectory(bad_frame).await);
-    assert_eq!(c, tonic::Code::InvalidArgument);
-    assert!(m.contains("trajectories[0].frames[29]"), "{m}");
-    let mut no_instruction = request();
-    no_instruction.trajectories[2].instruction.clear();
-    let (c, m) = code(client.score_trajectory(no_instruction).await);
-    assert_eq!(c, tonic::Code::InvalidArgument);
-    assert!(m.contains("trajectories[2].instruction is empty"), "{m}");
-    let mut huge = request();
-    huge.num_frames = 1 << 30;
-    let (c, _) = code(client.score_trajectory(huge).await);
-    assert_eq!(c, tonic::Code::InvalidArgument);
+    use tonic::Code::{InvalidArgument, NotFound};
+    let bad = [
+        (
+            edited(&|r| r.head = "nope".into()),
+            NotFound,
+            "no head named \"nope\"; loaded heads: synth",
+        ),
+        (
+            ScoreTrajectoryRequest::default(),
+            InvalidArgument,
+            "trajectories is empty",
+        ),
+        (
+            edited(&|r| r.trajectories[1].frames.clear()),
+            InvalidArgument,
+            "trajectories[1].frames is empty",
+        ),
+        (
+            edited(&|r| r.trajectories[0].frames[29] = encoded(b"not an image".to_vec())),
+            InvalidArgument,
+            "trajectories[0].frames[29]",
+        ),
+        (
+            edited(&|r| r.trajectories[2].instruction.clear()),
+            InvalidArgument,
+            "trajectories[2].instruction is empty",
+        ),
+        (
+            edited(&|r| r.num_frames = 1 << 30),
+            InvalidArgument,
+            "num_frames is 1073741824, more than the limit",
+        ),
+    ];
+    for (req, want, needle) in bad {
+        let e = client.score_trajectory(req).await.unwrap_err();
+        assert_eq!(e.code(), want, "{}", e.message());
+        assert!(e.message().contains(needle), "{needle}: {}", e.message());
+    }
     let resp = client
         .score_trajectory(request())
         .await

@@ -10,11 +10,12 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+use safetensors::SafeTensors;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::manifest::{RewardMap, Split};
+use crate::f32_tensors::{read, to_le_bytes, view};
 use crate::trajectory::{features, sample_indices};
 
 /// The `format` of caches this version reads and writes.
@@ -141,13 +142,6 @@ pub struct Record {
     pub frame_indices: Vec<usize>,
 }
 
-/// Frames of a `total`-frame trajectory to embed when keeping `frames` (0 = all).
-pub fn frames_to_embed(total: usize, frames: usize) -> Vec<usize> {
-    let mut idx = sample_indices(total, frames);
-    idx.dedup();
-    idx
-}
-
 /// A trajectory with its embeddings.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CachedTrajectory {
@@ -194,12 +188,8 @@ pub fn chunk_path(dir: &Path, k: usize) -> PathBuf {
 pub fn write_chunk(dir: &Path, k: usize, items: &[CachedTrajectory]) -> Result<(), CacheError> {
     let records: Vec<&Record> = items.iter().map(|t| &t.record).collect();
     let dim = items.first().map_or(0, |t| t.instruction.len());
-    let le = |rows: &mut dyn Iterator<Item = &Vec<f32>>| -> Vec<u8> {
-        rows.flat_map(|r| r.iter().flat_map(|x| x.to_le_bytes()))
-            .collect()
-    };
-    let frames = le(&mut items.iter().flat_map(|t| t.frames.iter()));
-    let instructions = le(&mut items.iter().map(|t| &t.instruction));
+    let frames = to_le_bytes(items.iter().flat_map(|t| t.frames.iter().flatten()));
+    let instructions = to_le_bytes(items.iter().flat_map(|t| t.instruction.iter()));
     let n_frames: usize = items.iter().map(|t| t.frames.len()).sum();
     let meta = HashMap::from([
         ("format".to_string(), FORMAT.to_string()),
@@ -208,7 +198,6 @@ pub fn write_chunk(dir: &Path, k: usize, items: &[CachedTrajectory]) -> Result<(
             serde_json::to_string(&records).expect("records serialise"),
         ),
     ]);
-    let view = |bytes, shape| TensorView::new(Dtype::F32, shape, bytes).expect("sizes match");
     let bytes = safetensors::serialize(
         [
             ("frames", view(&frames, vec![n_frames, dim])),
@@ -237,15 +226,8 @@ pub fn read_chunk(path: &Path) -> Result<Vec<CachedTrajectory>, CacheError> {
         .and_then(|r| serde_json::from_str(r).map_err(|e| malformed(e.to_string())))?;
     let st = SafeTensors::deserialize(&bytes).map_err(|e| malformed(e.to_string()))?;
     let rows = |name: &str| -> Result<(usize, Vec<f32>), CacheError> {
-        let t = st
-            .tensor(name)
-            .map_err(|_| malformed(format!("tensor {name:?} is missing")))?;
-        let values: Vec<f32> = t
-            .data()
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect();
-        Ok((t.shape().get(1).copied().unwrap_or(0), values))
+        let (shape, values) = read(&st, name).map_err(malformed)?;
+        Ok((shape.get(1).copied().unwrap_or(0), values))
     };
     let (dim, frames) = rows("frames")?;
     let (_, instructions) = rows("instructions")?;
@@ -320,9 +302,10 @@ impl Cache {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::trajectory::distinct_indices;
 
     fn traj(line: usize, total: usize, frames: usize) -> CachedTrajectory {
-        let idx = frames_to_embed(total, frames);
+        let idx = distinct_indices(total, frames);
         CachedTrajectory {
             frames: idx.iter().map(|&i| vec![i as f32 + 1.0, 1.0]).collect(),
             instruction: vec![0.0, line as f32],

@@ -127,21 +127,6 @@ pub fn snake_frame(seed: u32) -> (u32, u32, Vec<u8>) {
     (64, 64, rgb)
 }
 
-fn jpeg_640x480() -> Vec<u8> {
-    let img = image::RgbImage::from_fn(640, 480, |x, y| {
-        let n = ((x * 7919 + y * 104_729) % 61) as u8;
-        image::Rgb([(x / 3) as u8 ^ n, (y / 2) as u8, ((x + y) / 5) as u8 | n])
-    });
-    let mut out = Vec::new();
-    image::DynamicImage::ImageRgb8(img)
-        .write_to(
-            &mut std::io::Cursor::new(&mut out),
-            image::ImageFormat::Jpeg,
-        )
-        .expect("encode jpeg");
-    out
-}
-
 fn median_ms(n: usize, mut f: impl FnMut()) -> f64 {
     f();
     let mut times: Vec<f64> = (0..n)
@@ -175,7 +160,7 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
     let preprocess_raw64_ms = median_ms(200, || {
         pre.preprocess(&raw64).expect("raw frame");
     });
-    let jpeg = ImageData::Encoded(jpeg_640x480());
+    let jpeg = ImageData::Encoded(reward_server::preprocess::synthetic_jpeg_640x480());
     let preprocess_jpeg640_ms = median_ms(50, || {
         pre.preprocess(&jpeg).expect("jpeg frame");
     });

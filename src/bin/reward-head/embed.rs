@@ -11,11 +11,10 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use reward_server::proto::reward_service_client::RewardServiceClient;
 use reward_server::proto::{EmbedRequest, Image, InfoRequest, image::Data};
-use reward_server::roboreward::cache::{
-    self, CacheMeta, CachedTrajectory, Record, chunk_path, frames_to_embed,
-};
+use reward_server::roboreward::cache::{self, CacheMeta, CachedTrajectory, Record, chunk_path};
 use reward_server::roboreward::manifest::{Entry, FrameSource, Manifest, RewardMap};
 use reward_server::roboreward::video;
+use reward_server::trajectory::distinct_indices;
 use tokio::sync::Semaphore;
 use tonic::transport::Channel;
 
@@ -168,7 +167,7 @@ fn load_frames(entries: &[Entry], frames: usize) -> anyhow::Result<Vec<Loaded>> 
             let context = || format!("trajectory on line {}", e.line);
             match &e.source {
                 FrameSource::Frames(paths) => {
-                    let keep = frames_to_embed(paths.len(), frames);
+                    let keep = distinct_indices(paths.len(), frames);
                     let bytes = keep
                         .iter()
                         .map(|&i| read(&paths[i]))
@@ -178,7 +177,7 @@ fn load_frames(entries: &[Entry], frames: usize) -> anyhow::Result<Vec<Loaded>> 
                 }
                 FrameSource::Video(path) => {
                     let total = video::frame_count(path).with_context(context)?;
-                    let keep = frames_to_embed(total, frames);
+                    let keep = distinct_indices(total, frames);
                     let bytes = video::decode_frames(path, &keep).with_context(context)?;
                     Ok((total, keep, bytes))
                 }

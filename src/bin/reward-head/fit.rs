@@ -8,13 +8,14 @@ use anyhow::{Context, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use reward_server::head::RewardHead;
-use reward_server::roboreward::cache::{Cache, CachedTrajectory, frames_to_embed};
+use reward_server::roboreward::cache::{Cache, CachedTrajectory};
 use reward_server::roboreward::evaluate::{Metrics, Prediction, evaluate, split};
 use reward_server::roboreward::stats::mean_and_spread;
 use reward_server::roboreward::train::{EpochLoss, TrainConfig, Trained, train as fit};
 use reward_server::roboreward::{synth as bench, train::TrainError};
 use reward_server::snake::plot::{Curve, plot_curves_smoothed};
 use reward_server::trajectory::DEFAULT_FRAMES;
+use reward_server::trajectory::distinct_indices;
 use serde::Serialize;
 
 use crate::Frames;
@@ -434,7 +435,7 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
             images_to_embed: cache
                 .trajectories
                 .iter()
-                .map(|t| frames_to_embed(t.record.total_frames, n).len())
+                .map(|t| distinct_indices(t.record.total_frames, n).len())
                 .sum(),
         });
     }
