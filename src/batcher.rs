@@ -66,17 +66,25 @@ struct Job<I> {
 /// A cheap, cloneable handle to one tower's batching thread.
 pub struct Batcher<I> {
     tx: Sender<Job<I>>,
-    incoming: Arc<AtomicUsize>,
+    shared: Arc<Shared>,
     name: &'static str,
     config: BatcherConfig,
     thread: Option<Arc<JoinHandle<()>>>,
+}
+
+/// Counters shared by the handles and the thread.
+struct Shared {
+    /// Items announced (reserved) and not yet queued: a forming batch waits for them.
+    incoming: AtomicUsize,
+    /// Queue slots in use: reserved plus queued. Never above `queue_size`.
+    occupied: AtomicUsize,
 }
 
 impl<I> Clone for Batcher<I> {
     fn clone(&self) -> Self {
         Self {
             tx: self.tx.clone(),
-            incoming: self.incoming.clone(),
+            shared: self.shared.clone(),
             name: self.name,
             config: self.config,
             thread: self.thread.clone(),
@@ -86,13 +94,72 @@ impl<I> Clone for Batcher<I> {
 
 /// Work a caller has announced and not yet submitted; dropping it withdraws the announcement.
 pub struct Announcement {
-    incoming: Arc<AtomicUsize>,
+    shared: Arc<Shared>,
     count: usize,
 }
 
 impl Drop for Announcement {
     fn drop(&mut self) {
-        self.incoming.fetch_sub(self.count, Ordering::SeqCst);
+        self.shared.incoming.fetch_sub(self.count, Ordering::SeqCst);
+    }
+}
+
+/// Queue slots held for one request's items, taken before any of them is prepared.
+///
+/// Each [`Reservation::submit`] turns one slot into a queued job; slots never used go back to
+/// the queue when the reservation is dropped. While held, the slots are announced work, so a
+/// forming batch waits (at most `max_delay`) for the items still being prepared.
+pub struct Reservation<I> {
+    batcher: Batcher<I>,
+    remaining: usize,
+}
+
+impl<I> Reservation<I> {
+    /// Slots not yet used.
+    pub fn remaining(&self) -> usize {
+        self.remaining
+    }
+}
+
+impl<I> Drop for Reservation<I> {
+    fn drop(&mut self) {
+        let shared = &self.batcher.shared;
+        shared.incoming.fetch_sub(self.remaining, Ordering::SeqCst);
+        shared.occupied.fetch_sub(self.remaining, Ordering::SeqCst);
+    }
+}
+
+impl<I: Send + 'static> Reservation<I> {
+    /// Queues one item in a reserved slot; the receiver yields its row.
+    pub fn submit(&mut self, input: I) -> Result<oneshot::Receiver<Reply>, ServiceError> {
+        assert!(self.remaining > 0, "more items submitted than reserved");
+        let (reply, rx) = oneshot::channel();
+        let job = Job {
+            input,
+            reply,
+            enqueued: Instant::now(),
+        };
+        // The slot stays occupied (the thread frees it when it takes the job); only the
+        // announcement ends here.
+        self.remaining -= 1;
+        let b = &self.batcher;
+        b.shared.incoming.fetch_sub(1, Ordering::SeqCst);
+        match b.tx.try_send(job) {
+            Ok(()) => {
+                metrics::gauge!("reward_queue_depth", "tower" => b.name).set(b.tx.len() as f64);
+                Ok(rx)
+            }
+            Err(e) => {
+                b.shared.occupied.fetch_sub(1, Ordering::SeqCst);
+                Err(match e {
+                    // Unreachable while the slot accounting holds; answered as overload anyway.
+                    TrySendError::Full(_) => b.overloaded(),
+                    TrySendError::Disconnected(_) => {
+                        ServiceError::Unavailable(format!("the {} tower has stopped", b.name))
+                    }
+                })
+            }
+        }
     }
 }
 
@@ -103,12 +170,18 @@ impl<I: Send + 'static> Batcher<I> {
         M: BatchModel<Input = I>,
     {
         assert!(config.max_batch > 0 && config.queue_size > 0);
+        // Exported from the start, so dashboards see 0 rather than no data.
+        metrics::counter!("reward_jobs_dropped_total", "tower" => name).increment(0);
+        metrics::counter!("reward_queue_rejected_total", "tower" => name).increment(0);
         let (tx, rx) = crossbeam_channel::bounded(config.queue_size);
-        let incoming = Arc::new(AtomicUsize::new(0));
+        let shared = Arc::new(Shared {
+            incoming: AtomicUsize::new(0),
+            occupied: AtomicUsize::new(0),
+        });
         let worker = Worker {
             model,
             rx,
-            incoming: incoming.clone(),
+            shared: shared.clone(),
             name,
             config,
         };
@@ -117,7 +190,7 @@ impl<I: Send + 'static> Batcher<I> {
             .spawn(move || worker.run())?;
         Ok(Self {
             tx,
-            incoming,
+            shared,
             name,
             config,
             thread: Some(Arc::new(thread)),
@@ -136,78 +209,98 @@ impl<I: Send + 'static> Batcher<I> {
 
     /// Announces `count` items that will be submitted soon, so a forming batch waits for them.
     pub fn announce(&self, count: usize) -> Announcement {
-        self.incoming.fetch_add(count, Ordering::SeqCst);
+        self.shared.incoming.fetch_add(count, Ordering::SeqCst);
         Announcement {
-            incoming: self.incoming.clone(),
+            shared: self.shared.clone(),
             count,
         }
     }
 
+    fn overloaded(&self) -> ServiceError {
+        metrics::counter!("reward_queue_rejected_total", "tower" => self.name).increment(1);
+        ServiceError::Overloaded {
+            tower: self.name,
+            capacity: self.config.queue_size,
+        }
+    }
+
+    /// Takes `count` queue slots at once, before the items exist.
+    ///
+    /// More items than the queue holds can never be served: INVALID_ARGUMENT naming the limit.
+    /// Too few free slots now: RESOURCE_EXHAUSTED at once, so overload is shed before any work.
+    pub fn reserve(&self, count: usize) -> Result<Reservation<I>, ServiceError> {
+        let capacity = self.config.queue_size;
+        if count > capacity {
+            return Err(ServiceError::invalid(format!(
+                "the request needs {count} {} jobs but the queue holds at most {capacity} (--queue-size); send fewer items per request",
+                self.name
+            )));
+        }
+        let occupied = &self.shared.occupied;
+        let mut now = occupied.load(Ordering::SeqCst);
+        loop {
+            if now + count > capacity {
+                return Err(self.overloaded());
+            }
+            match occupied.compare_exchange_weak(
+                now,
+                now + count,
+                Ordering::SeqCst,
+                Ordering::SeqCst,
+            ) {
+                Ok(_) => break,
+                Err(actual) => now = actual,
+            }
+        }
+        self.shared.incoming.fetch_add(count, Ordering::SeqCst);
+        Ok(Reservation {
+            batcher: self.clone(),
+            remaining: count,
+        })
+    }
+
     /// Queues one item; the receiver yields its row. Refuses at once when the queue is full.
     pub fn submit(&self, input: I) -> Result<oneshot::Receiver<Reply>, ServiceError> {
-        let (reply, rx) = oneshot::channel();
-        let job = Job {
-            input,
-            reply,
-            enqueued: Instant::now(),
-        };
-        match self.tx.try_send(job) {
-            Ok(()) => {
-                metrics::gauge!("reward_queue_depth", "tower" => self.name)
-                    .set(self.tx.len() as f64);
-                Ok(rx)
-            }
-            Err(TrySendError::Full(_)) => {
-                metrics::counter!("reward_queue_rejected_total", "tower" => self.name).increment(1);
-                Err(ServiceError::Overloaded {
-                    tower: self.name,
-                    capacity: self.config.queue_size,
-                })
-            }
-            Err(TrySendError::Disconnected(_)) => Err(ServiceError::Unavailable(format!(
-                "the {} tower has stopped",
-                self.name
-            ))),
-        }
+        self.reserve(1)?.submit(input)
     }
 
     /// Queues all `inputs` and waits for their rows, in order.
     ///
-    /// If the queue fills part-way, the jobs already queued are withdrawn (their replies are
-    /// dropped, so the batcher skips them) and the whole call fails with RESOURCE_EXHAUSTED.
+    /// The slots for all of them are reserved first, so either every input is queued or none
+    /// is (RESOURCE_EXHAUSTED, nothing queued).
     pub async fn run_all(&self, inputs: Vec<I>) -> Result<Vec<Vec<f32>>, ServiceError> {
-        let pending = self.submit_all(inputs)?;
+        let mut reservation = self.reserve(inputs.len())?;
+        let pending = inputs
+            .into_iter()
+            .map(|i| reservation.submit(i))
+            .collect::<Result<Vec<_>, _>>()?;
         self.wait_all(pending).await
     }
 
-    /// Queues all `inputs`, or none: on a full queue the ones already queued are withdrawn.
-    pub fn submit_all(
-        &self,
-        inputs: Vec<I>,
-    ) -> Result<Vec<oneshot::Receiver<Reply>>, ServiceError> {
-        inputs.into_iter().map(|i| self.submit(i)).collect()
-    }
-
-    /// Waits for the rows of jobs queued with [`Batcher::submit_all`], in order.
+    /// Waits for the rows of queued jobs, in order.
     pub async fn wait_all(
         &self,
         pending: Vec<oneshot::Receiver<Reply>>,
     ) -> Result<Vec<Vec<f32>>, ServiceError> {
         let mut rows = Vec::with_capacity(pending.len());
         for rx in pending {
-            let row = rx.await.map_err(|_| {
-                ServiceError::Unavailable(format!("the {} tower stopped mid-request", self.name))
-            })??;
-            rows.push(row);
+            rows.push(self.wait(rx).await?);
         }
         Ok(rows)
+    }
+
+    /// Waits for the row of one queued job.
+    pub async fn wait(&self, rx: oneshot::Receiver<Reply>) -> Result<Vec<f32>, ServiceError> {
+        rx.await.map_err(|_| {
+            ServiceError::Unavailable(format!("the {} tower stopped mid-request", self.name))
+        })?
     }
 }
 
 struct Worker<M: BatchModel> {
     model: M,
     rx: Receiver<Job<M::Input>>,
-    incoming: Arc<AtomicUsize>,
+    shared: Arc<Shared>,
     name: &'static str,
     config: BatcherConfig,
 }
@@ -219,6 +312,8 @@ impl<M: BatchModel> Worker<M> {
     fn run(mut self) {
         while let Ok(first) = self.rx.recv() {
             let jobs = self.gather(first);
+            // The taken jobs leave the queue: their slots are free for new requests.
+            self.shared.occupied.fetch_sub(jobs.len(), Ordering::SeqCst);
             self.execute(jobs);
         }
         tracing::debug!(tower = self.name, "batcher stopped");
@@ -239,7 +334,7 @@ impl<M: BatchModel> Worker<M> {
                 Err(TryRecvError::Empty) => {}
             }
             let now = Instant::now();
-            if now >= window_end || self.incoming.load(Ordering::SeqCst) == 0 {
+            if now >= window_end || self.shared.incoming.load(Ordering::SeqCst) == 0 {
                 break;
             }
             match self.rx.recv_timeout(POLL.min(window_end - now)) {
@@ -492,15 +587,27 @@ mod tests {
     }
 
     #[tokio::test]
-    async fn partial_submission_withdraws_queued_jobs() {
+    async fn admission_is_all_or_nothing_and_never_fits_is_invalid() {
         let (b, batches) = spawn(config(1, 0, 3), Duration::from_millis(100));
         let busy = b.submit(0).unwrap();
         tokio::time::sleep(Duration::from_millis(20)).await;
-        // Queue holds 3; five items cannot fit, so none of them may run.
-        let err = b.run_all(vec![1, 2, 3, 4, 5]).await.unwrap_err();
-        assert!(matches!(err, ServiceError::Overloaded { .. }));
+        let queued = b.submit(1).unwrap();
+        let queued2 = b.submit(11).unwrap();
+        // One slot is free: a request for two is refused whole, with nothing queued.
+        let err = b.run_all(vec![2, 3]).await.unwrap_err();
+        assert!(matches!(err, ServiceError::Overloaded { .. }), "{err:?}");
+        // More items than the queue holds can never fit: the caller must not retry.
+        let err = b.run_all(vec![4, 5, 6, 7]).await.unwrap_err();
+        assert!(
+            matches!(&err, ServiceError::InvalidArgument(m) if m.contains("--queue-size")),
+            "{err:?}"
+        );
         busy.await.unwrap().unwrap();
-        b.run_all(vec![6]).await.unwrap();
-        assert_eq!(batches.lock().unwrap().concat(), vec![0, 6]);
+        queued.await.unwrap().unwrap();
+        queued2.await.unwrap().unwrap();
+        // A reservation dropped unused gives its slots back.
+        drop(b.reserve(2).unwrap());
+        b.run_all(vec![8, 9, 10]).await.unwrap();
+        assert_eq!(batches.lock().unwrap().concat(), vec![0, 1, 11, 8, 9, 10]);
     }
 }

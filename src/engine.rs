@@ -5,11 +5,12 @@
 //! repeated prompts from the text cache, sends the rest through the towers' batchers and does the
 //! reward math on the rows that come back.
 
+use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::time::Instant;
 
 use crate::batcher::{Batcher, BatcherConfig};
+use crate::decode_pool::DecodePool;
 use crate::error::{ServiceError, StartupError};
 use crate::head_registry::{Heads, LoadedHead};
 use crate::model_dir::ModelDir;
@@ -48,6 +49,18 @@ pub struct EngineConfig {
     pub max_pixels_per_image: u64,
     /// Prompts kept in the text-embedding cache (0 disables it).
     pub text_cache_size: usize,
+    /// Most bytes the text cache holds (prompts and embeddings).
+    pub text_cache_bytes: usize,
+    /// Most bytes of preprocessing memory in flight server-wide (decoded pixels and buffers).
+    pub max_decode_bytes: u64,
+    /// Most images preprocessed at once.
+    pub decode_threads: usize,
+    /// Most texts in one Embed request.
+    pub max_texts_per_request: usize,
+    /// Most custom templates in one request.
+    pub max_templates: usize,
+    /// Longest custom template, in bytes.
+    pub max_template_bytes: usize,
     /// Pad every text batch to the full context instead of its longest row.
     pub pad_text_to_context: bool,
     /// Trajectory reward heads to serve, `(name, file)`.
@@ -70,6 +83,12 @@ impl EngineConfig {
             max_images_per_request: 256,
             max_pixels_per_image: 4096 * 4096,
             text_cache_size: 4096,
+            text_cache_bytes: 64 << 20,
+            max_decode_bytes: 512 << 20,
+            decode_threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            max_texts_per_request: 256,
+            max_templates: 128,
+            max_template_bytes: 1024,
             pad_text_to_context: false,
             heads: Vec::new(),
         }
@@ -93,6 +112,12 @@ pub struct EngineInfo {
     pub max_images_per_request: usize,
     /// Most pixels in one image.
     pub max_pixels_per_image: u64,
+    /// Most texts in one Embed request.
+    pub max_texts_per_request: usize,
+    /// Most custom templates in one request.
+    pub max_templates: usize,
+    /// Longest custom template, in bytes.
+    pub max_template_bytes: usize,
 }
 
 /// A similarity query in domain terms (the `Similarity` RPC after validation of its fields).
@@ -144,7 +169,7 @@ pub struct TrajectoryScores {
 /// The loaded model behind its batchers.
 pub struct Engine {
     info: EngineInfo,
-    preprocessor: Preprocessor,
+    decoder: DecodePool,
     tokenizer: Arc<ClipTokenizer>,
     vision: Batcher<Vec<f32>>,
     text: Batcher<Vec<i64>>,
@@ -187,6 +212,21 @@ impl Engine {
             .encode("a photo of a robot.")
             .map_err(|e| StartupError::malformed(&model.tokenizer, e))?;
         let text_dim = probe(text.run(&[ids]), &model.text_onnx)?;
+        // The longest row the tokenizer can make must run too, or long instructions would fail
+        // at request time: config.json's context has to match the graph's position embeddings.
+        let longest = tokenizer
+            .encode(&"robot ".repeat(model.context_length))
+            .map_err(|e| StartupError::malformed(&model.tokenizer, e))?;
+        text.run(&[longest]).map_err(|e| {
+            StartupError::malformed(
+                model.root.join("config.json"),
+                format!(
+                    "text_config.max_position_embeddings is {} but the text graph fails on a row that long: {}",
+                    model.context_length,
+                    e.lines().next().unwrap_or_default().trim()
+                ),
+            )
+        })?;
         if image_dim != text_dim {
             return Err(StartupError::malformed(
                 &model.text_onnx,
@@ -214,14 +254,17 @@ impl Engine {
             text: config.text,
             max_images_per_request: config.max_images_per_request,
             max_pixels_per_image: config.max_pixels_per_image,
+            max_texts_per_request: config.max_texts_per_request,
+            max_templates: config.max_templates,
+            max_template_bytes: config.max_template_bytes,
         };
         Ok(Self {
             vision: Batcher::spawn("vision", vision, config.vision).map_err(spawn_failed)?,
             text: Batcher::spawn("text", text, config.text).map_err(spawn_failed)?,
             info,
-            preprocessor,
+            decoder: DecodePool::new(preprocessor, config.max_decode_bytes, config.decode_threads),
             tokenizer,
-            cache: TextCache::new(config.text_cache_size),
+            cache: TextCache::new(config.text_cache_size, config.text_cache_bytes),
             heads,
         })
     }
@@ -236,28 +279,23 @@ impl Engine {
         &self.tokenizer
     }
 
-    /// Checks the image list of a request before anything is decoded or queued.
-    pub fn check_images(
+    /// Checks the image count of a request before anything is read or queued.
+    pub fn check_image_count(
         &self,
-        images: &[ImageData],
+        field: &str,
+        count: usize,
         allow_empty: bool,
     ) -> Result<(), ServiceError> {
-        if images.is_empty() && !allow_empty {
-            return Err(ServiceError::invalid(
-                "images is empty: send at least one image",
-            ));
-        }
-        if images.len() > self.info.max_images_per_request {
+        if count == 0 && !allow_empty {
             return Err(ServiceError::invalid(format!(
-                "images has {} items, more than the limit of {} per request",
-                images.len(),
-                self.info.max_images_per_request
+                "{field} is empty: send at least one image"
             )));
         }
-        for (i, image) in images.iter().enumerate() {
-            self.preprocessor
-                .check(image)
-                .map_err(|e| ServiceError::invalid(format!("images[{i}]: {e}")))?;
+        if count > self.info.max_images_per_request {
+            return Err(ServiceError::invalid(format!(
+                "{field} has {count} items, more than the limit of {} per request (--max-images-per-request)",
+                self.info.max_images_per_request
+            )));
         }
         Ok(())
     }
@@ -267,44 +305,10 @@ impl Engine {
         &self,
         images: Vec<ImageData>,
     ) -> Result<Vec<Vec<f32>>, ServiceError> {
-        self.check_images(&images, true)?;
-        self.embed_checked(images, |i| format!("images[{i}]")).await
-    }
-
-    /// Embeds images that passed their checks; `name(i)` names item `i` in errors.
-    async fn embed_checked(
-        &self,
-        images: Vec<ImageData>,
-        name: impl Fn(usize) -> String,
-    ) -> Result<Vec<Vec<f32>>, ServiceError> {
-        if images.is_empty() {
-            return Ok(Vec::new());
-        }
-        let announcement = self.vision.announce(images.len());
-        let tasks: Vec<_> = images
-            .into_iter()
-            .map(|image| {
-                let pre = self.preprocessor.clone();
-                tokio::task::spawn_blocking(move || {
-                    let started = Instant::now();
-                    let tensor = pre.preprocess(&image);
-                    metrics::histogram!("reward_preprocess_duration_seconds")
-                        .record(started.elapsed().as_secs_f64());
-                    tensor
-                })
-            })
-            .collect();
-        let mut tensors = Vec::with_capacity(tasks.len());
-        for (i, task) in tasks.into_iter().enumerate() {
-            let tensor = task
-                .await
-                .map_err(|e| ServiceError::Unavailable(format!("preprocessing stopped: {e}")))?
-                .map_err(|e| ServiceError::invalid(format!("{}: {e}", name(i))))?;
-            tensors.push(tensor);
-        }
-        let pending = self.vision.submit_all(tensors)?;
-        drop(announcement);
-        self.vision.wait_all(pending).await
+        self.check_image_count("images", images.len(), true)?;
+        self.decoder
+            .embed(&self.vision, images, |i| format!("images[{i}]"))
+            .await
     }
 
     /// Checks one text field: present, UTF-8 (guaranteed by the type), not too long.
@@ -321,30 +325,97 @@ impl Engine {
         Ok(())
     }
 
+    /// Checks the texts of an Embed request: their number, and each one.
+    pub fn check_texts(&self, texts: &[String]) -> Result<(), ServiceError> {
+        let limit = self.info.max_texts_per_request;
+        if texts.len() > limit {
+            return Err(ServiceError::invalid(format!(
+                "texts has {} items, more than the limit of {limit} per request (--max-texts-per-request)",
+                texts.len()
+            )));
+        }
+        for (i, t) in texts.iter().enumerate() {
+            Self::check_text(&format!("texts[{i}]"), t)?;
+        }
+        Ok(())
+    }
+
+    /// Checks a custom template list against the template limits.
+    pub fn check_templates(&self, templates: &Templates) -> Result<(), ServiceError> {
+        let Templates::Custom(list) = templates else {
+            return Ok(());
+        };
+        let (count, bytes) = (self.info.max_templates, self.info.max_template_bytes);
+        if list.len() > count {
+            return Err(ServiceError::invalid(format!(
+                "custom_templates has {} items, more than the limit of {count} (--max-templates)",
+                list.len()
+            )));
+        }
+        if let Some((i, t)) = list.iter().enumerate().find(|(_, t)| t.len() > bytes) {
+            return Err(ServiceError::invalid(format!(
+                "custom_templates[{i}] is {} bytes, more than the limit of {bytes} (--max-template-bytes)",
+                t.len()
+            )));
+        }
+        Ok(())
+    }
+
     /// Normalised embeddings of `prompts` used verbatim, in order; cached prompts skip the model.
+    ///
+    /// Each distinct missing prompt is tokenized (on the blocking pool, after its text-queue
+    /// slot is reserved) and run once.
     pub async fn embed_prompts(&self, prompts: &[String]) -> Result<Vec<Arc<[f32]>>, ServiceError> {
-        let mut out: Vec<Option<Arc<[f32]>>> = prompts.iter().map(|p| self.cache.get(p)).collect();
-        // Each distinct missing prompt is tokenized and run once.
-        let mut missing: Vec<&String> = Vec::new();
-        for (p, e) in prompts.iter().zip(&out) {
-            if e.is_none() && !missing.contains(&p) {
-                missing.push(p);
+        let mut out: Vec<Option<Arc<[f32]>>> = Vec::with_capacity(prompts.len());
+        let mut missing: Vec<String> = Vec::new();
+        let mut slot_of: HashMap<&str, usize> = HashMap::new();
+        let mut waiting: Vec<(usize, usize)> = Vec::new();
+        for (i, p) in prompts.iter().enumerate() {
+            if let Some(&m) = slot_of.get(p.as_str()) {
+                waiting.push((i, m));
+                out.push(None);
+                continue;
+            }
+            match self.cache.get(p) {
+                Some(row) => out.push(Some(row)),
+                None => {
+                    slot_of.insert(p, missing.len());
+                    waiting.push((i, missing.len()));
+                    missing.push(p.clone());
+                    out.push(None);
+                }
             }
         }
         if !missing.is_empty() {
-            let ids = missing
-                .iter()
-                .map(|p| self.tokenizer.encode(p).map_err(ServiceError::invalid))
+            let mut reservation = self.text.reserve(missing.len())?;
+            let tokenizer = self.tokenizer.clone();
+            let (missing, ids) = tokio::task::spawn_blocking(move || {
+                let ids = missing
+                    .iter()
+                    .map(|p| tokenizer.encode(p))
+                    .collect::<Result<Vec<_>, _>>();
+                (missing, ids)
+            })
+            .await
+            .map_err(|e| ServiceError::Unavailable(format!("tokenizing stopped: {e}")))?;
+            let pending = ids
+                .map_err(ServiceError::invalid)?
+                .into_iter()
+                .map(|ids| reservation.submit(ids))
                 .collect::<Result<Vec<_>, _>>()?;
-            let rows = self.text.run_all(ids).await?;
-            for (prompt, row) in missing.into_iter().zip(rows) {
-                let row: Arc<[f32]> = row.into();
-                self.cache.put(prompt.clone(), row.clone());
-                for (p, slot) in prompts.iter().zip(out.iter_mut()) {
-                    if p == prompt {
-                        *slot = Some(row.clone());
-                    }
-                }
+            drop(reservation);
+            let rows: Vec<Arc<[f32]>> = self
+                .text
+                .wait_all(pending)
+                .await?
+                .into_iter()
+                .map(Arc::from)
+                .collect();
+            for (prompt, row) in missing.into_iter().zip(&rows) {
+                self.cache.put(prompt, row.clone());
+            }
+            for (i, m) in waiting {
+                out[i] = Some(rows[m].clone());
             }
         }
         Ok(out
@@ -373,6 +444,12 @@ impl Engine {
                 q.low, q.high
             )));
         }
+        if !(1.0 / (q.high - q.low)).is_finite() {
+            return Err(ServiceError::invalid(format!(
+                "low ({}) and high ({}) are too close: 1 / (high - low) overflows f32",
+                q.low, q.high
+            )));
+        }
         if let Some((baseline, alpha)) = &q.baseline {
             Self::check_text("baseline", baseline)?;
             if !(0.0..=1.0).contains(alpha) {
@@ -381,7 +458,8 @@ impl Engine {
                 )));
             }
         }
-        self.check_images(&q.images, false)
+        self.check_templates(&q.templates)?;
+        self.check_image_count("images", q.images.len(), false)
     }
 
     /// Cosine similarities and rewards of each image against the query's text.
@@ -397,7 +475,7 @@ impl Engine {
         };
         let (images, (goal, baseline)) = tokio::try_join!(self.embed_images(q.images), texts)?;
         let similarities: Vec<f32> = images.iter().map(|x| dot(x, &goal)).collect();
-        let rewards = match baseline {
+        let rewards: Vec<f32> = match baseline {
             Some((b, alpha)) => {
                 let gb = GoalBaseline::new(&goal, &b, alpha);
                 images.iter().map(|x| gb.reward(x)).collect()
@@ -407,6 +485,13 @@ impl Engine {
                 .map(|&s| scaled_reward(s, q.low, q.high))
                 .collect(),
         };
+        // No inf or NaN ever leaves the server: a scale too narrow for f32 is the caller's.
+        if let Some(i) = rewards.iter().position(|r| !r.is_finite()) {
+            return Err(ServiceError::invalid(format!(
+                "low ({}) and high ({}) are too close: the reward of images[{i}] is {} in f32",
+                q.low, q.high, rewards[i]
+            )));
+        }
         Ok(SimilarityResult {
             similarities,
             rewards,
@@ -458,9 +543,6 @@ impl Engine {
             let base = images.len();
             for &f in &distinct {
                 let image = frames[f].take().expect("distinct indices");
-                self.preprocessor.check(&image).map_err(|e| {
-                    ServiceError::invalid(format!("trajectories[{t}].frames[{f}]: {e}"))
-                })?;
                 images.push(image);
                 names.push(format!("trajectories[{t}].frames[{f}]"));
             }
@@ -480,7 +562,8 @@ impl Engine {
             )));
         }
         let (rows, texts) = tokio::try_join!(
-            self.embed_checked(images, |i| names[i].clone()),
+            self.decoder
+                .embed(&self.vision, images, |i| names[i].clone()),
             self.embed_prompts(&instructions)
         )?;
         Ok(score_with(&loaded, &rows, &picks, &texts))

@@ -8,6 +8,19 @@ use std::path::PathBuf;
 
 use thiserror::Error;
 
+/// Characters of a client-supplied string quoted in an error message or a log line.
+pub const QUOTE_CHARS: usize = 64;
+
+/// A client-supplied string made safe to echo: escaped (Rust's Debug form, so newlines and
+/// terminal escape sequences become `\n` and `\u{1b}`) and cut to [`QUOTE_CHARS`] characters,
+/// with its full length in bytes when cut.
+pub fn quoted(s: &str) -> String {
+    match s.char_indices().nth(QUOTE_CHARS) {
+        None => format!("{s:?}"),
+        Some((end, _)) => format!("{:?}... ({} bytes)", &s[..end], s.len()),
+    }
+}
+
 /// Why the server could not start.
 #[derive(Debug, Error)]
 pub enum StartupError {
@@ -101,5 +114,24 @@ impl From<ServiceError> for tonic::Status {
             ServiceError::Unavailable(_) => tonic::Status::unavailable(message),
             ServiceError::Inference { .. } => tonic::Status::internal(message),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quoted_strings_are_escaped_and_cut() {
+        assert_eq!(quoted("synth"), "\"synth\"");
+        assert_eq!(
+            quoted("a\nfake log line\u{1b}[31m"),
+            "\"a\\nfake log line\\u{1b}[31m\""
+        );
+        let long = "x".repeat(65_536);
+        let q = quoted(&long);
+        assert!(q.len() < 100 && q.ends_with("... (65536 bytes)"), "{q}");
+        // Cut on a character boundary.
+        assert!(quoted(&"é".repeat(100)).starts_with("\"é"));
     }
 }

@@ -141,13 +141,15 @@ impl Heads {
                 Some(found) => found,
                 None if self.slots.is_empty() => {
                     return Err(ServiceError::NotFound(format!(
-                        "no head named {name:?}: this server has no reward heads (start it with \
-                         --head NAME=PATH)"
+                        "no head named {}: this server has no reward heads (start it with \
+                         --head NAME=PATH)",
+                        crate::error::quoted(name)
                     )));
                 }
                 None => {
                     return Err(ServiceError::NotFound(format!(
-                        "no head named {name:?}; loaded heads: {}",
+                        "no head named {}; loaded heads: {}",
+                        crate::error::quoted(name),
                         known()
                     )));
                 }

@@ -10,6 +10,7 @@
 pub mod atomic;
 pub mod batcher;
 pub mod codec;
+pub mod decode_pool;
 pub mod engine;
 pub mod error;
 pub mod f32_tensors;
@@ -18,6 +19,8 @@ pub mod head_registry;
 pub mod metrics;
 pub mod model_dir;
 pub mod preprocess;
+pub mod requests;
+pub mod resize;
 pub mod roboreward;
 pub mod runtime;
 pub mod server;

@@ -92,6 +92,18 @@ fn describe() {
         "reward_head_reloads_total",
         "changed reward-head files swapped in (ok) or refused (error) by head"
     );
+    describe_gauge!(
+        "reward_text_cache_bytes",
+        Unit::Bytes,
+        "bytes the text-embedding cache holds"
+    );
+    describe_counter!(
+        "reward_accept_errors_total",
+        "connections that could not be accepted (e.g. out of file descriptors)"
+    );
+    // Exported from the start, so dashboards see 0 rather than no data.
+    metrics::gauge!("reward_text_cache_bytes").set(0.0);
+    metrics::counter!("reward_accept_errors_total").increment(0);
 }
 
 /// Binds `addr` for `/metrics`; returns the listener and the address actually bound.

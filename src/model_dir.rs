@@ -98,26 +98,54 @@ fn read_json(path: &Path) -> Result<Value, StartupError> {
     serde_json::from_str(&text).map_err(|e| StartupError::malformed(path, e))
 }
 
+/// Largest image side accepted from a config (no CLIP takes more than a few hundred pixels).
+pub const MAX_IMAGE_SIDE: u64 = 4096;
+
+/// A positive integer no larger than `max`, or a message naming `key`.
+fn bounded_int(key: &str, v: &Value, max: u64) -> Result<u64, String> {
+    match v.as_u64() {
+        Some(n) if (1..=max).contains(&n) => Ok(n),
+        _ => Err(format!("{key} is {v}, expected an integer from 1 to {max}")),
+    }
+}
+
+/// A finite number, or a message naming `key`.
+fn finite(key: &str, v: &Value) -> Result<f64, String> {
+    v.as_f64()
+        .filter(|x| x.is_finite())
+        .ok_or_else(|| format!("{key} is {v}, expected a finite number"))
+}
+
 /// Reads the CLIP image transform, accepting both forms of `size` and `crop_size`.
+///
+/// Every field the server uses is type- and range-checked; the error names the field.
 pub fn parse_preprocessor(path: &Path, json: &Value) -> Result<ImageConfig, StartupError> {
     let bad = |reason: &str| StartupError::malformed(path, reason);
+    let Some(json) = json.as_object() else {
+        return Err(bad("not a JSON object"));
+    };
     let defaults = ImageConfig::default();
     let side = |key: &str| -> Result<Option<u32>, StartupError> {
+        let int = |k: String, v: &Value| {
+            bounded_int(&k, v, MAX_IMAGE_SIDE)
+                .map(|n| n as u32)
+                .map_err(|e| bad(&e))
+        };
         match json.get(key) {
             None | Some(Value::Null) => Ok(None),
-            Some(Value::Number(n)) => n
-                .as_u64()
-                .map(|v| Some(v as u32))
-                .ok_or_else(|| bad(&format!("{key} is not a positive integer"))),
+            Some(v @ Value::Number(_)) => int(key.to_string(), v).map(Some),
             Some(Value::Object(o)) => {
-                let get = |k: &str| o.get(k).and_then(Value::as_u64);
-                if let Some(s) = get("shortest_edge") {
-                    Ok(Some(s as u32))
-                } else if let (Some(h), Some(w)) = (get("height"), get("width")) {
+                if let Some(s) = o.get("shortest_edge") {
+                    Ok(Some(int(format!("{key}.shortest_edge"), s)?))
+                } else if let (Some(h), Some(w)) = (o.get("height"), o.get("width")) {
+                    let (h, w) = (
+                        int(format!("{key}.height"), h)?,
+                        int(format!("{key}.width"), w)?,
+                    );
                     if h != w {
                         return Err(bad(&format!("{key} {h}x{w} is not square")));
                     }
-                    Ok(Some(h as u32))
+                    Ok(Some(h))
                 } else {
                     Err(bad(&format!(
                         "{key} has neither shortest_edge nor height/width"
@@ -132,11 +160,8 @@ pub fn parse_preprocessor(path: &Path, json: &Value) -> Result<ImageConfig, Star
             None | Some(Value::Null) => Ok(default),
             Some(Value::Array(a)) if a.len() == 3 => {
                 let mut out = [0.0; 3];
-                for (o, v) in out.iter_mut().zip(a) {
-                    *o = v
-                        .as_f64()
-                        .ok_or_else(|| bad(&format!("{key} holds a non-number")))?
-                        as f32;
+                for (i, (o, v)) in out.iter_mut().zip(a).enumerate() {
+                    *o = finite(&format!("{key}[{i}]"), v).map_err(|e| bad(&e))? as f32;
                 }
                 Ok(out)
             }
@@ -145,20 +170,33 @@ pub fn parse_preprocessor(path: &Path, json: &Value) -> Result<ImageConfig, Star
     };
     let shortest_edge = side("size")?.unwrap_or(defaults.shortest_edge);
     let crop_size = side("crop_size")?.unwrap_or(shortest_edge);
-    if shortest_edge == 0 || crop_size == 0 || crop_size > shortest_edge {
+    if crop_size > shortest_edge {
         return Err(bad(&format!(
             "size {shortest_edge} and crop_size {crop_size} do not make a centre crop"
         )));
     }
-    if let Some(r) = json.get("resample").and_then(Value::as_u64)
-        && r != 3
-    {
-        tracing::warn!(resample = r, file = %path.display(), "resample is not bicubic (3); using bicubic as CLIP does");
+    match json.get("resample") {
+        None | Some(Value::Null) => {}
+        Some(v) => match v.as_u64() {
+            Some(3) => {}
+            Some(r) => {
+                tracing::warn!(resample = r, file = %path.display(), "resample is not bicubic (3); using bicubic as CLIP does")
+            }
+            None => return Err(bad(&format!("resample is {v}, expected an integer"))),
+        },
     }
-    let rescale_factor = json
-        .get("rescale_factor")
-        .and_then(Value::as_f64)
-        .map_or(defaults.rescale_factor, |v| v as f32);
+    let rescale_factor = match json.get("rescale_factor") {
+        None | Some(Value::Null) => defaults.rescale_factor,
+        Some(v) => {
+            let r = finite("rescale_factor", v).map_err(|e| bad(&e))?;
+            if !(r > 0.0 && r <= 1.0) {
+                return Err(bad(&format!(
+                    "rescale_factor is {r}, expected a number in (0, 1] (1/255 for 8-bit pixels)"
+                )));
+            }
+            r as f32
+        }
+    };
     let std = triple("image_std", defaults.std)?;
     if std.iter().any(|&s| s <= 0.0) {
         return Err(bad("image_std has a value that is not positive"));
@@ -172,25 +210,33 @@ pub fn parse_preprocessor(path: &Path, json: &Value) -> Result<ImageConfig, Star
     })
 }
 
+/// Longest context accepted from `config.json`.
+pub const MAX_CONTEXT: u64 = 4096;
+
 /// Reads `(projection_dim, context_length)` from `config.json`, with CLIP's defaults (512, 77).
 pub fn parse_config(path: &Path, json: &Value) -> Result<(usize, usize), StartupError> {
     if !json.is_object() {
         return Err(StartupError::malformed(path, "not a JSON object"));
     }
-    let projection = json
-        .get("projection_dim")
-        .and_then(Value::as_u64)
-        .unwrap_or(512);
-    let context = json
-        .pointer("/text_config/max_position_embeddings")
-        .and_then(Value::as_u64)
-        .unwrap_or(77);
-    if projection == 0 || context < 2 {
-        return Err(StartupError::malformed(
-            path,
-            "projection_dim or max_position_embeddings is too small",
-        ));
-    }
+    let field =
+        |pointer: &str, name: &str, default: u64, min: u64, max: u64| match json.pointer(pointer) {
+            None | Some(Value::Null) => Ok(default),
+            Some(v) => match v.as_u64() {
+                Some(n) if (min..=max).contains(&n) => Ok(n),
+                _ => Err(StartupError::malformed(
+                    path,
+                    format!("{name} is {v}, expected an integer from {min} to {max}"),
+                )),
+            },
+        };
+    let projection = field("/projection_dim", "projection_dim", 512, 1, 65_536)?;
+    let context = field(
+        "/text_config/max_position_embeddings",
+        "text_config.max_position_embeddings",
+        77,
+        2,
+        MAX_CONTEXT,
+    )?;
     Ok((projection as usize, context as usize))
 }
 
@@ -253,5 +299,35 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("nope"), "{err}");
+    }
+
+    #[test]
+    fn out_of_range_and_mistyped_fields_are_refused() {
+        let p = Path::new("preprocessor_config.json");
+        let cases = [
+            (json!({"size": 4_294_967_360u64}), "size"),
+            (json!({"size": {"shortest_edge": 0}}), "size.shortest_edge"),
+            (json!({"rescale_factor": "x"}), "rescale_factor"),
+            (json!({"rescale_factor": 0}), "rescale_factor"),
+            (json!({"image_mean": [0.5, "a", 0.5]}), "image_mean[1]"),
+            (json!({"resample": "bicubic"}), "resample"),
+            (json!([224]), "not a JSON object"),
+        ];
+        for (config, needle) in cases {
+            let err = parse_preprocessor(p, &config).unwrap_err().to_string();
+            assert!(err.contains(needle), "{config}: {err}");
+        }
+        let c = Path::new("config.json");
+        for (config, needle) in [
+            (json!({"projection_dim": -1}), "projection_dim"),
+            (json!({"projection_dim": "512"}), "projection_dim"),
+            (
+                json!({"text_config": {"max_position_embeddings": 1e9}}),
+                "max_position_embeddings",
+            ),
+        ] {
+            let err = parse_config(c, &config).unwrap_err().to_string();
+            assert!(err.contains(needle), "{config}: {err}");
+        }
     }
 }

@@ -12,10 +12,10 @@
 
 use std::io::Cursor;
 
-use fast_image_resize::images::{Image, ImageRef};
-use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};
 use image::{DynamicImage, ImageDecoder, ImageFormat, ImageReader};
 use thiserror::Error;
+
+use crate::resize::CropPlan;
 
 /// One frame as a caller sends it.
 #[derive(Debug, Clone, PartialEq)]
@@ -168,6 +168,48 @@ impl Preprocessor {
         Ok(())
     }
 
+    /// Checks an image and reads its header: its size, and the memory decoding it will take.
+    ///
+    /// Nothing is decoded: PNG and JPEG headers give the size and pixel format, so a hostile file
+    /// is refused (or its cost known) before any pixel buffer is allocated.
+    pub fn inspect(&self, image: &ImageData) -> Result<ImageHeader, PreprocessError> {
+        self.check(image)?;
+        let (width, height, decoded) = match image {
+            ImageData::Raw { width, height, .. } => (*width, *height, 0),
+            ImageData::Encoded(bytes) => {
+                let decoder = open_decoder(bytes)?;
+                let (w, h) = decoder.dimensions();
+                self.check_size(w, h)?;
+                let pixels = u64::from(w) * u64::from(h);
+                let native = u64::from(decoder.color_type().bytes_per_pixel());
+                // The decoder's own buffer, its conversion to RGB8, and a rotated copy.
+                let converted = if decoder.color_type() == image::ColorType::Rgb8 {
+                    0
+                } else {
+                    3
+                };
+                (w, h, pixels * (native + converted + 3))
+            }
+        };
+        let plan = self.plan(width, height)?;
+        let tensor = 4 * self.tensor_len() as u64;
+        Ok(ImageHeader {
+            width,
+            height,
+            working_bytes: decoded + plan.working_bytes() + tensor,
+        })
+    }
+
+    fn plan(&self, width: u32, height: u32) -> Result<CropPlan, PreprocessError> {
+        let c = &self.config;
+        CropPlan::new(width, height, c.shortest_edge, c.crop_size).ok_or_else(|| {
+            PreprocessError::Decode(format!(
+                "a {width}x{height} image resized to a shortest edge of {} is smaller than the {}x{} crop",
+                c.shortest_edge, c.crop_size, c.crop_size
+            ))
+        })
+    }
+
     /// Decodes (if needed) and transforms one frame into a `3 x S x S` tensor, channel-major.
     pub fn preprocess(&self, image: &ImageData) -> Result<Vec<f32>, PreprocessError> {
         self.check(image)?;
@@ -182,109 +224,88 @@ impl Preprocessor {
     }
 
     /// Decodes PNG or JPEG bytes to RGB8 with EXIF orientation applied.
+    ///
+    /// Truncated files are refused: a PNG decoder fails on them by itself, and a JPEG must end
+    /// its last scan with an end-of-image marker (PIL's rule; a decoder would fill the rest grey).
     pub fn decode(&self, bytes: &[u8]) -> Result<image::RgbImage, PreprocessError> {
-        let reader = ImageReader::new(Cursor::new(bytes))
-            .with_guessed_format()
-            .map_err(|e| PreprocessError::Decode(e.to_string()))?;
-        if !matches!(reader.format(), Some(ImageFormat::Png | ImageFormat::Jpeg)) {
-            return Err(PreprocessError::UnsupportedFormat);
-        }
-        let mut decoder = reader
-            .into_decoder()
-            .map_err(|e| PreprocessError::Decode(e.to_string()))?;
+        let mut decoder = open_decoder(bytes)?;
         let (w, h) = decoder.dimensions();
         self.check_size(w, h)?;
+        if is_jpeg(bytes) && !jpeg_is_complete(bytes) {
+            return Err(PreprocessError::Decode(
+                "JPEG data is truncated (no end-of-image marker after the last scan)".into(),
+            ));
+        }
         let orientation = decoder
             .orientation()
             .map_err(|e| PreprocessError::Decode(e.to_string()))?;
-        let mut img = DynamicImage::from_decoder(decoder)
+        let img = DynamicImage::from_decoder(decoder)
             .map_err(|e| PreprocessError::Decode(e.to_string()))?;
+        let mut img = DynamicImage::ImageRgb8(img.into_rgb8());
         img.apply_orientation(orientation);
         Ok(img.into_rgb8())
     }
 
     /// Resizes, crops and normalises packed RGB8 pixels.
     fn transform(&self, width: u32, height: u32, rgb: &[u8]) -> Result<Vec<f32>, PreprocessError> {
-        let (new_w, new_h) = resized_dims(width, height, self.config.shortest_edge);
-        let resized = resize_bicubic(width, height, rgb, new_w, new_h)?;
-        let crop = self.config.crop_size;
-        if new_w < crop || new_h < crop {
-            return Err(PreprocessError::Decode(format!(
-                "resized image {new_w}x{new_h} is smaller than the {crop}x{crop} crop"
-            )));
-        }
-        let left = round_half_even(f64::from(new_w - crop) / 2.0) as usize;
-        let top = round_half_even(f64::from(new_h - crop) / 2.0) as usize;
-        let (crop, stride) = (crop as usize, new_w as usize);
+        let cropped = self
+            .plan(width, height)?
+            .run(rgb)
+            .map_err(PreprocessError::Decode)?;
+        let crop = self.config.crop_size as usize;
         let plane = crop * crop;
         let mut out = vec![0.0f32; 3 * plane];
         let c = &self.config;
         let scale: [f32; 3] = std::array::from_fn(|k| c.rescale_factor / c.std[k]);
         let shift: [f32; 3] = std::array::from_fn(|k| c.mean[k] / c.std[k]);
-        for y in 0..crop {
-            let row = &resized[((top + y) * stride + left) * 3..][..crop * 3];
-            for (x, px) in row.chunks_exact(3).enumerate() {
-                for k in 0..3 {
-                    out[k * plane + y * crop + x] = f32::from(px[k]) * scale[k] - shift[k];
-                }
+        for (i, px) in cropped.chunks_exact(3).enumerate() {
+            for k in 0..3 {
+                out[k * plane + i] = f32::from(px[k]) * scale[k] - shift[k];
             }
         }
         Ok(out)
     }
 }
 
-/// Dimensions after resizing the shortest edge to `target` (torchvision's rule for an int size).
-pub fn resized_dims(width: u32, height: u32, target: u32) -> (u32, u32) {
-    let long_for =
-        |long: u32, short: u32| (u64::from(target) * u64::from(long) / u64::from(short)) as u32;
-    if width <= height {
-        (target, long_for(height, width))
-    } else {
-        (long_for(width, height), target)
-    }
+/// What [`Preprocessor::inspect`] learns from an image's header.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ImageHeader {
+    /// Width in pixels (before EXIF orientation).
+    pub width: u32,
+    /// Height in pixels (before EXIF orientation).
+    pub height: u32,
+    /// Most bytes preprocessing it holds at once: decoded pixels and their converted copies, the
+    /// resize's working images and the output tensor (raw frames: no decoding).
+    pub working_bytes: u64,
 }
 
-/// Python's `round`: halves go to the even neighbour.
-fn round_half_even(x: f64) -> f64 {
-    let r = x.round();
-    if (x - x.trunc()).abs() == 0.5 && r % 2.0 != 0.0 {
-        r - x.signum()
-    } else {
-        r
+/// A decoder for PNG or JPEG bytes, header read, no pixels decoded.
+fn open_decoder(bytes: &[u8]) -> Result<impl ImageDecoder, PreprocessError> {
+    let reader = ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| PreprocessError::Decode(e.to_string()))?;
+    if !matches!(reader.format(), Some(ImageFormat::Png | ImageFormat::Jpeg)) {
+        return Err(PreprocessError::UnsupportedFormat);
     }
+    reader
+        .into_decoder()
+        .map_err(|e| PreprocessError::Decode(e.to_string()))
 }
 
-/// PIL-compatible bicubic resize: a horizontal pass, then a vertical pass.
-fn resize_bicubic(
-    width: u32,
-    height: u32,
-    rgb: &[u8],
-    new_w: u32,
-    new_h: u32,
-) -> Result<Vec<u8>, PreprocessError> {
-    if (width, height) == (new_w, new_h) {
-        return Ok(rgb.to_vec());
+fn is_jpeg(bytes: &[u8]) -> bool {
+    bytes.starts_with(&[0xff, 0xd8])
+}
+
+/// Whether an end-of-image marker (`FF D9`) follows the last start-of-scan marker (`FF DA`).
+///
+/// Entropy-coded data stuffs every `FF` byte with a `00`, so neither marker can occur inside a
+/// scan; an embedded EXIF thumbnail's own markers come before the main image's scans.
+fn jpeg_is_complete(bytes: &[u8]) -> bool {
+    let marker = |m: u8| bytes.windows(2).rposition(|w| w == [0xff, m]);
+    match (marker(0xda), marker(0xd9)) {
+        (Some(sos), Some(eoi)) => eoi > sos,
+        _ => false,
     }
-    let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::CatmullRom));
-    let mut resizer = Resizer::new();
-    let fail = |e: &dyn std::fmt::Display| PreprocessError::Decode(format!("resize failed: {e}"));
-    let src = ImageRef::new(width, height, rgb, PixelType::U8x3).map_err(|e| fail(&e))?;
-    if width == new_w || height == new_h {
-        let mut dst = Image::new(new_w, new_h, PixelType::U8x3);
-        resizer
-            .resize(&src, &mut dst, &options)
-            .map_err(|e| fail(&e))?;
-        return Ok(dst.into_vec());
-    }
-    let mut horizontal = Image::new(new_w, height, PixelType::U8x3);
-    resizer
-        .resize(&src, &mut horizontal, &options)
-        .map_err(|e| fail(&e))?;
-    let mut dst = Image::new(new_w, new_h, PixelType::U8x3);
-    resizer
-        .resize(&horizontal, &mut dst, &options)
-        .map_err(|e| fail(&e))?;
-    Ok(dst.into_vec())
 }
 
 /// A photo-like 640x480 JPEG (a textured gradient, so it carries real detail), for measuring
@@ -307,23 +328,6 @@ mod tests {
 
     fn pre() -> Preprocessor {
         Preprocessor::new(ImageConfig::default(), 10_000_000)
-    }
-
-    #[test]
-    fn resized_dims_follow_torchvision() {
-        assert_eq!(resized_dims(640, 480, 224), (298, 224));
-        assert_eq!(resized_dims(480, 640, 224), (224, 298));
-        assert_eq!(resized_dims(64, 64, 224), (224, 224));
-        assert_eq!(resized_dims(1, 1000, 224), (224, 224_000));
-    }
-
-    #[test]
-    fn python_rounding() {
-        assert_eq!(round_half_even(0.5), 0.0);
-        assert_eq!(round_half_even(1.5), 2.0);
-        assert_eq!(round_half_even(2.5), 2.0);
-        assert_eq!(round_half_even(37.0), 37.0);
-        assert_eq!(round_half_even(36.6), 37.0);
     }
 
     #[test]

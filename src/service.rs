@@ -1,8 +1,8 @@
 //! The gRPC layer: proto messages in, engine calls, proto messages out.
 //!
 //! It knows nothing of ONNX. It converts and validates fields, calls the [`Engine`], maps
-//! [`ServiceError`] to a status, and records per-RPC request counts and latencies with a tracing
-//! span around each request.
+//! [`ServiceError`] to a status, and logs each request inside a tracing span (counts and
+//! latencies are recorded by [`crate::requests`]).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -80,7 +80,8 @@ fn embedding(values: impl Into<Vec<f32>>) -> Embedding {
     }
 }
 
-/// Runs one RPC body inside a span, recording its count and latency by status.
+/// Runs one RPC body inside a span and logs its outcome (counts and latencies are recorded by
+/// [`crate::requests`], which also sees requests that never return from here).
 async fn observe<T>(
     rpc: &'static str,
     span: tracing::Span,
@@ -88,17 +89,12 @@ async fn observe<T>(
 ) -> Result<Response<T>, Status> {
     let started = Instant::now();
     let result = body.instrument(span.clone()).await;
-    let status = match &result {
-        Ok(_) => "ok",
-        Err(e) => e.code_label(),
-    };
     let elapsed = started.elapsed();
-    metrics::counter!("reward_requests_total", "rpc" => rpc, "status" => status).increment(1);
-    metrics::histogram!("reward_request_duration_seconds", "rpc" => rpc, "status" => status)
-        .record(elapsed.as_secs_f64());
     span.in_scope(|| match &result {
         Ok(_) => tracing::debug!(elapsed_ms = elapsed.as_secs_f64() * 1e3, "ok"),
-        Err(e) => tracing::info!(elapsed_ms = elapsed.as_secs_f64() * 1e3, error = %e, "failed"),
+        Err(e) => {
+            tracing::info!(rpc, elapsed_ms = elapsed.as_secs_f64() * 1e3, error = %e, "failed")
+        }
     });
     result.map(Response::new).map_err(Status::from)
 }
@@ -117,11 +113,10 @@ impl proto::reward_service_server::RewardService for RewardApi {
                     "request is empty: send images, texts or both",
                 ));
             }
-            for (i, t) in req.texts.iter().enumerate() {
-                Engine::check_text(&format!("texts[{i}]"), t)?;
-            }
+            self.engine.check_texts(&req.texts)?;
+            self.engine
+                .check_image_count("images", req.images.len(), true)?;
             let images = images_from_proto(req.images)?;
-            self.engine.check_images(&images, true)?;
             let (images, texts) = tokio::try_join!(
                 self.engine.embed_images(images),
                 self.engine.embed_prompts(&req.texts)
@@ -221,7 +216,7 @@ impl proto::reward_service_server::RewardService for RewardApi {
         let span = tracing::info_span!(
             "score_trajectory",
             trajectories = req.trajectories.len(),
-            head = %req.head
+            head = %crate::error::quoted(&req.head)
         );
         observe("ScoreTrajectory", span, async {
             let trajectories = req

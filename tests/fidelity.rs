@@ -110,3 +110,50 @@ fn overlong_text_is_truncated_keeping_the_end_token() {
     assert_eq!(ids[0], 49406);
     assert_eq!(ids[76], 49407);
 }
+
+/// The source pattern of `tools/make_crop_fixtures.py`.
+fn crop_pattern(w: u32, h: u32) -> image::RgbImage {
+    image::RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb([
+            ((x * 37 + y * 11) % 256) as u8,
+            ((x ^ y) * 5 % 256) as u8,
+            ((x * x + 3 * y) % 251) as u8,
+        ])
+    })
+}
+
+/// Resizing only the region the centre crop keeps matches PIL, from square to 1:10000.
+#[test]
+fn crop_resize_matches_pil_at_every_aspect_ratio() {
+    use reward_server::resize::CropPlan;
+    let shapes = [
+        (112, 107),
+        (640, 480),
+        (97, 1003),
+        (3, 2000),
+        (2000, 7),
+        (1, 10000),
+        (10000, 1),
+    ];
+    for (w, h) in shapes {
+        let source = crop_pattern(w, h);
+        let plan = CropPlan::new(w, h, 224, 224).unwrap();
+        let ours = plan.run(source.as_raw()).unwrap();
+        let pil = image::open(fixture(&format!("crop_{w}x{h}.png")))
+            .unwrap()
+            .into_rgb8();
+        let diffs: Vec<u8> = ours
+            .iter()
+            .zip(pil.as_raw())
+            .map(|(a, b)| a.abs_diff(*b))
+            .collect();
+        let worst = diffs.iter().copied().max().unwrap();
+        let off_by_two = diffs.iter().filter(|&&d| d > 1).count();
+        // The literal full resize lands here too: this high-frequency pattern puts a handful
+        // of its 150,528 values 2 levels from PIL (measured: 2 at 640x480, 5 at 112x107).
+        assert!(
+            worst <= 2 && off_by_two <= 10,
+            "{w}x{h}: {worst} grey levels from PIL, {off_by_two} values more than 1 off"
+        );
+    }
+}

@@ -713,27 +713,15 @@ async fn a_full_queue_answers_resource_exhausted_and_recovers() {
         "--max-delay",
         "0ms",
     ]));
-    let channel = server.channel().await;
-    let tasks: Vec<_> = (0..12u32)
-        .map(|i| {
-            let mut c = reward_server::proto::reward_service_client::RewardServiceClient::new(
-                channel.clone(),
-            );
-            let images = (0..4).map(|k| frame(64, 64, i * 4 + k)).collect();
-            tokio::spawn(async move {
-                c.embed(EmbedRequest {
-                    images,
-                    texts: vec![],
-                })
-                .await
-            })
-        })
-        .collect();
+    let outcomes = common::concurrent_embeds(&server, 12, |i| {
+        (0..4).map(|k| frame(64, 64, i * 4 + k)).collect()
+    })
+    .await;
     let (mut ok, mut exhausted) = (0, 0);
-    for t in tasks {
-        match t.await.unwrap() {
+    for outcome in outcomes {
+        match outcome {
             Ok(r) => {
-                assert_eq!(r.into_inner().images.len(), 4);
+                assert_eq!(r.images.len(), 4);
                 ok += 1;
             }
             Err(s) => {
@@ -749,6 +737,9 @@ async fn a_full_queue_answers_resource_exhausted_and_recovers() {
     }
     assert!(ok >= 1 && exhausted >= 1, "ok {ok}, exhausted {exhausted}");
     assert!(server.metric("reward_queue_rejected_total{tower=\"vision\"}") >= 1.0);
+    // Overload is shed before the work: a refused request decoded none of its images.
+    let preprocessed = server.metric("reward_preprocess_duration_seconds_count");
+    assert_eq!(preprocessed, 4.0 * f64::from(ok), "{ok} requests served");
     let after = server
         .client()
         .await

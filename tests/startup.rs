@@ -2,10 +2,9 @@
 
 mod common;
 
-use std::path::Path;
 use std::process::Command;
 
-use common::{repo, tiny_clip};
+use common::{copy_tiny_clip, repo, tiny_clip};
 
 fn run(args: &[&str], env: &[(&str, &str)]) -> (bool, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_reward-server"))
@@ -19,19 +18,6 @@ fn run(args: &[&str], env: &[(&str, &str)]) -> (bool, String) {
     let stderr = String::from_utf8_lossy(&out.stderr).to_string();
     assert!(!stderr.contains("panicked"), "panic: {stderr}");
     (out.status.success(), stderr)
-}
-
-fn copy_model(to: &Path) {
-    std::fs::create_dir_all(to.join("onnx")).unwrap();
-    for f in [
-        "config.json",
-        "preprocessor_config.json",
-        "tokenizer.json",
-        "onnx/vision_model.onnx",
-        "onnx/text_model.onnx",
-    ] {
-        std::fs::copy(tiny_clip().join(f), to.join(f)).unwrap();
-    }
 }
 
 fn last_line(stderr: &str) -> &str {
@@ -48,7 +34,7 @@ fn a_missing_model_directory_is_named() {
 #[test]
 fn a_missing_or_malformed_file_is_named() {
     let dir = tempfile::tempdir().unwrap();
-    copy_model(dir.path());
+    copy_tiny_clip(dir.path());
     let model = dir.path().to_str().unwrap();
 
     std::fs::remove_file(dir.path().join("tokenizer.json")).unwrap();

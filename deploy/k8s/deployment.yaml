@@ -28,7 +28,8 @@ spec:
         prometheus.io/port: "9464"
         prometheus.io/path: /metrics
     spec:
-      # SIGTERM drains in-flight requests; readiness drops first, so clients move on.
+      # SIGTERM drains in-flight requests for at most REWARD_SHUTDOWN_GRACE; readiness drops
+      # first, so clients move on.
       terminationGracePeriodSeconds: 30
       securityContext:
         runAsNonRoot: true
@@ -67,8 +68,24 @@ spec:
               value: "32"
             - name: REWARD_MAX_DELAY
               value: 5ms
+            # Memory bounds, sized so the worst case fits the 2 Gi limit (README, "Resource
+            # bounds"): M_model 1.0 GB (ViT-B/32 fp32, batch 32) + 3 x 128 MiB request messages
+            # + 192 MiB decoding + (256 + 2 x 32) queued tensors x 0.6 MB + 64 MiB text cache
+            # + 64 MiB runtime = 1.93 GB.
             - name: REWARD_QUEUE_SIZE
-              value: "1024"
+              value: "256"
+            - name: REWARD_MAX_MESSAGE_BYTES
+              value: "33554432"
+            - name: REWARD_MAX_INFLIGHT_REQUEST_BYTES
+              value: "134217728"
+            - name: REWARD_MAX_DECODE_BYTES
+              value: "201326592"
+            - name: REWARD_TEXT_CACHE_BYTES
+              value: "67108864"
+            # Well inside terminationGracePeriodSeconds (30 s): in-flight requests get 20 s,
+            # then whatever is left is closed and the process exits 0.
+            - name: REWARD_SHUTDOWN_GRACE
+              value: 20s
             # Idle ONNX Runtime threads spin briefly for new work: lower latency on dedicated
             # cores, but the spinning counts as CPU use for the HPA. Set "false" on shared cores.
             - name: REWARD_ORT_SPINNING

@@ -2,9 +2,10 @@
 
 It exercises every series the dashboard and the alerts read: Similarity, Embed and Info calls,
 repeated prompts (text-cache hits) and new ones (misses and text-tower runs), bad input
-(invalid_argument), and bursts larger than a small queue (resource_exhausted and queue
-rejections), from several threads so that batches form. Run the server with a small
---queue-size (8) for the bursts to be refused.
+(invalid_argument), and bursts as large as a small queue (refused with resource_exhausted, and
+counted as queue rejections, whenever other callers hold a slot), from several threads so that
+batches form. Run the server with --queue-size 8, the burst's size: a larger request could never
+fit and would be invalid_argument.
 """
 
 from __future__ import annotations
@@ -75,7 +76,7 @@ def run_load(
                     ("info", client.info, (), {}),
                     ("photo", client.similarity, (_frames(rng, 1), prompt), {"templates": "photo"}),
                     ("bad input", client.similarity, (_frames(rng, 1), ""), {}),
-                    ("burst", client.similarity, (_frames(rng, 48, 16), PROMPTS[1]), {}),
+                    ("burst", client.similarity, (_frames(rng, 8, 16), PROMPTS[1]), {}),
                 ]
                 for name, call, args, kwargs in calls:
                     try:

@@ -1,4 +1,5 @@
 //! `reward-server`: serve a CLIP model over gRPC as image-text rewards.
+use std::io::IsTerminal;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -63,6 +64,36 @@ struct Args {
     /// Prompts kept in the text-embedding cache (0 disables it).
     #[arg(long, env = "REWARD_TEXT_CACHE", default_value_t = 4096)]
     text_cache: usize,
+    /// Most bytes the text-embedding cache holds, prompts and embeddings together.
+    #[arg(long, env = "REWARD_TEXT_CACHE_BYTES", default_value_t = 64 << 20)]
+    text_cache_bytes: usize,
+    /// Most bytes of image preprocessing in flight server-wide (decoded pixels, resize buffers,
+    /// tensors); images wait for their share, and one that could never fit is refused.
+    #[arg(long, env = "REWARD_MAX_DECODE_BYTES", default_value_t = 512 << 20)]
+    max_decode_bytes: u64,
+    /// Most images preprocessed at once (default: all cores).
+    #[arg(long, env = "REWARD_DECODE_THREADS")]
+    decode_threads: Option<usize>,
+    /// Most texts in one Embed request.
+    #[arg(long, env = "REWARD_MAX_TEXTS", default_value_t = 256)]
+    max_texts_per_request: usize,
+    /// Most custom templates in one request.
+    #[arg(long, env = "REWARD_MAX_TEMPLATES", default_value_t = 128)]
+    max_templates: usize,
+    /// Longest custom template in bytes.
+    #[arg(long, env = "REWARD_MAX_TEMPLATE_BYTES", default_value_t = 1024)]
+    max_template_bytes: usize,
+    /// Most reward RPCs running at once; more are refused with RESOURCE_EXHAUSTED before their
+    /// message is read.
+    #[arg(long, env = "REWARD_MAX_CONCURRENT_REQUESTS", default_value_t = 64)]
+    max_concurrent_requests: usize,
+    /// Most bytes of request messages held at once, server-wide; a message that arrives while
+    /// the budget is spent is refused with RESOURCE_EXHAUSTED. At least --max-message-bytes.
+    #[arg(long, env = "REWARD_MAX_INFLIGHT_REQUEST_BYTES", default_value_t = 256 << 20)]
+    max_inflight_request_bytes: u64,
+    /// Longest SIGTERM waits for in-flight requests (e.g. "10s") before closing what is left.
+    #[arg(long, env = "REWARD_SHUTDOWN_GRACE", default_value = "10s", value_parser = humantime::parse_duration)]
+    shutdown_grace: Duration,
     /// Pad text batches to the full context length instead of their longest row.
     #[arg(long, env = "REWARD_PAD_TEXT_TO_CONTEXT")]
     pad_text_to_context: bool,
@@ -98,6 +129,14 @@ impl Args {
         engine.max_images_per_request = self.max_images_per_request;
         engine.max_pixels_per_image = self.max_pixels_per_image;
         engine.text_cache_size = self.text_cache;
+        engine.text_cache_bytes = self.text_cache_bytes;
+        engine.max_decode_bytes = self.max_decode_bytes;
+        if let Some(t) = self.decode_threads {
+            engine.decode_threads = t.max(1);
+        }
+        engine.max_texts_per_request = self.max_texts_per_request;
+        engine.max_templates = self.max_templates;
+        engine.max_template_bytes = self.max_template_bytes;
         engine.pad_text_to_context = self.pad_text_to_context;
         engine.heads = self.heads;
         ServerConfig {
@@ -107,6 +146,9 @@ impl Args {
             metrics_listen: (!self.no_metrics).then_some(self.metrics_listen),
             max_message_bytes: self.max_message_bytes,
             max_connection_age: self.max_connection_age,
+            shutdown_grace: self.shutdown_grace,
+            max_concurrent_requests: self.max_concurrent_requests,
+            max_inflight_request_bytes: self.max_inflight_request_bytes,
             engine,
         }
     }
@@ -119,6 +161,7 @@ fn main() -> ExitCode {
                 .unwrap_or_else(|_| "info,ort=warn".into()),
         )
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
         .init();
     let config = Args::parse().into_config();
     let runtime = match tokio::runtime::Runtime::new() {
@@ -128,7 +171,10 @@ fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
-    match runtime.block_on(reward_server::run(config)) {
+    let result = runtime.block_on(reward_server::run(config));
+    // Preprocessing still running for abandoned requests must not hold the exit up.
+    runtime.shutdown_timeout(Duration::from_secs(1));
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("reward-server: {e}");

@@ -39,7 +39,26 @@ impl TestServer {
 
     /// Starts the server on `model` with `extra` flags and waits until it listens.
     pub fn start_with_model(model: &Path, extra: &[&str]) -> Self {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_reward-server"))
+        Self::start_command(
+            Command::new(env!("CARGO_BIN_EXE_reward-server")),
+            model,
+            extra,
+        )
+    }
+
+    /// Starts the server on tiny-clip with at most `files` open file descriptors.
+    pub fn start_with_fd_limit(files: u32, extra: &[&str]) -> Self {
+        let mut shell = Command::new("bash");
+        shell.args([
+            "-c",
+            &format!("ulimit -n {files} && exec \"$0\" \"$@\""),
+            env!("CARGO_BIN_EXE_reward-server"),
+        ]);
+        Self::start_command(shell, &tiny_clip(), extra)
+    }
+
+    fn start_command(mut command: Command, model: &Path, extra: &[&str]) -> Self {
+        let mut child = command
             .arg("--model")
             .arg(model)
             .args([
@@ -153,6 +172,45 @@ impl TestServer {
     pub fn pid(&self) -> u32 {
         self.child.as_ref().unwrap().id()
     }
+
+    /// Peak resident memory of the server process so far (`VmHWM`), in bytes.
+    pub fn peak_rss(&self) -> u64 {
+        proc_status_kib(self.pid(), "VmHWM:") * 1024
+    }
+
+    /// Resident memory of the server process now (`VmRSS`), in bytes.
+    pub fn rss(&self) -> u64 {
+        proc_status_kib(self.pid(), "VmRSS:") * 1024
+    }
+
+    /// CPU time the server process has used, user and system, in clock ticks.
+    pub fn cpu_ticks(&self) -> u64 {
+        let stat = std::fs::read_to_string(format!("/proc/{}/stat", self.pid())).unwrap();
+        // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+        let rest = &stat[stat.rfind(')').unwrap() + 2..];
+        let fields: Vec<&str> = rest.split_whitespace().collect();
+        fields[11].parse::<u64>().unwrap() + fields[12].parse::<u64>().unwrap()
+    }
+
+    /// Sends SIGTERM without waiting.
+    pub fn signal_term(&self) {
+        let _ = Command::new("kill")
+            .args(["-TERM", &self.pid().to_string()])
+            .status();
+    }
+
+    /// Waits up to `limit` for the process to exit; `None` if it is still running.
+    pub fn wait_exit(&mut self, limit: Duration) -> Option<std::process::ExitStatus> {
+        let started = std::time::Instant::now();
+        while started.elapsed() < limit {
+            if let Some(status) = self.child.as_mut().unwrap().try_wait().unwrap() {
+                self.child = None;
+                return Some(status);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        None
+    }
 }
 
 impl Drop for TestServer {
@@ -162,6 +220,55 @@ impl Drop for TestServer {
             let _ = child.wait();
         }
     }
+}
+
+/// Sends `count` Embed requests at once over one connection, request `i` carrying `images(i)`;
+/// returns each outcome in order.
+pub async fn concurrent_embeds(
+    server: &TestServer,
+    count: u32,
+    images: impl Fn(u32) -> Vec<reward_server::proto::Image>,
+) -> Vec<Result<reward_server::proto::EmbedResponse, tonic::Status>> {
+    let channel = server.channel().await;
+    let tasks: Vec<_> = (0..count)
+        .map(|i| {
+            let mut client = RewardServiceClient::new(channel.clone());
+            let request = reward_server::proto::EmbedRequest {
+                images: images(i),
+                texts: vec![],
+            };
+            tokio::spawn(async move { client.embed(request).await.map(|r| r.into_inner()) })
+        })
+        .collect();
+    let mut outcomes = Vec::with_capacity(tasks.len());
+    for t in tasks {
+        outcomes.push(t.await.expect("the call task ran"));
+    }
+    outcomes
+}
+
+/// Copies the files of tiny-clip that the server reads into `to`.
+pub fn copy_tiny_clip(to: &Path) {
+    std::fs::create_dir_all(to.join("onnx")).unwrap();
+    for f in [
+        "config.json",
+        "preprocessor_config.json",
+        "tokenizer.json",
+        "onnx/vision_model.onnx",
+        "onnx/text_model.onnx",
+    ] {
+        std::fs::copy(tiny_clip().join(f), to.join(f)).unwrap();
+    }
+}
+
+/// A number from `/proc/PID/status`, e.g. the `VmHWM:` line in KiB.
+fn proc_status_kib(pid: u32, key: &str) -> u64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .unwrap()
+        .lines()
+        .find_map(|l| l.strip_prefix(key))
+        .and_then(|v| v.split_whitespace().next()?.parse().ok())
+        .unwrap_or_else(|| panic!("no {key} in /proc/{pid}/status"))
 }
 
 /// A raw RGB frame of `w x h` whose pixels depend on `seed`.

@@ -59,25 +59,50 @@ def test_invalid_argument_is_not_retried(fresh_server: LocalServer) -> None:
 
 
 def test_a_full_queue_raises_resource_exhausted_without_retrying() -> None:
-    server = start_server("--queue-size", "1", "--max-batch", "1")
+    server = start_server("--queue-size", "4", "--max-batch", "1", "--max-delay", "0ms")
     try:
-        rejected = 0
-        with RewardClient(server.address, timeout=60, retry=Retry(attempts=5)) as c:
-            # 64 images into a queue of one: the batcher cannot drain it as fast as it fills.
-            for _ in range(5):
-                try:
-                    c.similarity(frames(64, 16, 16), "x")
-                except ResourceExhausted as e:
-                    assert e.code == grpc.StatusCode.RESOURCE_EXHAUSTED
-                    assert "queue is full" in e.message
-                    rejected += 1
-                    break
-        assert rejected >= 1
+        outcomes: list[str] = []
+        lock = threading.Lock()
+
+        def caller() -> None:
+            with RewardClient(server.address, timeout=60, retry=Retry(attempts=5)) as c:
+                for _ in range(3):
+                    try:
+                        # Four images fill the queue of four: concurrent callers find it full.
+                        c.similarity(frames(4, 64, 64), "x")
+                        outcome = "ok"
+                    except ResourceExhausted as e:
+                        assert e.code == grpc.StatusCode.RESOURCE_EXHAUSTED
+                        assert "queue is full" in e.message
+                        outcome = "rejected"
+                    with lock:
+                        outcomes.append(outcome)
+
+        threads = [threading.Thread(target=caller) for _ in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        rejected = outcomes.count("rejected")
+        assert rejected >= 1 and "ok" in outcomes, outcomes
         # One request on the server per call that raised: none was retried.
         counted = server.metric(
             "reward_requests_total", rpc="Similarity", status="resource_exhausted"
         )
         assert counted == rejected
+    finally:
+        server.stop()
+
+
+def test_more_images_than_the_queue_holds_are_invalid_and_not_retried() -> None:
+    server = start_server("--queue-size", "4")
+    try:
+        with RewardClient(server.address, retry=Retry(attempts=5)) as c:
+            with pytest.raises(InvalidArgument, match="--queue-size"):
+                c.similarity(frames(8, 16, 16), "x")
+        assert server.metric(
+            "reward_requests_total", rpc="Similarity", status="invalid_argument"
+        ) == 1
     finally:
         server.stop()
 

@@ -245,9 +245,12 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
     })
 }
 
-struct Served {
-    child: Child,
-    addr: String,
+/// A server process started by the benchmark, killed when dropped.
+pub struct Served {
+    /// The process.
+    pub child: Child,
+    /// Its gRPC address.
+    pub addr: String,
 }
 
 impl Drop for Served {
@@ -257,7 +260,8 @@ impl Drop for Served {
     }
 }
 
-fn serve(config: &BenchConfig) -> anyhow::Result<Served> {
+/// Starts the configured server binary on a free port and waits until it listens.
+pub fn serve(config: &BenchConfig) -> anyhow::Result<Served> {
     let mut cmd = Command::new(&config.server_binary);
     cmd.arg("--model")
         .arg(&config.model)

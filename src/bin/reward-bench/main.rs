@@ -3,6 +3,7 @@ use std::path::PathBuf;
 
 use clap::Parser;
 mod loadgen;
+mod soak;
 
 use loadgen::BenchConfig;
 
@@ -44,6 +45,10 @@ struct Args {
     /// Also write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Instead of the benchmark, soak the server at saturation for this many seconds (16 mixed
+    /// callers) and report its resident memory at 1 minute and at the end.
+    #[arg(long)]
+    soak: Option<f64>,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -62,6 +67,11 @@ fn main() -> anyhow::Result<()> {
             .unwrap_or_else(loadgen::sibling_server_binary),
         ort_lib: args.ort_lib,
     };
+    if let Some(seconds) = args.soak {
+        let report = soak::run(&config, seconds)?;
+        println!("{}", soak::render(&report));
+        return Ok(());
+    }
     let report = loadgen::run(&config)?;
     println!("{}", loadgen::render(&report));
     if let Some(path) = args.json {
