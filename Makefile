@@ -44,22 +44,23 @@ $(PY_STAMP): $(ORT_STAMP) $(PY_REQUIREMENTS) $(PY_CLIENT_SOURCES)
 ## python-venv: .venv plus the Python client (installed from clients/python) and its test tools
 python-venv: $(PY_STAMP)
 
-## build: every binary in release mode (reward-server, reward-bench, snake-ppo)
+## build: every binary of both crates in release mode (reward-server, reward-bench, snake-ppo, reward-head)
 build: venv
-	$(CARGO) build --release --bins
+	$(CARGO) build --release --workspace --bins
 
-## serve: build and serve $(MODEL) and its reward head on 127.0.0.1:50051 (metrics on 127.0.0.1:9464)
+## serve: build (the server crate only) and serve $(MODEL) and its reward head on 127.0.0.1:50051
 serve: venv
-	$(CARGO) build --release --bin reward-server
+	$(CARGO) build --release -p reward-server --bin reward-server
 	./target/release/reward-server --model $(MODEL) $(HEADS) $(ARGS)
 
 ## test: every test that runs without a GPU or downloads (Rust, then Python client and deployment)
 test: venv
-	$(CARGO) test --all-targets
+	$(CARGO) test --workspace --all-targets
 	$(MAKE) test-python test-deploy
 
+# Built with the workspace's features (as `cargo test --workspace` left them), so nothing recompiles.
 server-debug:
-	$(CARGO) build --bin reward-server
+	$(CARGO) build --workspace --bin reward-server
 
 ## test-python: the Python client and gym wrappers against a real server (pytest)
 test-python: $(PY_STAMP) server-debug
@@ -72,11 +73,11 @@ test-deploy: $(PY_STAMP) server-debug
 	REWARD_SERVER_BIN=$(TEST_SERVER) $(PYTEST) deploy/tests
 
 lint:
-	$(CARGO) fmt --check
-	$(CARGO) clippy --all-targets -- -D warnings
+	$(CARGO) fmt --all --check
+	$(CARGO) clippy --workspace --all-targets -- -D warnings
 
 fmt:
-	$(CARGO) fmt
+	$(CARGO) fmt --all
 
 ## demo: serve $(MODEL) and train the Snake for a short run (STEPS=6000, PROMPT="a red snake")
 demo: build
@@ -84,11 +85,12 @@ demo: build
 
 ## pendulum: check PPO on Pendulum (3 seeds x 150k steps), curves in runs/pendulum.png
 pendulum:
-	$(CARGO) run --release --example pendulum -- --out runs
+	$(CARGO) run --release -p reward-train --example pendulum -- --out runs
 
 ## bench: criterion benches of preprocessing and tokenization
 bench: venv
-	$(CARGO) bench --bench preprocess --bench tokenize --bench snake
+	$(CARGO) bench -p reward-server --bench preprocess --bench tokenize
+	$(CARGO) bench -p reward-train --bench snake
 
 clean:
 	$(CARGO) clean

@@ -23,8 +23,10 @@ COPY src src
 COPY benches benches
 # Files the source embeds at compile time (include_str!/include_bytes!).
 COPY data data
-COPY assets assets
-RUN cargo build --release --locked --bin reward-server \
+# The workspace's other member: cargo loads its manifest (which needs its targets' files), but
+# only the server crate is built.
+COPY crates crates
+RUN cargo build --release --locked -p reward-server --bin reward-server \
     && install -D target/release/reward-server /out/reward-server
 
 # Only the shared library of the onnxruntime wheel is needed, not its Python package.

@@ -4,6 +4,19 @@
 //! through `ort`) behind one dynamic batcher per tower and answers with embeddings, image-text
 //! similarities and scaled rewards. The transport-free core ([`engine`]) is what tests call
 //! in-process; [`service`] is the thin gRPC layer over it and [`server::run`] wires everything.
+//!
+//! The modules in reading order, from the wire inwards:
+//! - [`server`] wires it all and owns shutdown; [`requests`] accounts for every request
+//!   (admission, deadlines, status metrics); [`service`] turns proto messages into engine calls;
+//!   [`codec`] explains undecodable messages; [`error`] maps failures to gRPC codes.
+//! - [`engine`] is the request pipeline; [`decode_pool`] preprocesses images under the memory
+//!   budget; [`preprocess`] and [`resize`] are OpenAI's image transform; [`tokenize`] and
+//!   [`templates`] turn text into prompts and tokens; [`text_cache`] remembers their embeddings.
+//! - [`batcher`] batches jobs for one model thread; [`tower`] holds the two ONNX sessions;
+//!   [`runtime`] finds and loads ONNX Runtime; [`model_dir`] reads a model directory.
+//! - [`similarity`] is the CLIP Snake reward math; [`trajectory`], [`head`] and
+//!   [`head_registry`] are the RoboReward recipe (shared with the `reward-train` crate, with
+//!   [`f32_tensors`] and [`atomic`] for its files); [`metrics`] serves Prometheus.
 
 #![warn(missing_docs)]
 
@@ -21,12 +34,10 @@ pub mod model_dir;
 pub mod preprocess;
 pub mod requests;
 pub mod resize;
-pub mod roboreward;
 pub mod runtime;
 pub mod server;
 pub mod service;
 pub mod similarity;
-pub mod snake;
 pub mod templates;
 pub mod text_cache;
 pub mod tokenize;

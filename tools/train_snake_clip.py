@@ -78,7 +78,7 @@ COLORS = ["red", "orange", "yellow", "green", "blue", "purple", "black", "pink"]
 SHAPES = ["line", "vertical", "horizontal", "L", "U", "W", "circle"]
 ROBOTS = ["snake", "octopus"]
 
-# Zero-shot prompts, in the phrasings of `snake-ppo dataset`'s captions (src/snake/dataset.rs): the text tower is
+# Zero-shot prompts, in the phrasings of `snake-ppo dataset`'s captions (crates/reward-train/src/snake/dataset.rs): the text tower is
 # trained from scratch and knows only what it has seen, so `main` warns about any prompt no training caption has.
 # A label with several prompts is a prompt ensemble (normalise each, average, normalise), as the server does.
 COLOR_PROMPT = {"snake": "a {} snake", "octopus": "a {} octopus"}
@@ -132,7 +132,7 @@ def _snake_cells(shape: str, rng: random.Random):
 
 
 def synthetic_captions(robot, shape, colors, dominant, rainbow):
-    """A port of `captions` in src/snake/dataset.rs (the phrasings the real generator writes)."""
+    """A port of `captions` in crates/reward-train/src/snake/dataset.rs (the phrasings the real generator writes)."""
     if rainbow:
         cw = "rainbow-colored"
     elif dominant:
@@ -517,7 +517,7 @@ Through the int8 graphs (`--quantized`):
 From the repository root, with the tools' virtualenv (see `tools/README.md`):
 
 ```
-cargo build --release
+cargo build --release --workspace
 ./target/release/snake-ppo dataset --out runs/snake-clip-data --count 30000 --seed 0
 tools/.venv/bin/python tools/train_snake_clip.py --data runs/snake-clip-data --out models/snake-clip \\
     --max-minutes 20 --warmup-steps 50 --seed 0

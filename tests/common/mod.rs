@@ -11,9 +11,33 @@ use std::time::Duration;
 use reward_server::proto::reward_service_client::RewardServiceClient;
 use tonic::transport::Channel;
 
-/// The repository root.
+/// The repository root (the workspace's, also from the `reward-train` crate's tests).
 pub fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .ancestors()
+        .find(|dir| dir.join("proto").is_dir() && dir.join("models").is_dir())
+        .expect("the repository root is above the crate")
+        .to_path_buf()
+}
+
+/// The `reward-server` binary: cargo's own for the server crate's tests; for other crates of the
+/// workspace, the one `cargo test --workspace` built next to the test executable.
+pub fn server_binary() -> PathBuf {
+    if let Some(path) = option_env!("CARGO_BIN_EXE_reward-server") {
+        return PathBuf::from(path);
+    }
+    let exe = std::env::current_exe().expect("the test executable's path");
+    let path = exe
+        .parent()
+        .and_then(Path::parent)
+        .map(|dir| dir.join("reward-server"))
+        .expect("target/<profile>/deps/<test>");
+    assert!(
+        path.is_file(),
+        "{} is missing: build it first (cargo build --bin reward-server, or run the workspace's tests)",
+        path.display()
+    );
+    path
 }
 
 /// The model the tests run on.
@@ -39,11 +63,7 @@ impl TestServer {
 
     /// Starts the server on `model` with `extra` flags and waits until it listens.
     pub fn start_with_model(model: &Path, extra: &[&str]) -> Self {
-        Self::start_command(
-            Command::new(env!("CARGO_BIN_EXE_reward-server")),
-            model,
-            extra,
-        )
+        Self::start_command(Command::new(server_binary()), model, extra)
     }
 
     /// Starts the server on tiny-clip with at most `files` open file descriptors.
@@ -52,7 +72,7 @@ impl TestServer {
         shell.args([
             "-c",
             &format!("ulimit -n {files} && exec \"$0\" \"$@\""),
-            env!("CARGO_BIN_EXE_reward-server"),
+            server_binary().to_str().expect("a UTF-8 path"),
         ]);
         Self::start_command(shell, &tiny_clip(), extra)
     }

@@ -12,8 +12,8 @@ use super::env::{ACTION_DIM, OBS_DIM, SnakeEnv};
 use super::ppo::{PpoError, VecEnv, VecStep};
 use super::render::FRAME_SIZE;
 use super::world::Robot;
-use crate::proto::reward_service_client::RewardServiceClient;
-use crate::proto::{Image, RawImage, SimilarityRequest, TemplateSet, image::Data};
+use reward_server::proto::reward_service_client::RewardServiceClient;
+use reward_server::proto::{Image, RawImage, SimilarityRequest, TemplateSet, image::Data};
 
 /// Where rewards come from.
 pub enum RewardSource {

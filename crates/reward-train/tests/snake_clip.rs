@@ -9,15 +9,16 @@
 //! `cargo test --release --test snake_clip -- --ignored --nocapture` measures the model card's
 //! figures on 1,000 pictures.
 
+#[path = "../../../tests/common/mod.rs"]
 mod common;
 
 use common::{TestServer, raw, repo};
 use reward_server::proto::reward_service_client::RewardServiceClient;
 use reward_server::proto::{EmbedRequest, SimilarityRequest, TemplateSet};
 use reward_server::similarity::dot;
-use reward_server::snake::dataset::{COLORS, RAINBOW, Sample, generate};
-use reward_server::snake::render::Renderer;
-use reward_server::snake::world::{
+use reward_train::snake::dataset::{COLORS, RAINBOW, Sample, generate};
+use reward_train::snake::render::Renderer;
+use reward_train::snake::world::{
     JOINTS, PARTS, Part, Robot, SEGMENT_LENGTH, SEGMENT_WIDTH, World, snake_layout,
 };
 use tonic::transport::Channel;

@@ -378,7 +378,7 @@ pub fn write(
     }
     lines.sort_by_key(|l| l.0);
     let manifest = out.join("manifest.jsonl");
-    crate::atomic::write_with(&manifest, |w| {
+    reward_server::atomic::write_with(&manifest, |w| {
         for l in &lines {
             writeln!(w, "{}", l.1)?;
         }

@@ -4,9 +4,9 @@
 //! episodes per seed and writes the learning curves as `DIR/pendulum.png` (default `runs/`).
 use std::path::PathBuf;
 
-use reward_server::snake::pendulum::PendulumVec;
-use reward_server::snake::plot::{Curve, plot_curves};
-use reward_server::snake::ppo::{PpoConfig, train};
+use reward_train::snake::pendulum::PendulumVec;
+use reward_train::snake::plot::{Curve, plot_curves};
+use reward_train::snake::ppo::{PpoConfig, train};
 
 fn main() -> anyhow::Result<()> {
     let out = std::env::args()

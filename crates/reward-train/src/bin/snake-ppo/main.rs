@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use reward_server::proto::TemplateSet;
-use reward_server::snake::world::Robot;
+use reward_train::snake::world::Robot;
 
 /// CLIP Snake: a 2D robot learns, with PPO, to look like a sentence.
 #[derive(Parser, Debug)]

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use reward_server::roboreward::manifest::RewardMap;
+use reward_train::roboreward::manifest::RewardMap;
 
 /// Train and evaluate trajectory reward heads over a frozen CLIP (the RoboReward recipe).
 #[derive(Parser, Debug)]

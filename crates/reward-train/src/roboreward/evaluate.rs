@@ -7,8 +7,8 @@ use serde::Serialize;
 use super::cache::{CacheError, CachedTrajectory};
 use super::manifest::Split;
 use super::stats::{auroc, mse, pearson, rmse};
-use crate::head::RewardHead;
-use crate::trajectory::zero_shot;
+use reward_server::head::RewardHead;
+use reward_server::trajectory::zero_shot;
 
 /// Share of trajectories held out when the manifest fixes no split.
 pub const TEST_FRACTION: f64 = 0.2;
@@ -197,7 +197,7 @@ mod tests {
         let refs: Vec<&CachedTrajectory> = items.iter().collect();
         // A head whose output is the instruction's second value (w picks z[3]).
         let head = RewardHead {
-            meta: crate::head::HeadMeta {
+            meta: reward_server::head::HeadMeta {
                 num_frames: 0,
                 pooling: "mean".into(),
                 reward_mean: 0.0,

@@ -11,10 +11,10 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use reward_server::proto::reward_service_client::RewardServiceClient;
 use reward_server::proto::{EmbedRequest, Image, InfoRequest, image::Data};
-use reward_server::roboreward::cache::{self, CacheMeta, CachedTrajectory, Record, chunk_path};
-use reward_server::roboreward::manifest::{Entry, FrameSource, Manifest, RewardMap};
-use reward_server::roboreward::video;
 use reward_server::trajectory::distinct_indices;
+use reward_train::roboreward::cache::{self, CacheMeta, CachedTrajectory, Record, chunk_path};
+use reward_train::roboreward::manifest::{Entry, FrameSource, Manifest, RewardMap};
+use reward_train::roboreward::video;
 use tokio::sync::Semaphore;
 use tonic::transport::Channel;
 

@@ -1,8 +1,8 @@
 //! The RoboReward recipe's offline half: datasets of trajectories, their frozen-CLIP embeddings,
 //! training and evaluating a reward head, and a synthetic benchmark from the Snake world.
 //!
-//! The online half (sampling, pooling, the head's forward pass) lives in [`crate::trajectory`]
-//! and [`crate::head`], which the server and these tools share.
+//! The online half (sampling, pooling, the head's forward pass) lives in [`reward_server::trajectory`]
+//! and [`reward_server::head`], which the server and these tools share.
 
 pub mod cache;
 pub mod evaluate;

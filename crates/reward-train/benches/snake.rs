@@ -1,7 +1,7 @@
 //! The Snake world's speed: physics steps without rendering, and rendered frames.
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use reward_server::snake::render::Renderer;
-use reward_server::snake::world::{PARTS, Robot, World};
+use reward_train::snake::render::Renderer;
+use reward_train::snake::world::{PARTS, Robot, World};
 
 fn bench(c: &mut Criterion) {
     let mut group = c.benchmark_group("snake");

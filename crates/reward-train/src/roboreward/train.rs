@@ -12,7 +12,7 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use rand::{Rng, SeedableRng, rngs::StdRng, seq::SliceRandom};
 use serde::Serialize;
 
-use crate::head::{HeadMeta, RewardHead};
+use reward_server::head::{HeadMeta, RewardHead};
 
 /// Why training failed.
 #[derive(Debug, thiserror::Error)]

@@ -1,5 +1,6 @@
 //! The Snake trainer as a client: `snake-ppo` against a real `reward-server` on loopback.
 
+#[path = "../../../tests/common/mod.rs"]
 mod common;
 
 use std::process::Command;

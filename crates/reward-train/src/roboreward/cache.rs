@@ -15,8 +15,8 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::manifest::{RewardMap, Split};
-use crate::f32_tensors::{read, to_le_bytes, view};
-use crate::trajectory::{features, sample_indices};
+use reward_server::f32_tensors::{read, to_le_bytes, view};
+use reward_server::trajectory::{features, sample_indices};
 
 /// The `format` of caches this version reads and writes.
 pub const FORMAT: &str = "reward-head-cache/1";
@@ -117,7 +117,7 @@ impl CacheMeta {
     pub fn write(&self, dir: &Path) -> Result<(), CacheError> {
         let path = dir.join("cache.json");
         let json = serde_json::to_vec_pretty(self).expect("meta serialises");
-        crate::atomic::write(&path, &json).map_err(io(&path))
+        reward_server::atomic::write(&path, &json).map_err(io(&path))
     }
 }
 
@@ -207,7 +207,7 @@ pub fn write_chunk(dir: &Path, k: usize, items: &[CachedTrajectory]) -> Result<(
     )
     .expect("a chunk serialises");
     let path = chunk_path(dir, k);
-    crate::atomic::write(&path, &bytes).map_err(io(&path))
+    reward_server::atomic::write(&path, &bytes).map_err(io(&path))
 }
 
 /// Reads chunk file `path`.
@@ -302,7 +302,7 @@ impl Cache {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::trajectory::distinct_indices;
+    use reward_server::trajectory::distinct_indices;
 
     fn traj(line: usize, total: usize, frames: usize) -> CachedTrajectory {
         let idx = distinct_indices(total, frames);

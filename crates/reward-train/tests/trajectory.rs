@@ -3,6 +3,7 @@
 //! `ScoreTrajectory` must give exactly the trainer's own predictions; heads for another model are
 //! refused, changed head files are swapped in, and bad manifests and requests are named.
 
+#[path = "../../../tests/common/mod.rs"]
 mod common;
 
 use std::path::{Path, PathBuf};
@@ -322,7 +323,7 @@ fn a_head_for_another_model_is_refused_at_start() {
     let head = repo().join("models/snake-clip/heads/synth/head.safetensors");
     let copy = dir.path().join("h.safetensors");
     std::fs::copy(&head, &copy).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_reward-server"))
+    let out = Command::new(common::server_binary())
         .args([
             "--model",
             "models/tiny-clip",
@@ -377,7 +378,7 @@ async fn the_shipped_head_serves_out_of_the_box_and_a_server_without_heads_says_
         .iter()
         .map(|l| l["reward"].as_f64().unwrap() as f32)
         .collect();
-    let r = reward_server::roboreward::stats::pearson(&resp.rewards, &truth).unwrap();
+    let r = reward_train::roboreward::stats::pearson(&resp.rewards, &truth).unwrap();
     assert!(
         r > 0.6,
         "the shipped head's rewards correlate with the truth: r = {r}"
@@ -514,8 +515,8 @@ fn videos_are_sampled_with_ffmpeg_like_their_frames() {
         "--out",
         s(&from_video),
     ]);
-    let a = reward_server::roboreward::cache::Cache::open(&from_frames).unwrap();
-    let b = reward_server::roboreward::cache::Cache::open(&from_video).unwrap();
+    let a = reward_train::roboreward::cache::Cache::open(&from_frames).unwrap();
+    let b = reward_train::roboreward::cache::Cache::open(&from_video).unwrap();
     for (x, y) in a.trajectories.iter().zip(&b.trajectories) {
         assert_eq!(x.record.total_frames, 30);
         assert_eq!(x.record.frame_indices, y.record.frame_indices);

@@ -6,13 +6,13 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use reward_server::proto::TemplateSet;
-use reward_server::snake::clip_env::{CallStats, ClipVecEnv, RewardSource, load_references};
-use reward_server::snake::dataset::{body_color_names, prompt_color, share_mostly};
-use reward_server::snake::env::{ACTION_DIM, EPISODE_STEPS, OBS_DIM, SnakeEnv, split_action};
-use reward_server::snake::plot::{Curve, frame_grid, plot_curves};
-use reward_server::snake::ppo::{Agent, PpoConfig, train as ppo_train};
-use reward_server::snake::render::{FRAME_SIZE, save_png};
-use reward_server::snake::world::{PARTS, Part, Robot};
+use reward_train::snake::clip_env::{CallStats, ClipVecEnv, RewardSource, load_references};
+use reward_train::snake::dataset::{body_color_names, prompt_color, share_mostly};
+use reward_train::snake::env::{ACTION_DIM, EPISODE_STEPS, OBS_DIM, SnakeEnv, split_action};
+use reward_train::snake::plot::{Curve, frame_grid, plot_curves};
+use reward_train::snake::ppo::{Agent, PpoConfig, train as ppo_train};
+use reward_train::snake::render::{FRAME_SIZE, save_png};
+use reward_train::snake::world::{PARTS, Part, Robot};
 use serde::{Deserialize, Serialize};
 
 use crate::{DatasetArgs, EvalArgs, RewardKind, TableArgs, TrainArgs};
@@ -376,7 +376,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let color = match args.color_check.as_deref() {
         Some("none") => None,
         Some(c) => Some(
-            reward_server::snake::dataset::COLORS
+            reward_train::snake::dataset::COLORS
                 .iter()
                 .find(|p| p.0 == c)
                 .map(|p| p.0)
@@ -640,18 +640,14 @@ pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
         ProgressStyle::with_template("{bar:30} {pos}/{len} pictures, {per_sec}, eta {eta}")
             .expect("valid template"),
     );
-    let mut renderer = reward_server::snake::render::Renderer::default();
+    let mut renderer = reward_train::snake::render::Renderer::default();
     // The manifest is written to a temporary name and renamed at the end: never half-written.
     let partial = args.out.join("captions.jsonl.partial");
     let mut manifest = std::io::BufWriter::new(std::fs::File::create(&partial)?);
     let started = Instant::now();
     for i in 0..args.count {
-        let (sample, rgb) = reward_server::snake::dataset::generate(
-            args.seed,
-            i,
-            &mut renderer,
-            args.test_fraction,
-        );
+        let (sample, rgb) =
+            reward_train::snake::dataset::generate(args.seed, i, &mut renderer, args.test_fraction);
         save_png(&args.out.join(&sample.image), renderer.size(), &rgb)?;
         serde_json::to_writer(&mut manifest, &sample)?;
         manifest.write_all(b"\n")?;

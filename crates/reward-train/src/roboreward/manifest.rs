@@ -172,7 +172,7 @@ impl Manifest {
         Ok(Self {
             path: path.to_path_buf(),
             entries,
-            sha256: crate::head::hex_sha256(&bytes),
+            sha256: reward_server::head::hex_sha256(&bytes),
         })
     }
 }
