@@ -58,9 +58,10 @@ test: venv
 	$(CARGO) test --workspace --all-targets
 	$(MAKE) test-python test-deploy
 
-# Built with the workspace's features (as `cargo test --workspace` left them), so nothing recompiles.
+# The binary `cargo test --workspace --all-targets` builds (with the tests' feature set), so
+# after `cargo test` nothing recompiles.
 server-debug:
-	$(CARGO) build --workspace --bin reward-server
+	$(CARGO) test --workspace --all-targets --no-run
 
 ## test-python: the Python client and gym wrappers against a real server (pytest)
 test-python: $(PY_STAMP) server-debug

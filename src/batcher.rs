@@ -140,11 +140,13 @@ impl<I: Send + 'static> Reservation<I> {
             enqueued: Instant::now(),
         };
         // The slot stays occupied (the thread frees it when it takes the job); only the
-        // announcement ends here.
+        // announcement ends here, and only once the job is in the queue, so a forming batch
+        // never sees "nothing announced, nothing queued" between the two.
         self.remaining -= 1;
         let b = &self.batcher;
+        let sent = b.tx.try_send(job);
         b.shared.incoming.fetch_sub(1, Ordering::SeqCst);
-        match b.tx.try_send(job) {
+        match sent {
             Ok(()) => {
                 metrics::gauge!("reward_queue_depth", "tower" => b.name).set(b.tx.len() as f64);
                 Ok(rx)

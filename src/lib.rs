@@ -6,8 +6,10 @@
 //! in-process; [`service`] is the thin gRPC layer over it and [`server::run`] wires everything.
 //!
 //! The modules in reading order, from the wire inwards:
-//! - [`server`] wires it all and owns shutdown; [`requests`] accounts for every request
-//!   (admission, deadlines, status metrics); [`service`] turns proto messages into engine calls;
+//! - [`server`] wires it all and owns shutdown; [`connection`] accepts sockets and puts
+//!   deadlines on them; [`tls`] serves TLS with reloadable certificates;
+//!   [`requests`] accounts for every request (admission, deadlines, status metrics) and
+//!   [`auth`] checks API keys; [`service`] turns proto messages into engine calls;
 //!   [`codec`] explains undecodable messages; [`error`] maps failures to gRPC codes.
 //! - [`engine`] is the request pipeline; [`decode_pool`] preprocesses images under the memory
 //!   budget; [`preprocess`] and [`resize`] are OpenAI's image transform; [`tokenize`] and
@@ -21,8 +23,10 @@
 #![warn(missing_docs)]
 
 pub mod atomic;
+pub mod auth;
 pub mod batcher;
 pub mod codec;
+pub mod connection;
 pub mod decode_pool;
 pub mod engine;
 pub mod error;
@@ -40,6 +44,7 @@ pub mod service;
 pub mod similarity;
 pub mod templates;
 pub mod text_cache;
+pub mod tls;
 pub mod tokenize;
 pub mod tower;
 pub mod trajectory;

@@ -106,6 +106,19 @@ fn describe() {
     metrics::counter!("reward_accept_errors_total").increment(0);
 }
 
+/// Drains the recorder's histogram samples into their buckets every 5 s, forever.
+///
+/// The exporter buffers every histogram sample until a scrape or an upkeep folds it in. Without
+/// this task a server that is never scraped (`--no-metrics`, or Prometheus down) keeps every
+/// sample: the 10-minute soak measured that as +6% of RSS, growing linearly.
+pub async fn upkeep(handle: PrometheusHandle) {
+    let mut tick = tokio::time::interval(Duration::from_secs(5));
+    loop {
+        tick.tick().await;
+        handle.run_upkeep();
+    }
+}
+
 /// Binds `addr` for `/metrics`; returns the listener and the address actually bound.
 pub async fn bind(addr: SocketAddr) -> Result<(TcpListener, SocketAddr), StartupError> {
     let listener = TcpListener::bind(addr)
@@ -123,14 +136,6 @@ pub async fn serve(
     handle: PrometheusHandle,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
-    let upkeep = handle.clone();
-    let upkeep_task = tokio::spawn(async move {
-        let mut tick = tokio::time::interval(Duration::from_secs(5));
-        loop {
-            tick.tick().await;
-            upkeep.run_upkeep();
-        }
-    });
     let app = axum::Router::new().route(
         "/metrics",
         axum::routing::get(move || {
@@ -138,9 +143,7 @@ pub async fn serve(
             async move { handle.render() }
         }),
     );
-    let result = axum::serve(listener, app)
+    axum::serve(listener, app)
         .with_graceful_shutdown(shutdown)
-        .await;
-    upkeep_task.abort();
-    result
+        .await
 }

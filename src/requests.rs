@@ -17,6 +17,8 @@
 //! - **Codes.** tonic's own refusals of oversized messages (OUT_OF_RANGE, or RESOURCE_EXHAUSTED
 //!   after decompression) are the caller's mistake: they become INVALID_ARGUMENT, so
 //!   RESOURCE_EXHAUSTED only ever means "full now, retry later".
+//! - **Authentication.** With `--api-key-file`, every RPC but `grpc.health.v1` must carry a valid
+//!   `authorization: Bearer` key ([`crate::auth`]); refusals are UNAUTHENTICATED and counted.
 //! - **Drain.** Requests in flight (until their response body is sent) are counted, so shutdown
 //!   waits for exactly those and not for idle connections.
 
@@ -84,6 +86,10 @@ impl Drop for InFlightGuard {
 pub struct RequestLimits {
     /// Most reward RPCs running at once.
     pub max_concurrent: usize,
+    /// Deadline of a request whose caller sets none (or a later one).
+    pub request_timeout: Option<Duration>,
+    /// The API keys every RPC but health must carry; `None` lets anyone in.
+    pub api_keys: Option<Arc<crate::auth::ApiKeys>>,
     /// Most bytes of reward-RPC request bodies held at once, server-wide.
     pub max_request_bytes: u64,
 }
@@ -175,6 +181,8 @@ struct Outcome {
     _running: Option<RunningGuard>,
     /// The request body's bytes, counted until the request ends.
     _body: Arc<BodyState>,
+    /// Marks the connection busy (not idle) until the request ends.
+    _connection: Option<crate::connection::ActiveGuard>,
 }
 
 impl Outcome {
@@ -371,8 +379,18 @@ where
         let rpc = path
             .strip_prefix("/reward.v1.RewardService/")
             .and_then(|name| RPCS.iter().copied().find(|r| *r == name));
-        let deadline = grpc_timeout(request.headers());
+        // The server's own deadline applies to the reward RPCs only: health's Watch and
+        // reflection are streams that may stay open.
+        let server_deadline = rpc.and(self.layer.limits.request_timeout);
+        let deadline = match (grpc_timeout(request.headers()), server_deadline) {
+            (Some(caller), Some(server)) => Some(caller.min(server)),
+            (caller, server) => caller.or(server),
+        };
         let in_flight = self.layer.in_flight.enter();
+        let connection = request
+            .extensions()
+            .get::<crate::connection::ConnectionInfo>()
+            .map(|c| c.state.enter());
         let body = Arc::new(BodyState::default());
         let mut outcome = Outcome {
             rpc,
@@ -380,7 +398,20 @@ where
             _in_flight: in_flight,
             _running: None,
             _body: body.clone(),
+            _connection: connection,
         };
+        // Health stays open for probes; everything else (the reward RPCs, which disclose model
+        // paths, and reflection) needs a key when keys are configured.
+        if let Some(keys) = &self.layer.limits.api_keys
+            && !path.starts_with("/grpc.health.v1.Health/")
+            && let Err(refused) = keys.check(request.headers())
+        {
+            metrics::counter!("reward_auth_refused_total", "reason" => refused.label())
+                .increment(1);
+            outcome.record(Code::Unauthenticated);
+            let status = Status::unauthenticated(refused.to_string());
+            return Box::pin(async move { Ok(status.into_http()) });
+        }
         if rpc.is_some() {
             let running = self.layer.running.fetch_add(1, Ordering::SeqCst) + 1;
             outcome._running = Some(RunningGuard(self.layer.running.clone()));
@@ -418,7 +449,7 @@ where
                     match tokio::time::timeout(d.saturating_sub(DEADLINE_MARGIN), call).await {
                         Ok(r) => r?,
                         Err(_) => Status::deadline_exceeded(format!(
-                            "the caller's deadline of {} ms passed before the reply",
+                            "the deadline of {} ms (the caller's, or --request-timeout) passed before the reply",
                             d.as_millis()
                         ))
                         .into_http(),

@@ -10,17 +10,18 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use futures_util::Stream;
-use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::watch;
 use tonic::codec::CompressionEncoding;
 use tonic::transport::Server;
 
+use crate::auth::ApiKeys;
+use crate::connection::ConnectionLimits;
 use crate::engine::{Engine, EngineConfig};
 use crate::error::StartupError;
 use crate::proto::reward_service_server::RewardServiceServer;
 use crate::requests::{InFlight, RequestLimits, RequestsLayer};
 use crate::service::RewardApi;
+use crate::tls::{Tls, TlsFiles};
 
 /// Everything `run` needs.
 #[derive(Debug, Clone)]
@@ -42,6 +43,20 @@ pub struct ServerConfig {
     pub max_concurrent_requests: usize,
     /// Most bytes of request messages held at once, server-wide (at least `max_message_bytes`).
     pub max_inflight_request_bytes: u64,
+    /// Deadline of requests whose caller sets none (or a later one); `None`: the caller's only.
+    pub request_timeout: Option<Duration>,
+    /// File of API keys every RPC but health must carry; `None` serves anyone.
+    pub api_key_file: Option<std::path::PathBuf>,
+    /// HTTP/2 streams (concurrent requests) one connection may open.
+    pub max_concurrent_streams: u32,
+    /// Interval of HTTP/2 keepalive pings; `None` sends none.
+    pub http2_keepalive_interval: Option<Duration>,
+    /// How long a keepalive ping may go unanswered before the connection is closed.
+    pub http2_keepalive_timeout: Duration,
+    /// Handshake and idle deadlines of every connection.
+    pub connections: ConnectionLimits,
+    /// Serve TLS (and mutual TLS) from these files; `None` serves plaintext.
+    pub tls: Option<TlsFiles>,
     /// The model and batching settings.
     pub engine: EngineConfig,
 }
@@ -55,6 +70,7 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         )));
     }
     let metrics = crate::metrics::install()?;
+    let upkeep_task = tokio::spawn(crate::metrics::upkeep(metrics.clone()));
     let engine_config = config.engine.clone();
     let engine = tokio::task::spawn_blocking(move || Engine::load(&engine_config))
         .await
@@ -101,6 +117,24 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         None => None,
     };
 
+    let api_keys = match &config.api_key_file {
+        Some(path) => {
+            let keys = Arc::new(ApiKeys::load(path)?);
+            tracing::info!(file = %path.display(), keys = keys.len(), "API keys required");
+            Some(keys)
+        }
+        None => None,
+    };
+    let tls = match config.tls.clone() {
+        Some(files) => {
+            let tls = Arc::new(Tls::load(files)?);
+            tracing::info!(mutual = tls.mutual(), "serving TLS");
+            Some(tls)
+        }
+        None => None,
+    };
+    let key_task = (api_keys.is_some() || tls.is_some())
+        .then(|| tokio::spawn(watch_files(api_keys.clone(), tls.clone(), stopped())));
     let listener = tokio::net::TcpListener::bind(config.listen)
         .await
         .map_err(|e| StartupError::Serve(format!("cannot listen on {}: {e}", config.listen)))?;
@@ -126,8 +160,9 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         .send_compressed(CompressionEncoding::Gzip)
         .send_compressed(CompressionEncoding::Deflate);
 
+    let scheme = if tls.is_some() { "https" } else { "http" };
     println!("reward-server listening on {local}");
-    tracing::info!(%local, "serving");
+    tracing::info!(%local, scheme, "serving");
 
     let in_flight = Arc::new(InFlight::default());
     let (draining_tx, mut draining_rx) = watch::channel(false);
@@ -146,16 +181,25 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
     if let Some(age) = config.max_connection_age {
         builder = builder.max_connection_age(age);
     }
+    builder = builder
+        .max_concurrent_streams(Some(config.max_concurrent_streams.max(1)))
+        .http2_keepalive_interval(config.http2_keepalive_interval)
+        .http2_keepalive_timeout(Some(config.http2_keepalive_timeout));
     let limits = RequestLimits {
         max_concurrent: config.max_concurrent_requests.max(1),
         max_request_bytes: config.max_inflight_request_bytes,
+        request_timeout: config.request_timeout,
+        api_keys: api_keys.clone(),
     };
     let served = builder
         .layer(RequestsLayer::new(limits, in_flight.clone()))
         .add_service(health_service)
         .add_service(reflection)
         .add_service(reward)
-        .serve_with_incoming_shutdown(accept_with_backoff(listener), shutdown);
+        .serve_with_incoming_shutdown(
+            crate::connection::incoming(listener, config.connections, tls.clone()),
+            shutdown,
+        );
     tokio::pin!(served);
     let grace = config.shutdown_grace;
     let drain = async {
@@ -193,9 +237,13 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
     if let Some(task) = reload_task {
         let _ = task.await;
     }
+    if let Some(task) = key_task {
+        let _ = task.await;
+    }
     if let Some(task) = metrics_task {
         let _ = task.await;
     }
+    upkeep_task.abort();
     served.map_err(|e| StartupError::Serve(format!("gRPC server failed: {e}")))?;
     tracing::info!("stopped");
     Ok(())
@@ -204,54 +252,12 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
 /// How long shutdown waits, after the last answer is sent, for connections to close by themselves.
 const LINGER: Duration = Duration::from_millis(300);
 
-/// How long accepting pauses after an error such as running out of file descriptors.
-const ACCEPT_BACKOFF: Duration = Duration::from_millis(100);
-
-/// Accepted TCP connections with `TCP_NODELAY` set. An accept error that is not about one
-/// connection (out of file descriptors or memory) pauses accepting for [`ACCEPT_BACKOFF`] and is
-/// logged at most once a second, instead of being retried in a hot loop.
-fn accept_with_backoff(
-    listener: TcpListener,
-) -> impl Stream<Item = Result<TcpStream, std::io::Error>> {
-    futures_util::stream::unfold(
-        (listener, None::<Instant>),
-        |(listener, mut logged)| async move {
-            loop {
-                match listener.accept().await {
-                    Ok((stream, _)) => {
-                        // Small replies must not wait for Nagle's algorithm (40 ms stalls).
-                        let _ = stream.set_nodelay(true);
-                        return Some((Ok(stream), (listener, logged)));
-                    }
-                    Err(e) if is_per_connection(&e) => continue,
-                    Err(e) => {
-                        metrics::counter!("reward_accept_errors_total").increment(1);
-                        if logged.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
-                            tracing::warn!(error = %e, "cannot accept connections; backing off");
-                            logged = Some(Instant::now());
-                        }
-                        tokio::time::sleep(ACCEPT_BACKOFF).await;
-                    }
-                }
-            }
-        },
-    )
-}
-
-/// Accept errors that concern one connection only (it was reset before it was accepted).
-fn is_per_connection(e: &std::io::Error) -> bool {
-    use std::io::ErrorKind::*;
-    matches!(
-        e.kind(),
-        ConnectionAborted | ConnectionReset | ConnectionRefused | Interrupted
-    )
-}
-
-/// Reloads changed head files every `every` until `stop` completes.
-async fn watch_heads(
-    engine: Arc<Engine>,
-    every: std::time::Duration,
+/// Runs `work` on the blocking pool every `every` until `stop` completes (file watchers: heads,
+/// API keys, TLS certificates).
+async fn every_until(
+    every: Duration,
     stop: impl Future<Output = ()>,
+    work: impl Fn() + Clone + Send + 'static,
 ) {
     let mut ticks = tokio::time::interval(every);
     ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -260,11 +266,35 @@ async fn watch_heads(
         tokio::select! {
             _ = &mut stop => return,
             _ = ticks.tick() => {
-                let engine = engine.clone();
-                let _ = tokio::task::spawn_blocking(move || engine.heads().reload_changed()).await;
+                let _ = tokio::task::spawn_blocking(work.clone()).await;
             }
         }
     }
+}
+
+/// Re-reads the API key file and the TLS files once a second until `stop` completes.
+async fn watch_files(
+    keys: Option<Arc<ApiKeys>>,
+    tls: Option<Arc<Tls>>,
+    stop: impl Future<Output = ()>,
+) {
+    every_until(Duration::from_secs(1), stop, move || {
+        if let Some(keys) = &keys {
+            keys.reload_if_changed();
+        }
+        if let Some(tls) = &tls {
+            tls.reload_if_changed();
+        }
+    })
+    .await
+}
+
+/// Reloads changed head files every `every` until `stop` completes.
+async fn watch_heads(engine: Arc<Engine>, every: Duration, stop: impl Future<Output = ()>) {
+    every_until(every, stop, move || {
+        engine.heads().reload_changed();
+    })
+    .await
 }
 
 /// Completes on Ctrl-C or SIGTERM.

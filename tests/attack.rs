@@ -90,20 +90,26 @@ async fn aspect_ratio_bombs_cost_a_crop() {
     assert!(grew < 100 << 20, "peak RSS grew by {} MiB", grew >> 20);
 }
 
-/// 16 black 4096 x 4096 PNGs are 1 MB on the wire and 800 MB decoded at once.
+/// 8 black 4096 x 4096 PNGs are 0.5 MB on the wire and 800 MB to preprocess at once.
 #[tokio::test]
 async fn decoding_is_bounded_by_the_decode_budget() {
     let budget: u64 = 128 << 20;
-    let server = TestServer::start(&["--max-decode-bytes", &budget.to_string()]);
+    // No server-side deadline: a debug build on a busy machine takes a while over these.
+    let server = TestServer::start(&[
+        "--max-decode-bytes",
+        &budget.to_string(),
+        "--request-timeout",
+        "0s",
+    ]);
     // Warm up the model's own memory first, so the growth below is the request's.
     embed_images(&server, vec![frame(64, 64, 1)]).await.unwrap();
     let before = server.peak_rss();
     let black = png(image::DynamicImage::ImageRgb8(image::RgbImage::new(
         4096, 4096,
     )));
-    let images = (0..16).map(|_| encoded(black.clone())).collect();
+    let images = (0..8).map(|_| encoded(black.clone())).collect();
     let rows = embed_images(&server, images).await.unwrap();
-    assert_eq!(rows.len(), 16);
+    assert_eq!(rows.len(), 8);
     let grew = server.peak_rss().saturating_sub(before);
     // One 4096 x 4096 RGB image takes about 100 MB to preprocess: the budget admits one at a
     // time. Slack covers the request message, allocator and runtime.

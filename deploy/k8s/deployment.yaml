@@ -31,6 +31,9 @@ spec:
       # SIGTERM drains in-flight requests for at most REWARD_SHUTDOWN_GRACE; readiness drops
       # first, so clients move on.
       terminationGracePeriodSeconds: 30
+      # The server never talks to the Kubernetes API: its own account, and no token in the pod.
+      serviceAccountName: reward-server
+      automountServiceAccountToken: false
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001

@@ -11,6 +11,9 @@ resources:
   - service.yaml
   - hpa.yaml
   - pdb.yaml
+  - networkpolicy.yaml
+  - serviceaccount.yaml
 images:
+  # A pinned tag (the crate's version), never `latest`: a rollout must say what it runs.
   - name: reward-server
-    newTag: latest
+    newTag: 0.1.0

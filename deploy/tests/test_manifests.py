@@ -41,12 +41,22 @@ def test_kustomization_lists_every_manifest() -> None:
         "Service",
         "HorizontalPodAutoscaler",
         "PodDisruptionBudget",
+        "NetworkPolicy",
+        "ServiceAccount",
     }
 
 
 @pytest.mark.parametrize("version", VERSIONS)
 @pytest.mark.parametrize(
-    "kind", ["Deployment", "Service", "HorizontalPodAutoscaler", "PodDisruptionBudget"]
+    "kind",
+    [
+        "Deployment",
+        "Service",
+        "HorizontalPodAutoscaler",
+        "PodDisruptionBudget",
+        "NetworkPolicy",
+        "ServiceAccount",
+    ],
 )
 def test_manifest_validates_strictly(kind: str, version: str) -> None:
     kubernetes_validate.validate(resources()[kind], version, strict=True)
@@ -136,3 +146,24 @@ def test_every_env_variable_is_a_server_flag(binary: Path) -> None:
     assert "REWARD_THREADS" in known
     used = {e["name"] for e in container()["env"]}
     assert used <= known, f"not server flags: {sorted(used - known)}"
+
+
+def test_the_deployment_is_locked_down() -> None:
+    docs = resources()
+    pod = docs["Deployment"]["spec"]["template"]["spec"]
+    assert pod["automountServiceAccountToken"] is False
+    account = docs["ServiceAccount"]
+    assert pod["serviceAccountName"] == account["metadata"]["name"]
+    assert account["automountServiceAccountToken"] is False
+    # Ingress only to the named ports, from selected peers.
+    policy = docs["NetworkPolicy"]["spec"]
+    assert policy["podSelector"]["matchLabels"] == docs["Deployment"]["spec"]["selector"]["matchLabels"]
+    assert policy["policyTypes"] == ["Ingress"]
+    ports = {p["port"] for rule in policy["ingress"] for p in rule["ports"]}
+    assert ports == {p["name"] for p in container()["ports"]}
+    assert all(rule["from"] for rule in policy["ingress"])
+    # A pinned image tag, the crate's version.
+    images = yaml.safe_load((K8S / "kustomization.yaml").read_text())["images"]
+    version = re.search(r'^version = "([^"]+)"', (REPO / "Cargo.toml").read_text(), re.M)
+    assert version and [i["newTag"] for i in images] == [version.group(1)]
+

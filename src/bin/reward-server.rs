@@ -91,6 +91,40 @@ struct Args {
     /// the budget is spent is refused with RESOURCE_EXHAUSTED. At least --max-message-bytes.
     #[arg(long, env = "REWARD_MAX_INFLIGHT_REQUEST_BYTES", default_value_t = 256 << 20)]
     max_inflight_request_bytes: u64,
+    /// Deadline of every request whose caller sets none or a later one (e.g. "60s"; "0s": only
+    /// the caller's). Requests past it end DEADLINE_EXCEEDED and their queued jobs are dropped.
+    #[arg(long, env = "REWARD_REQUEST_TIMEOUT", default_value = "60s", value_parser = humantime::parse_duration)]
+    request_timeout: Duration,
+    /// File of API keys, one a line (`#` comments). Every RPC but grpc.health.v1 must then
+    /// carry `authorization: Bearer <key>`; the file is re-read when it changes.
+    #[arg(long, env = "REWARD_API_KEY_FILE")]
+    api_key_file: Option<PathBuf>,
+    /// HTTP/2 streams (concurrent requests) one connection may open (SETTINGS_MAX_CONCURRENT_STREAMS).
+    #[arg(long, env = "REWARD_MAX_CONCURRENT_STREAMS", default_value_t = 128)]
+    max_concurrent_streams: u32,
+    /// Interval of HTTP/2 keepalive pings to clients ("0s": none).
+    #[arg(long, env = "REWARD_HTTP2_KEEPALIVE_INTERVAL", default_value = "30s", value_parser = humantime::parse_duration)]
+    http2_keepalive_interval: Duration,
+    /// How long a keepalive ping may go unanswered before the connection is closed.
+    #[arg(long, env = "REWARD_HTTP2_KEEPALIVE_TIMEOUT", default_value = "10s", value_parser = humantime::parse_duration)]
+    http2_keepalive_timeout: Duration,
+    /// Longest a new connection may take to send the HTTP/2 preface.
+    #[arg(long, env = "REWARD_HANDSHAKE_TIMEOUT", default_value = "10s", value_parser = humantime::parse_duration)]
+    handshake_timeout: Duration,
+    /// Longest a connection may stay open with no request in flight (slow or silent clients,
+    /// headers that never complete).
+    #[arg(long, env = "REWARD_IDLE_TIMEOUT", default_value = "5m", value_parser = humantime::parse_duration)]
+    idle_timeout: Duration,
+    /// Serve gRPC over TLS with this PEM certificate chain (with --tls-key). Re-read when it
+    /// changes; established connections keep their certificate.
+    #[arg(long, env = "REWARD_TLS_CERT", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// The PEM private key of --tls-cert.
+    #[arg(long, env = "REWARD_TLS_KEY", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// Require client certificates signed by this PEM CA (mutual TLS); needs --tls-cert.
+    #[arg(long, env = "REWARD_TLS_CLIENT_CA", requires = "tls_cert")]
+    tls_client_ca: Option<PathBuf>,
     /// Longest SIGTERM waits for in-flight requests (e.g. "10s") before closing what is left.
     #[arg(long, env = "REWARD_SHUTDOWN_GRACE", default_value = "10s", value_parser = humantime::parse_duration)]
     shutdown_grace: Duration,
@@ -149,6 +183,24 @@ impl Args {
             shutdown_grace: self.shutdown_grace,
             max_concurrent_requests: self.max_concurrent_requests,
             max_inflight_request_bytes: self.max_inflight_request_bytes,
+            request_timeout: (!self.request_timeout.is_zero()).then_some(self.request_timeout),
+            api_key_file: self.api_key_file,
+            max_concurrent_streams: self.max_concurrent_streams,
+            http2_keepalive_interval: (!self.http2_keepalive_interval.is_zero())
+                .then_some(self.http2_keepalive_interval),
+            http2_keepalive_timeout: self.http2_keepalive_timeout,
+            tls: self
+                .tls_cert
+                .zip(self.tls_key)
+                .map(|(cert, key)| reward_server::tls::TlsFiles {
+                    cert,
+                    key,
+                    client_ca: self.tls_client_ca,
+                }),
+            connections: reward_server::connection::ConnectionLimits {
+                handshake_timeout: self.handshake_timeout,
+                idle_timeout: self.idle_timeout,
+            },
             engine,
         }
     }

@@ -156,11 +156,15 @@ pub fn render(report: &SoakReport) -> String {
     let (end_t, end) = report.samples.last().copied().unwrap_or_default();
     let warm = at(60.0);
     let peak = report.samples.iter().map(|s| s.1).fold(0.0, f64::max);
+    let minutes: Vec<String> = (1..=(end_t / 60.0) as usize)
+        .map(|m| format!("{m} min {:.1}", at(60.0 * m as f64)))
+        .collect();
     format!(
-        "soak: {} requests ok, {} errors in {:.0} s\nRSS at 1 min {warm:.1} MiB, at the end {end:.1} MiB, peak {peak:.1} MiB: growth after warm-up {:+.1}%",
+        "soak: {} requests ok, {} errors in {:.0} s\nRSS (MiB) by minute: {}\nRSS at 1 min {warm:.1} MiB, at the end {end:.1} MiB, peak {peak:.1} MiB: growth after warm-up {:+.1}%",
         report.ok,
         report.errors,
         end_t,
+        minutes.join(", "),
         100.0 * (end - warm) / warm
     )
 }

@@ -20,6 +20,7 @@ from .errors import (
     NotSupportedByServer,
     ResourceExhausted,
     RewardError,
+    Unauthenticated,
     Unavailable,
     Unimplemented,
 )
@@ -42,6 +43,7 @@ __all__ = [
     "RewardError",
     "Similarities",
     "TrajectoryScores",
+    "Unauthenticated",
     "Unavailable",
     "Unimplemented",
 ]

@@ -9,6 +9,8 @@ loop that uses it.
 
 from __future__ import annotations
 
+import os
+
 import asyncio
 from collections.abc import Sequence
 from typing import Any, Callable
@@ -45,8 +47,13 @@ class AsyncRewardClient:
         retry: Retry = DEFAULT_RETRY,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         options: Sequence[tuple[str, Any]] = (),
+        api_key: str | None = None,
     ) -> None:
         self.target = channel_target(target)
+        # Sent as `authorization: Bearer <key>` on every call (servers run with --api-key-file);
+        # REWARD_API_KEY when not given.
+        api_key = api_key or os.environ.get("REWARD_API_KEY") or None
+        self._metadata = (("authorization", f"Bearer {api_key}"),) if api_key else None
         self.timeout = timeout
         self.retry = retry
         self._channel = grpc.aio.insecure_channel(
@@ -127,7 +134,7 @@ class AsyncRewardClient:
         delays = self.retry.delays()
         while True:
             try:
-                return await method(request, timeout=self.timeout)
+                return await method(request, timeout=self.timeout, metadata=self._metadata)
             except grpc.RpcError as e:
                 if e.code() == grpc.StatusCode.UNAVAILABLE:
                     delay = next(delays, None)

@@ -7,6 +7,7 @@ twin in `reward_client.aio` has the same methods for event-loop code.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Sequence
 from typing import Any, Callable, Union
@@ -44,8 +45,13 @@ class RewardClient:
         retry: Retry = DEFAULT_RETRY,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         options: Sequence[tuple[str, Any]] = (),
+        api_key: str | None = None,
     ) -> None:
         self.target = channel_target(target)
+        # Sent as `authorization: Bearer <key>` on every call (servers run with --api-key-file);
+        # REWARD_API_KEY when not given.
+        api_key = api_key or os.environ.get("REWARD_API_KEY") or None
+        self._metadata = (("authorization", f"Bearer {api_key}"),) if api_key else None
         self.timeout = timeout
         self.retry = retry
         self._channel = grpc.insecure_channel(
@@ -126,7 +132,7 @@ class RewardClient:
         delays = self.retry.delays()
         while True:
             try:
-                return method(request, timeout=self.timeout)
+                return method(request, timeout=self.timeout, metadata=self._metadata)
             except grpc.RpcError as e:
                 if e.code() == grpc.StatusCode.UNAVAILABLE:
                     delay = next(delays, None)

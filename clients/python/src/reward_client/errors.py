@@ -80,6 +80,12 @@ class Cancelled(RewardError):
     default_code = grpc.StatusCode.CANCELLED
 
 
+class Unauthenticated(RewardError, PermissionError):
+    """The server requires an API key and got none or a wrong one (UNAUTHENTICATED)."""
+
+    default_code = grpc.StatusCode.UNAUTHENTICATED
+
+
 _BY_CODE: dict[grpc.StatusCode, type[RewardError]] = {
     cls.default_code: cls
     for cls in (
@@ -91,6 +97,7 @@ _BY_CODE: dict[grpc.StatusCode, type[RewardError]] = {
         Unimplemented,
         Internal,
         Cancelled,
+        Unauthenticated,
     )
 }
 

@@ -1,0 +1,239 @@
+//! TLS and mutual TLS against the real binary, with certificates made per test (rcgen).
+
+mod common;
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use common::{TestServer, repo};
+use rcgen::{
+    BasicConstraints, Certificate, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa,
+    KeyPair,
+};
+use reward_server::proto::InfoRequest;
+use reward_server::proto::reward_service_client::RewardServiceClient;
+use tonic::transport::{Certificate as CaCert, Channel, ClientTlsConfig, Identity};
+
+/// A certificate authority.
+struct Ca {
+    cert: Certificate,
+    key: KeyPair,
+}
+
+impl Ca {
+    fn new(name: &str) -> Self {
+        let mut params = CertificateParams::new(Vec::<String>::new()).unwrap();
+        params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+        params.distinguished_name.push(DnType::CommonName, name);
+        let key = KeyPair::generate().unwrap();
+        let cert = params.self_signed(&key).unwrap();
+        Self { cert, key }
+    }
+
+    /// A leaf certificate and key in PEM: a server's for localhost, or a client's.
+    fn issue(&self, client: bool) -> (String, String) {
+        let names = if client {
+            vec!["trainer-7".to_string()]
+        } else {
+            vec!["localhost".to_string(), "127.0.0.1".to_string()]
+        };
+        let mut params = CertificateParams::new(names).unwrap();
+        params.extended_key_usages = vec![if client {
+            ExtendedKeyUsagePurpose::ClientAuth
+        } else {
+            ExtendedKeyUsagePurpose::ServerAuth
+        }];
+        let key = KeyPair::generate().unwrap();
+        let cert = params.signed_by(&key, &self.cert, &self.key).unwrap();
+        (cert.pem(), key.serialize_pem())
+    }
+
+    fn pem(&self) -> String {
+        self.cert.pem()
+    }
+}
+
+/// Writes a file whole (rename into place, as a mounted Secret updates).
+fn write_atomically(path: &Path, text: &str) {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, text).unwrap();
+    std::fs::rename(tmp, path).unwrap();
+}
+
+async fn tls_client(
+    addr: &str,
+    trust: &Ca,
+    identity: Option<&(String, String)>,
+) -> Result<RewardServiceClient<Channel>, tonic::transport::Error> {
+    let port = addr.rsplit(':').next().unwrap();
+    let mut tls = ClientTlsConfig::new()
+        .ca_certificate(CaCert::from_pem(trust.pem()))
+        .domain_name("localhost");
+    if let Some((cert, key)) = identity {
+        tls = tls.identity(Identity::from_pem(cert, key));
+    }
+    let channel = Channel::from_shared(format!("https://127.0.0.1:{port}"))
+        .unwrap()
+        .tls_config(tls)?
+        .connect()
+        .await?;
+    Ok(RewardServiceClient::new(channel))
+}
+
+async fn info_ok(client: &mut RewardServiceClient<Channel>) -> bool {
+    client.info(InfoRequest {}).await.is_ok()
+}
+
+struct Files {
+    dir: tempfile::TempDir,
+}
+
+impl Files {
+    fn new(server: &(String, String)) -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        write_atomically(&dir.path().join("tls.crt"), &server.0);
+        write_atomically(&dir.path().join("tls.key"), &server.1);
+        Self { dir }
+    }
+
+    fn path(&self, name: &str) -> String {
+        self.dir.path().join(name).to_str().unwrap().to_string()
+    }
+}
+
+#[tokio::test]
+async fn tls_serves_and_plaintext_does_not() {
+    let ca = Ca::new("test CA");
+    let files = Files::new(&ca.issue(false));
+    let server = TestServer::start(&[
+        "--tls-cert",
+        &files.path("tls.crt"),
+        "--tls-key",
+        &files.path("tls.key"),
+    ]);
+    let mut client = tls_client(&server.addr, &ca, None).await.unwrap();
+    assert!(info_ok(&mut client).await);
+    // A plaintext client gets no answer from a TLS port.
+    let plain = Channel::from_shared(format!("http://{}", server.addr))
+        .unwrap()
+        .connect_timeout(Duration::from_secs(2))
+        .timeout(Duration::from_secs(2))
+        .connect()
+        .await;
+    if let Ok(channel) = plain {
+        assert!(
+            RewardServiceClient::new(channel)
+                .info(InfoRequest {})
+                .await
+                .is_err()
+        );
+    }
+    // A client that does not trust the certificate's CA is refused.
+    assert!(
+        tls_client(&server.addr, &Ca::new("other CA"), None)
+            .await
+            .is_err()
+            || {
+                let mut c = tls_client(&server.addr, &Ca::new("other CA"), None)
+                    .await
+                    .unwrap();
+                !info_ok(&mut c).await
+            }
+    );
+}
+
+#[tokio::test]
+async fn mutual_tls_requires_a_client_certificate_from_the_ca() {
+    let server_ca = Ca::new("server CA");
+    let client_ca = Ca::new("client CA");
+    let files = Files::new(&server_ca.issue(false));
+    write_atomically(&files.dir.path().join("clients.pem"), &client_ca.pem());
+    let server = TestServer::start(&[
+        "--tls-cert",
+        &files.path("tls.crt"),
+        "--tls-key",
+        &files.path("tls.key"),
+        "--tls-client-ca",
+        &files.path("clients.pem"),
+    ]);
+    let refused = |r: Result<RewardServiceClient<Channel>, _>| async move {
+        match r {
+            Err(_) => true,
+            Ok(mut c) => !info_ok(&mut c).await,
+        }
+    };
+    assert!(refused(tls_client(&server.addr, &server_ca, None).await).await);
+    let stranger = Ca::new("stranger CA").issue(true);
+    assert!(refused(tls_client(&server.addr, &server_ca, Some(&stranger)).await).await);
+    let trainer = client_ca.issue(true);
+    let mut client = tls_client(&server.addr, &server_ca, Some(&trainer))
+        .await
+        .unwrap();
+    assert!(info_ok(&mut client).await);
+}
+
+#[tokio::test]
+async fn certificates_rotate_without_dropping_connections() {
+    let first = Ca::new("first CA");
+    let files = Files::new(&first.issue(false));
+    let server = TestServer::start(&[
+        "--tls-cert",
+        &files.path("tls.crt"),
+        "--tls-key",
+        &files.path("tls.key"),
+    ]);
+    let mut before = tls_client(&server.addr, &first, None).await.unwrap();
+    assert!(info_ok(&mut before).await);
+
+    // A broken file is logged and the old certificate kept.
+    write_atomically(&files.dir.path().join("tls.key"), "not a key\n");
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let mut still = tls_client(&server.addr, &first, None).await.unwrap();
+    assert!(info_ok(&mut still).await);
+
+    // cert-manager writes a certificate from another CA.
+    let second = Ca::new("second CA");
+    let (cert, key) = second.issue(false);
+    write_atomically(&files.dir.path().join("tls.crt"), &cert);
+    write_atomically(&files.dir.path().join("tls.key"), &key);
+    let started = Instant::now();
+    loop {
+        if let Ok(mut c) = tls_client(&server.addr, &second, None).await
+            && info_ok(&mut c).await
+        {
+            break;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(5),
+            "the new certificate never served"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // The connection made before the rotation is still open and served.
+    assert!(info_ok(&mut before).await);
+    assert!(server.metric("reward_tls_reloads_total{result=\"ok\"}") >= 1.0);
+    assert!(server.metric("reward_tls_reloads_total{result=\"error\"}") >= 1.0);
+}
+
+#[test]
+fn unusable_tls_files_refuse_to_start() {
+    let ca = Ca::new("test CA");
+    let files = Files::new(&ca.issue(false));
+    // A key that belongs to another certificate.
+    write_atomically(&files.dir.path().join("tls.key"), &ca.issue(false).1);
+    let out = std::process::Command::new(common::server_binary())
+        .args(["--listen", "127.0.0.1:0", "--no-metrics"])
+        .args([
+            "--tls-cert",
+            &files.path("tls.crt"),
+            "--tls-key",
+            &files.path("tls.key"),
+        ])
+        .current_dir(repo())
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let last = stderr.lines().last().unwrap_or_default();
+    assert!(last.contains("TLS") && last.contains("tls.crt"), "{stderr}");
+}
