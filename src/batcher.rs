@@ -14,6 +14,7 @@
 //!
 //! This module knows nothing of gRPC or ONNX: the model is any [`BatchModel`].
 
+use std::collections::VecDeque;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -65,7 +66,8 @@ struct Job<I> {
 
 /// A cheap, cloneable handle to one tower's batching thread.
 pub struct Batcher<I> {
-    tx: Sender<Job<I>>,
+    /// Groups of jobs: one request's items travel together.
+    tx: Sender<Vec<Job<I>>>,
     shared: Arc<Shared>,
     name: &'static str,
     config: BatcherConfig,
@@ -78,6 +80,8 @@ struct Shared {
     incoming: AtomicUsize,
     /// Queue slots in use: reserved plus queued. Never above `queue_size`.
     occupied: AtomicUsize,
+    /// Jobs submitted and not yet in a batch.
+    queued: AtomicUsize,
 }
 
 impl<I> Clone for Batcher<I> {
@@ -130,29 +134,49 @@ impl<I> Drop for Reservation<I> {
 }
 
 impl<I: Send + 'static> Reservation<I> {
-    /// Queues one item in a reserved slot; the receiver yields its row.
-    pub fn submit(&mut self, input: I) -> Result<oneshot::Receiver<Reply>, ServiceError> {
-        assert!(self.remaining > 0, "more items submitted than reserved");
-        let (reply, rx) = oneshot::channel();
-        let job = Job {
-            input,
-            reply,
-            enqueued: Instant::now(),
-        };
-        // The slot stays occupied (the thread frees it when it takes the job); only the
-        // announcement ends here, and only once the job is in the queue, so a forming batch
+    /// Queues `inputs` in reserved slots as one group, which the thread never splits across
+    /// batches unless it is larger than `max_batch`; the receivers yield their rows in order.
+    pub fn submit_all(
+        &mut self,
+        inputs: Vec<I>,
+    ) -> Result<Vec<oneshot::Receiver<Reply>>, ServiceError> {
+        let n = inputs.len();
+        assert!(n <= self.remaining, "more items submitted than reserved");
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        let enqueued = Instant::now();
+        let (group, receivers): (Vec<_>, Vec<_>) = inputs
+            .into_iter()
+            .map(|input| {
+                let (reply, rx) = oneshot::channel();
+                (
+                    Job {
+                        input,
+                        reply,
+                        enqueued,
+                    },
+                    rx,
+                )
+            })
+            .unzip();
+        // The slots stay occupied (the thread frees them when it batches the jobs); only the
+        // announcement ends here, and only once the jobs are in the queue, so a forming batch
         // never sees "nothing announced, nothing queued" between the two.
-        self.remaining -= 1;
+        self.remaining -= n;
         let b = &self.batcher;
-        let sent = b.tx.try_send(job);
-        b.shared.incoming.fetch_sub(1, Ordering::SeqCst);
+        b.shared.queued.fetch_add(n, Ordering::SeqCst);
+        let sent = b.tx.try_send(group);
+        b.shared.incoming.fetch_sub(n, Ordering::SeqCst);
         match sent {
             Ok(()) => {
-                metrics::gauge!("reward_queue_depth", "tower" => b.name).set(b.tx.len() as f64);
-                Ok(rx)
+                metrics::gauge!("reward_queue_depth", "tower" => b.name)
+                    .set(b.shared.queued.load(Ordering::SeqCst) as f64);
+                Ok(receivers)
             }
             Err(e) => {
-                b.shared.occupied.fetch_sub(1, Ordering::SeqCst);
+                b.shared.queued.fetch_sub(n, Ordering::SeqCst);
+                b.shared.occupied.fetch_sub(n, Ordering::SeqCst);
                 Err(match e {
                     // Unreachable while the slot accounting holds; answered as overload anyway.
                     TrySendError::Full(_) => b.overloaded(),
@@ -179,6 +203,7 @@ impl<I: Send + 'static> Batcher<I> {
         let shared = Arc::new(Shared {
             incoming: AtomicUsize::new(0),
             occupied: AtomicUsize::new(0),
+            queued: AtomicUsize::new(0),
         });
         let worker = Worker {
             model,
@@ -206,7 +231,7 @@ impl<I: Send + 'static> Batcher<I> {
 
     /// Jobs waiting in the queue now.
     pub fn queue_depth(&self) -> usize {
-        self.tx.len()
+        self.shared.queued.load(Ordering::SeqCst)
     }
 
     /// Announces `count` items that will be submitted soon, so a forming batch waits for them.
@@ -263,7 +288,8 @@ impl<I: Send + 'static> Batcher<I> {
 
     /// Queues one item; the receiver yields its row. Refuses at once when the queue is full.
     pub fn submit(&self, input: I) -> Result<oneshot::Receiver<Reply>, ServiceError> {
-        self.reserve(1)?.submit(input)
+        let mut pending = self.reserve(1)?.submit_all(vec![input])?;
+        Ok(pending.pop().expect("one job, one receiver"))
     }
 
     /// Queues all `inputs` and waits for their rows, in order.
@@ -271,11 +297,7 @@ impl<I: Send + 'static> Batcher<I> {
     /// The slots for all of them are reserved first, so either every input is queued or none
     /// is (RESOURCE_EXHAUSTED, nothing queued).
     pub async fn run_all(&self, inputs: Vec<I>) -> Result<Vec<Vec<f32>>, ServiceError> {
-        let mut reservation = self.reserve(inputs.len())?;
-        let pending = inputs
-            .into_iter()
-            .map(|i| reservation.submit(i))
-            .collect::<Result<Vec<_>, _>>()?;
+        let pending = self.reserve(inputs.len())?.submit_all(inputs)?;
         self.wait_all(pending).await
     }
 
@@ -301,7 +323,7 @@ impl<I: Send + 'static> Batcher<I> {
 
 struct Worker<M: BatchModel> {
     model: M,
-    rx: Receiver<Job<M::Input>>,
+    rx: Receiver<Vec<Job<M::Input>>>,
     shared: Arc<Shared>,
     name: &'static str,
     config: BatcherConfig,
@@ -312,24 +334,48 @@ const POLL: Duration = Duration::from_micros(200);
 
 impl<M: BatchModel> Worker<M> {
     fn run(mut self) {
-        while let Ok(first) = self.rx.recv() {
-            let jobs = self.gather(first);
-            // The taken jobs leave the queue: their slots are free for new requests.
+        // Jobs taken from the queue but not yet batched: the rest of a group larger than what
+        // the current batch had room for.
+        let mut carry: VecDeque<Job<M::Input>> = VecDeque::new();
+        loop {
+            if carry.is_empty() {
+                match self.rx.recv() {
+                    Ok(group) => carry.extend(group),
+                    Err(_) => break,
+                }
+            }
+            let jobs = self.gather(&mut carry);
+            // The batched jobs leave the queue: their slots are free for new requests.
             self.shared.occupied.fetch_sub(jobs.len(), Ordering::SeqCst);
+            self.shared.queued.fetch_sub(jobs.len(), Ordering::SeqCst);
+            metrics::gauge!("reward_queue_depth", "tower" => self.name)
+                .set(self.shared.queued.load(Ordering::SeqCst) as f64);
             self.execute(jobs);
         }
         tracing::debug!(tower = self.name, "batcher stopped");
     }
 
-    /// Collects a batch starting with `first`: all that is queued, plus what arrives within
-    /// `max_delay` of the first job's arrival while more work is announced.
-    fn gather(&self, first: Job<M::Input>) -> Vec<Job<M::Input>> {
-        let window_end = first.enqueued + self.config.max_delay;
-        let mut jobs = vec![first];
-        while jobs.len() < self.config.max_batch {
+    /// Collects a batch from `carry` and the queue: all that is queued, plus what arrives
+    /// within `max_delay` of the first job's arrival while more work is announced. Groups are
+    /// kept whole when they fit; a group that does not fit leaves its rest in `carry`.
+    fn gather(&self, carry: &mut VecDeque<Job<M::Input>>) -> Vec<Job<M::Input>> {
+        let max = self.config.max_batch;
+        let window_end =
+            carry.front().map_or_else(Instant::now, |j| j.enqueued) + self.config.max_delay;
+        let mut jobs = Vec::with_capacity(max.min(carry.len()));
+        loop {
+            while jobs.len() < max {
+                match carry.pop_front() {
+                    Some(job) => jobs.push(job),
+                    None => break,
+                }
+            }
+            if jobs.len() >= max {
+                break;
+            }
             match self.rx.try_recv() {
-                Ok(job) => {
-                    jobs.push(job);
+                Ok(group) => {
+                    carry.extend(group);
                     continue;
                 }
                 Err(TryRecvError::Disconnected) => break,
@@ -340,12 +386,11 @@ impl<M: BatchModel> Worker<M> {
                 break;
             }
             match self.rx.recv_timeout(POLL.min(window_end - now)) {
-                Ok(job) => jobs.push(job),
+                Ok(group) => carry.extend(group),
                 Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => break,
             }
         }
-        metrics::gauge!("reward_queue_depth", "tower" => self.name).set(self.rx.len() as f64);
         jobs
     }
 

@@ -130,14 +130,11 @@ impl DecodePool {
                 .map_err(|e| ServiceError::Unavailable(format!("preprocessing stopped: {e}")))?
                 .map_err(|e| ServiceError::invalid(format!("{}: {e}", name(i))))
             });
-        // The request's tensors go to the batcher together, so they share batches. Until then
+        // The request's tensors go to the batcher as one group, so they share a batch. Until then
         // they sit in reserved queue slots: all tensors waiting anywhere number at most
         // --queue-size per tower, which is what bounds their memory.
         let tensors = try_join_all(jobs).await?;
-        let pending = tensors
-            .into_iter()
-            .map(|t| reservation.submit(t))
-            .collect::<Result<Vec<_>, _>>()?;
+        let pending = reservation.submit_all(tensors)?;
         drop(reservation);
         vision.wait_all(pending).await
     }

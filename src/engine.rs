@@ -398,11 +398,7 @@ impl Engine {
             })
             .await
             .map_err(|e| ServiceError::Unavailable(format!("tokenizing stopped: {e}")))?;
-            let pending = ids
-                .map_err(ServiceError::invalid)?
-                .into_iter()
-                .map(|ids| reservation.submit(ids))
-                .collect::<Result<Vec<_>, _>>()?;
+            let pending = reservation.submit_all(ids.map_err(ServiceError::invalid)?)?;
             drop(reservation);
             let rows: Vec<Arc<[f32]>> = self
                 .text
