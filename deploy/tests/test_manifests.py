@@ -16,6 +16,15 @@ from stack import REPO
 K8S = REPO / "deploy" / "k8s"
 # The oldest version with GA gRPC probes, and the newest the validator knows.
 VERSIONS = ("1.27.0", kubernetes_validate.latest_version())
+# The kinds of the base, one manifest each.
+KINDS = (
+    "Deployment",
+    "Service",
+    "HorizontalPodAutoscaler",
+    "PodDisruptionBudget",
+    "NetworkPolicy",
+    "ServiceAccount",
+)
 
 
 def resources() -> dict[str, dict]:
@@ -36,28 +45,11 @@ def test_kustomization_lists_every_manifest() -> None:
     listed = yaml.safe_load((K8S / "kustomization.yaml").read_text())["resources"]
     present = sorted(p.name for p in K8S.glob("*.yaml") if p.name != "kustomization.yaml")
     assert sorted(listed) == present
-    assert set(resources()) == {
-        "Deployment",
-        "Service",
-        "HorizontalPodAutoscaler",
-        "PodDisruptionBudget",
-        "NetworkPolicy",
-        "ServiceAccount",
-    }
+    assert set(resources()) == set(KINDS)
 
 
 @pytest.mark.parametrize("version", VERSIONS)
-@pytest.mark.parametrize(
-    "kind",
-    [
-        "Deployment",
-        "Service",
-        "HorizontalPodAutoscaler",
-        "PodDisruptionBudget",
-        "NetworkPolicy",
-        "ServiceAccount",
-    ],
-)
+@pytest.mark.parametrize("kind", KINDS)
 def test_manifest_validates_strictly(kind: str, version: str) -> None:
     kubernetes_validate.validate(resources()[kind], version, strict=True)
 
