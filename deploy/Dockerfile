@@ -12,6 +12,7 @@
 
 ARG RUST_VERSION=1.92
 ARG PYTHON_VERSION=3.11
+ARG DEBIAN_VERSION=bookworm
 # Keep in step with ORT_VERSION in the Makefile (a test checks).
 ARG ORT_VERSION=1.31.1
 
@@ -35,16 +36,16 @@ ARG ORT_VERSION
 RUN pip install --no-cache-dir --no-deps --target /wheel "onnxruntime==${ORT_VERSION}" \
     && install -D "/wheel/onnxruntime/capi/libonnxruntime.so.${ORT_VERSION}" "/out/libonnxruntime.so.${ORT_VERSION}"
 
-# Python stays in the runtime image for the gRPC health check (grpc.health.v1 over loopback).
-FROM python:${PYTHON_VERSION}-slim-bookworm
+# The runtime needs no Python: the health check is the server binary's own `health` subcommand.
+FROM debian:${DEBIAN_VERSION}-slim
 ARG ORT_VERSION
-ARG MODEL=models/tiny-clip
-RUN pip install --no-cache-dir "grpcio==1.85.1" "grpcio-health-checking==1.85.1" "protobuf==7.37.0" \
-    && useradd --system --uid 10001 --user-group --no-create-home --home-dir /nonexistent \
+# The model baked in: snake-clip, trained on the Snake world (random-weight tiny-clip is for tests
+# only). Build with MODEL=models/clip-vit-b32 (see the README) for real robot frames.
+ARG MODEL=models/snake-clip
+RUN useradd --system --uid 10001 --user-group --no-create-home --home-dir /nonexistent \
         --shell /usr/sbin/nologin reward
 COPY --from=onnxruntime /out/ /opt/onnxruntime/lib/
 COPY --from=build /out/reward-server /usr/local/bin/reward-server
-COPY deploy/healthcheck.py /usr/local/bin/reward-healthcheck
 COPY ${MODEL} /models/model
 ENV ORT_DYLIB_PATH=/opt/onnxruntime/lib/libonnxruntime.so.${ORT_VERSION} \
     REWARD_MODEL=/models/model \
@@ -54,5 +55,5 @@ ENV ORT_DYLIB_PATH=/opt/onnxruntime/lib/libonnxruntime.so.${ORT_VERSION} \
 USER 10001:10001
 EXPOSE 50051 9464
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
-    CMD ["python3", "/usr/local/bin/reward-healthcheck", "127.0.0.1:50051"]
+    CMD ["reward-server", "health", "--server", "127.0.0.1:50051", "--timeout", "2s"]
 ENTRYPOINT ["reward-server"]

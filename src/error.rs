@@ -27,6 +27,12 @@ pub enum StartupError {
     /// No ONNX Runtime library could be found or loaded.
     #[error("{0}")]
     Runtime(String),
+    /// The model directory does not exist.
+    #[error("model directory {} does not exist{}", path.display(), relative_hint(path))]
+    MissingModelDir {
+        /// The directory as given.
+        path: PathBuf,
+    },
     /// A required model file is absent.
     #[error("model file {} is missing", path.display())]
     MissingFile {
@@ -114,6 +120,18 @@ impl From<ServiceError> for tonic::Status {
             ServiceError::Unavailable(_) => tonic::Status::unavailable(message),
             ServiceError::Inference { .. } => tonic::Status::internal(message),
         }
+    }
+}
+
+/// For a relative path, where it was looked for: a server started from another folder than the
+/// repository's would otherwise only say "models/snake-clip does not exist".
+fn relative_hint(path: &std::path::Path) -> String {
+    if path.is_absolute() {
+        return String::new();
+    }
+    match std::env::current_dir() {
+        Ok(cwd) => format!(" (relative to the working directory {})", cwd.display()),
+        Err(_) => String::new(),
     }
 }
 

@@ -25,6 +25,7 @@
 pub mod atomic;
 pub mod auth;
 pub mod batcher;
+pub mod client;
 pub mod codec;
 pub mod connection;
 pub mod decode_pool;

@@ -39,7 +39,7 @@ impl ModelDir {
     /// Checks that every file of the layout exists and parses the JSON configs.
     pub fn open(root: &Path, quantized: bool) -> Result<Self, StartupError> {
         if !root.is_dir() {
-            return Err(StartupError::MissingFile {
+            return Err(StartupError::MissingModelDir {
                 path: root.to_path_buf(),
             });
         }

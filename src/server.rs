@@ -148,11 +148,18 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
     health
         .set_service_status("", tonic_health::ServingStatus::Serving)
         .await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .map_err(|e| StartupError::Serve(format!("cannot build reflection service: {e}")))?;
+    // Both reflection versions: v1 for current tools, v1alpha for grpcurl before 1.9, grpcui,
+    // Postman and Python's grpcio-reflection, which only ask v1alpha.
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection_error = |e: tonic_reflection::server::Error| {
+        StartupError::Serve(format!("cannot build reflection service: {e}"))
+    };
+    let reflection_v1 = reflection().build_v1().map_err(reflection_error)?;
+    let reflection_v1alpha = reflection().build_v1alpha().map_err(reflection_error)?;
     let reward = RewardServiceServer::new(RewardApi::new(engine.clone()))
         .max_decoding_message_size(config.max_message_bytes)
         .accept_compressed(CompressionEncoding::Gzip)
@@ -194,7 +201,8 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
     let served = builder
         .layer(RequestsLayer::new(limits, in_flight.clone()))
         .add_service(health_service)
-        .add_service(reflection)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
         .add_service(reward)
         .serve_with_incoming_shutdown(
             crate::connection::incoming(listener, config.connections, tls.clone()),

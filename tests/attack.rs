@@ -208,7 +208,9 @@ async fn requests_that_never_fit_are_invalid_argument() {
 /// One cheap request (50,000 texts) used to stall every RPC, health checks included, for 13 s.
 #[tokio::test]
 async fn health_answers_while_the_heaviest_text_request_runs() {
-    let server = TestServer::start(&[]);
+    // The heavy request takes 10-50 s in a debug build on a busy 2-core machine: more than the
+    // default --request-timeout must not fail a test about health.
+    let server = TestServer::start(&["--request-timeout", "300s"]);
     let heavy_texts: Vec<String> = (0..256)
         .map(|i| format!("{i} {}", "pick up the red block and ".repeat(600)))
         .collect();
@@ -681,6 +683,7 @@ async fn request_bytes_in_flight_are_bounded() {
     );
     // A budget below the largest message could never serve it: refused at start.
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_reward-server"))
+        .args(["--model", "models/tiny-clip"])
         .args(["--listen", "127.0.0.1:0", "--no-metrics"])
         .args(["--max-message-bytes", "2000000"])
         .args(["--max-inflight-request-bytes", "1000000"])

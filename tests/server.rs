@@ -126,6 +126,44 @@ async fn health_is_serving_and_reflection_lists_the_service() {
         names.contains(&"grpc.health.v1.Health".to_string()),
         "{names:?}"
     );
+
+    // v1alpha too: grpcurl before 1.9, grpcui, Postman and grpcio-reflection ask only that, and
+    // describe a service by asking for the file that defines it.
+    use tonic_reflection::pb::v1alpha::{
+        ServerReflectionRequest as AlphaRequest,
+        server_reflection_client::ServerReflectionClient as AlphaClient,
+        server_reflection_request::MessageRequest as AlphaMessage,
+        server_reflection_response::MessageResponse as AlphaReply,
+    };
+    let mut alpha = AlphaClient::new(server.channel().await);
+    let requests = [
+        AlphaMessage::ListServices(String::new()),
+        AlphaMessage::FileContainingSymbol("reward.v1.RewardService".into()),
+    ]
+    .map(|m| AlphaRequest {
+        host: String::new(),
+        message_request: Some(m),
+    });
+    let mut stream = alpha
+        .server_reflection_info(tokio_stream::iter(requests))
+        .await
+        .unwrap()
+        .into_inner();
+    let reply = stream.message().await.unwrap().unwrap();
+    let Some(AlphaReply::ListServicesResponse(list)) = reply.message_response else {
+        panic!("unexpected v1alpha reflection reply {reply:?}");
+    };
+    assert!(
+        list.service
+            .iter()
+            .any(|s| s.name == "reward.v1.RewardService"),
+        "{list:?}"
+    );
+    let reply = stream.message().await.unwrap().unwrap();
+    let Some(AlphaReply::FileDescriptorResponse(files)) = reply.message_response else {
+        panic!("unexpected v1alpha reflection reply {reply:?}");
+    };
+    assert!(!files.file_descriptor_proto.is_empty());
 }
 
 #[derive(serde::Deserialize)]

@@ -25,10 +25,25 @@ fn last_line(stderr: &str) -> &str {
 }
 
 #[test]
-fn a_missing_model_directory_is_named() {
+fn a_missing_model_directory_is_named_with_where_it_was_looked_for() {
     let (ok, err) = run(&["--model", "models/no-such-model"], &[]);
     assert!(!ok);
-    assert!(last_line(&err).contains("models/no-such-model"), "{err}");
+    let line = last_line(&err);
+    assert!(line.contains("models/no-such-model"), "{err}");
+    assert!(line.contains("relative to the working directory"), "{err}");
+}
+
+#[test]
+fn no_model_is_an_error_that_names_the_shipped_one() {
+    // No random-weight default: a server without --model would serve meaningless rewards.
+    let (ok, err) = run(&[], &[]);
+    assert!(!ok);
+    let line = last_line(&err);
+    assert!(
+        line.contains("--model") && line.contains("REWARD_MODEL"),
+        "{err}"
+    );
+    assert!(line.contains("models/snake-clip"), "{err}");
 }
 
 #[test]

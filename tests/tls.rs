@@ -1,64 +1,16 @@
 //! TLS and mutual TLS against the real binary, with certificates made per test (rcgen).
 
+#[path = "common/certs.rs"]
+mod certs;
 mod common;
 
-use std::path::Path;
 use std::time::{Duration, Instant};
 
+use certs::{Ca, write_atomically};
 use common::{TestServer, repo};
-use rcgen::{
-    BasicConstraints, Certificate, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa,
-    KeyPair,
-};
 use reward_server::proto::InfoRequest;
 use reward_server::proto::reward_service_client::RewardServiceClient;
 use tonic::transport::{Certificate as CaCert, Channel, ClientTlsConfig, Identity};
-
-/// A certificate authority.
-struct Ca {
-    cert: Certificate,
-    key: KeyPair,
-}
-
-impl Ca {
-    fn new(name: &str) -> Self {
-        let mut params = CertificateParams::new(Vec::<String>::new()).unwrap();
-        params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
-        params.distinguished_name.push(DnType::CommonName, name);
-        let key = KeyPair::generate().unwrap();
-        let cert = params.self_signed(&key).unwrap();
-        Self { cert, key }
-    }
-
-    /// A leaf certificate and key in PEM: a server's for localhost, or a client's.
-    fn issue(&self, client: bool) -> (String, String) {
-        let names = if client {
-            vec!["trainer-7".to_string()]
-        } else {
-            vec!["localhost".to_string(), "127.0.0.1".to_string()]
-        };
-        let mut params = CertificateParams::new(names).unwrap();
-        params.extended_key_usages = vec![if client {
-            ExtendedKeyUsagePurpose::ClientAuth
-        } else {
-            ExtendedKeyUsagePurpose::ServerAuth
-        }];
-        let key = KeyPair::generate().unwrap();
-        let cert = params.signed_by(&key, &self.cert, &self.key).unwrap();
-        (cert.pem(), key.serialize_pem())
-    }
-
-    fn pem(&self) -> String {
-        self.cert.pem()
-    }
-}
-
-/// Writes a file whole (rename into place, as a mounted Secret updates).
-fn write_atomically(path: &Path, text: &str) {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, text).unwrap();
-    std::fs::rename(tmp, path).unwrap();
-}
 
 async fn tls_client(
     addr: &str,
@@ -222,6 +174,7 @@ fn unusable_tls_files_refuse_to_start() {
     // A key that belongs to another certificate.
     write_atomically(&files.dir.path().join("tls.key"), &ca.issue(false).1);
     let out = std::process::Command::new(common::server_binary())
+        .args(["--model", "models/tiny-clip"])
         .args(["--listen", "127.0.0.1:0", "--no-metrics"])
         .args([
             "--tls-cert",

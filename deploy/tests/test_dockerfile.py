@@ -108,14 +108,19 @@ def test_files_the_source_embeds_are_copied() -> None:
     assert embedded, "the source embeds the ImageNet templates at least"
 
 
-def test_runtime_is_non_root_with_a_grpc_health_check() -> None:
+def test_runtime_is_non_root_with_a_grpc_health_check(binary: Path) -> None:
     stage = final_stage()
     users = [a for op, a in stage if op == "USER"]
     assert users and users[-1].split(":")[0] not in ("0", "root")
     healthcheck = " ".join(a for op, a in stage if op == "HEALTHCHECK")
-    assert "reward-healthcheck" in healthcheck and "127.0.0.1:50051" in healthcheck
-    copies = " ".join(a for op, a in stage if op == "COPY")
-    assert "deploy/healthcheck.py /usr/local/bin/reward-healthcheck" in copies
+    command = json.loads(healthcheck.split("CMD", 1)[1])
+    assert command[:2] == ["reward-server", "health"] and "127.0.0.1:50051" in command
+    # The probe's flags are the binary's: it parses them (and answers --help) without a server.
+    probe = subprocess.run([binary, *command[1:], "--help"], capture_output=True, text=True)
+    assert probe.returncode == 0, probe.stderr
+    # No Python in the runtime image: the health check is the server's own subcommand.
+    base = next(a for op, a in stage if op == "FROM")
+    assert "python" not in base and "pip" not in " ".join(a for op, a in stage if op == "RUN")
     assert [a for op, a in stage if op == "ENTRYPOINT"] == ['["reward-server"]']
 
 
@@ -146,11 +151,6 @@ def test_versions_match_the_repository() -> None:
         r'^rust-version = "([\d.]+)"', (REPO / "Cargo.toml").read_text(), flags=re.M
     )
     assert rust_version and args["RUST_VERSION"] == rust_version.group(1)
-    pins = (REPO / "deploy" / "requirements-test.txt").read_text()
-    for package in ("grpcio", "grpcio-health-checking", "protobuf"):
-        pinned = re.search(rf"^{package}==([\d.]+)$", pins, flags=re.M)
-        assert pinned, package
-        assert f'"{package}=={pinned.group(1)}"' in DOCKERFILE.read_text(), package
 
 
 def test_the_build_images_rust_compiles_every_locked_crate() -> None:

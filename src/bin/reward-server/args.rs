@@ -1,22 +1,25 @@
-//! `reward-server`: serve a CLIP model over gRPC as image-text rewards.
-use std::io::IsTerminal;
+//! The command line of `reward-server`: every serving flag, with its environment twin.
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::process::ExitCode;
 use std::time::Duration;
 
-use clap::Parser;
+use clap::{Parser, Subcommand};
 use reward_server::batcher::BatcherConfig;
 use reward_server::{EngineConfig, ServerConfig};
 
 /// A gRPC reward server for robot learning: frozen CLIP (ONNX) with dynamic batching.
 #[derive(Parser, Debug)]
 #[command(version, about)]
-struct Args {
+pub struct Args {
+    /// Something other than serving.
+    #[command(subcommand)]
+    pub command: Option<Command>,
     /// Model directory in the Hugging Face ONNX layout (onnx/vision_model.onnx, onnx/text_model.onnx,
-    /// tokenizer.json, preprocessor_config.json, config.json).
-    #[arg(long, env = "REWARD_MODEL", default_value = "models/tiny-clip")]
-    model: PathBuf,
+    /// tokenizer.json, preprocessor_config.json, config.json). Required: the repository ships
+    /// models/snake-clip (trained on the Snake world); CLIP ViT-B/32 is exported by
+    /// tools/export_clip.py (README, "Serving real CLIP ViT-B/32").
+    #[arg(long, env = "REWARD_MODEL")]
+    model: Option<PathBuf>,
     /// gRPC listen address; port 0 picks a free port (the bound address is printed).
     #[arg(long, env = "REWARD_LISTEN", default_value = "127.0.0.1:50051")]
     listen: SocketAddr,
@@ -145,13 +148,21 @@ fn parse_head(spec: &str) -> Result<(String, PathBuf), String> {
 }
 
 impl Args {
-    fn into_config(self) -> ServerConfig {
+    /// The server configuration these flags describe; an error says what is missing.
+    pub fn into_config(self) -> Result<ServerConfig, String> {
+        let Some(model) = self.model else {
+            return Err(
+                "no model given: pass --model DIR or set REWARD_MODEL (the repository \
+                 ships models/snake-clip; README, \"Serving real CLIP ViT-B/32\")"
+                    .into(),
+            );
+        };
         let batcher = BatcherConfig {
             max_batch: self.max_batch.max(1),
             max_delay: self.max_delay,
             queue_size: self.queue_size.max(1),
         };
-        let mut engine = EngineConfig::new(self.model);
+        let mut engine = EngineConfig::new(model);
         engine.quantized = self.quantized;
         engine.ort_lib = self.ort_lib;
         if let Some(t) = self.threads {
@@ -173,7 +184,7 @@ impl Args {
         engine.max_template_bytes = self.max_template_bytes;
         engine.pad_text_to_context = self.pad_text_to_context;
         engine.heads = self.heads;
-        ServerConfig {
+        Ok(ServerConfig {
             head_reload_interval: (!self.head_reload_interval.is_zero())
                 .then_some(self.head_reload_interval),
             listen: self.listen,
@@ -202,35 +213,14 @@ impl Args {
                 idle_timeout: self.idle_timeout,
             },
             engine,
-        }
+        })
     }
 }
 
-fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info,ort=warn".into()),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::stderr().is_terminal())
-        .init();
-    let config = Args::parse().into_config();
-    let runtime = match tokio::runtime::Runtime::new() {
-        Ok(rt) => rt,
-        Err(e) => {
-            eprintln!("reward-server: cannot start the async runtime: {e}");
-            return ExitCode::FAILURE;
-        }
-    };
-    let result = runtime.block_on(reward_server::run(config));
-    // Preprocessing still running for abandoned requests must not hold the exit up.
-    runtime.shutdown_timeout(Duration::from_secs(1));
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("reward-server: {e}");
-            ExitCode::FAILURE
-        }
-    }
+/// What `reward-server` can do besides serving.
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Ask a running server's grpc.health.v1 service whether it is SERVING (exit 0) or not
+    /// (exit 1): the container health check and the Kubernetes exec probe when TLS is on.
+    Health(crate::health::HealthArgs),
 }

@@ -1,0 +1,174 @@
+"""The secure overlay (deploy/k8s-secure): TLS and API keys on, probes over TLS.
+
+The overlay is a JSON patch of the base Deployment, the same RFC 6902 patch kustomize applies;
+the tests apply it with `jsonpatch`, validate the result strictly, check it against the server's
+flags, and run its probe command for real against a server started with the overlay's settings.
+"""
+
+from __future__ import annotations
+
+import copy
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import jsonpatch
+import kubernetes_validate
+import pytest
+import yaml
+from reward_client.testing import LocalServer
+from stack import MODEL, REPO
+from test_manifests import VERSIONS
+
+BASE = REPO / "deploy" / "k8s"
+SECURE = REPO / "deploy" / "k8s-secure"
+MOUNT_ROOT = "/etc/reward-server"
+
+
+def kustomization() -> dict:
+    """The overlay's kustomization.yaml."""
+    return yaml.safe_load((SECURE / "kustomization.yaml").read_text())
+
+
+def base_deployment() -> dict:
+    """The base Deployment."""
+    return yaml.safe_load((BASE / "deployment.yaml").read_text())
+
+
+def secure_deployment() -> dict:
+    """The base Deployment with the overlay's patch applied."""
+    (patch,) = kustomization()["patches"]
+    operations = yaml.safe_load((SECURE / patch["path"]).read_text())
+    return jsonpatch.apply_patch(base_deployment(), operations)
+
+
+def container(deployment: dict) -> dict:
+    """The reward-server container."""
+    return deployment["spec"]["template"]["spec"]["containers"][0]
+
+
+def env(deployment: dict) -> dict[str, str | None]:
+    """The container's environment, name to value."""
+    return {e["name"]: e.get("value") for e in container(deployment)["env"]}
+
+
+def test_the_overlay_patches_the_base_deployment() -> None:
+    k = kustomization()
+    assert k["resources"] == ["../k8s"]
+    (patch,) = k["patches"]
+    base = base_deployment()
+    assert patch["target"] == {"kind": "Deployment", "name": base["metadata"]["name"]}
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_the_patched_deployment_validates_strictly(version: str) -> None:
+    kubernetes_validate.validate(secure_deployment(), version, strict=True)
+
+
+def test_kustomize_renders_what_the_tests_check() -> None:
+    kubectl = shutil.which("kubectl")
+    if kubectl is None:
+        pytest.skip("kubectl is not installed (the patch is still applied with jsonpatch above)")
+    out = subprocess.run(
+        [kubectl, "kustomize", str(SECURE)], capture_output=True, text=True, check=True
+    ).stdout
+    (rendered,) = [d for d in yaml.safe_load_all(out) if d["kind"] == "Deployment"]
+    expected = secure_deployment()
+    # The base's kustomization pins the image tag; everything else is the patch's doing.
+    image = container(rendered)["image"]
+    assert image.startswith(container(expected)["image"] + ":")
+    container(rendered)["image"] = container(expected)["image"]
+    assert rendered["spec"]["template"]["spec"] == expected["spec"]["template"]["spec"]
+
+
+def test_secrets_are_mounted_as_directories_and_the_flags_point_into_them(binary: Path) -> None:
+    deployment = secure_deployment()
+    pod = deployment["spec"]["template"]["spec"]
+    volumes = {v["name"]: v for v in pod["volumes"]}
+    mounts = container(deployment)["volumeMounts"]
+    assert {m["name"] for m in mounts} == set(volumes)
+    for mount in mounts:
+        # subPath mounts never see a rotated Secret.
+        assert "subPath" not in mount and mount["readOnly"] is True
+        assert "secret" in volumes[mount["name"]]
+    # Readable by the image's user through its group, by nobody else.
+    assert pod["securityContext"]["fsGroup"] == pod["securityContext"]["runAsGroup"]
+    assert all(v["secret"]["defaultMode"] == 0o440 for v in volumes.values())
+    values = env(deployment)
+    dirs = [m["mountPath"] for m in mounts]
+    for name in ("REWARD_TLS_CERT", "REWARD_TLS_KEY", "REWARD_API_KEY_FILE"):
+        assert any(str(values[name]).startswith(d + "/") for d in dirs), name
+    help_text = subprocess.run([binary, "--help"], capture_output=True, text=True, check=True).stdout
+    assert set(values) <= set(re.findall(r"\[env: (\w+)=", help_text))
+
+
+def probes(deployment: dict) -> dict[str, list[str]]:
+    """The exec command of each probe."""
+    c = container(deployment)
+    return {p: c[p]["exec"]["command"] for p in ("startupProbe", "readinessProbe", "livenessProbe")}
+
+
+def test_probes_run_the_health_subcommand_within_their_timeouts() -> None:
+    deployment = secure_deployment()
+    c = container(deployment)
+    listen_port = str(env(deployment)["REWARD_LISTEN"]).rsplit(":", 1)[1]
+    for name, command in probes(deployment).items():
+        assert command[:2] == ["reward-server", "health"], name
+        assert command[command.index("--server") + 1] == f"127.0.0.1:{listen_port}", name
+        assert command[command.index("--tls-ca") + 1].startswith(MOUNT_ROOT + "/tls/"), name
+        timeout = float(command[command.index("--timeout") + 1].rstrip("s"))
+        assert timeout < c[name]["timeoutSeconds"], f"{name}: kubelet would kill it first"
+
+
+def openssl(*args: str) -> None:
+    subprocess.run(["openssl", *args], check=True, capture_output=True)
+
+
+def make_certificates(tls: Path, name: str) -> None:
+    """A CA and a server certificate for `name` signed by it, as cert-manager would write them."""
+    tls.mkdir(parents=True)
+    openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
+            "-keyout", str(tls / "ca.key"), "-out", str(tls / "ca.crt"), "-days", "1",
+            "-subj", "/CN=test CA")
+    openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
+            "-keyout", str(tls / "tls.key"), "-out", str(tls / "tls.csr"), "-subj", f"/CN={name}")
+    ext = tls / "ext.cnf"
+    ext.write_text(f"subjectAltName=DNS:{name}\nextendedKeyUsage=serverAuth\n")
+    openssl("x509", "-req", "-in", str(tls / "tls.csr"), "-CA", str(tls / "ca.crt"),
+            "-CAkey", str(tls / "ca.key"), "-CAcreateserial", "-out", str(tls / "tls.crt"),
+            "-days", "1", "-extfile", str(ext))
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")
+def test_the_probe_command_passes_against_a_server_with_the_overlays_settings(
+    binary: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The Secrets' files, where the pod would have them (under tmp_path instead of /etc).
+    root = tmp_path / "etc"
+    deployment = secure_deployment()
+    command = probes(deployment)["readinessProbe"]
+    make_certificates(root / "tls", command[command.index("--tls-server-name") + 1])
+    (root / "api-keys").mkdir()
+    (root / "api-keys" / "keys").write_text("# training fleet\nk-1234567890\n")
+    values = env(deployment)
+    for name in ("REWARD_TLS_CERT", "REWARD_TLS_KEY", "REWARD_API_KEY_FILE"):
+        monkeypatch.setenv(name, str(values[name]).replace(MOUNT_ROOT, str(root)))
+    with LocalServer(binary, MODEL, ["--threads", "1"]).start() as server:
+        port = server.address.rsplit(":", 1)[1]
+
+        def probe(cmd: list[str]) -> subprocess.CompletedProcess[str]:
+            cmd = [a.replace(MOUNT_ROOT, str(root)) for a in cmd]
+            cmd[cmd.index("--server") + 1] = f"127.0.0.1:{port}"
+            return subprocess.run([str(binary), *cmd[1:]], capture_output=True, text=True)
+
+        for name, cmd in probes(deployment).items():
+            result = probe(cmd)
+            assert result.returncode == 0 and result.stdout.strip() == "SERVING", (
+                name, result.stdout, result.stderr)
+        # A probe that does not check the certificate's name fails: the name is what the
+        # overlay's comment tells the certificate to carry.
+        wrong = copy.copy(command)
+        wrong[wrong.index("--tls-server-name") + 1] = "someone-else"
+        result = probe(wrong)
+        assert result.returncode == 1 and "certificate" in result.stderr.lower(), result.stderr
