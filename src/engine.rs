@@ -9,7 +9,7 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use crate::batcher::{Batcher, BatcherConfig};
+use crate::batcher::{BatchModel, Batcher, BatcherConfig};
 use crate::decode_pool::DecodePool;
 use crate::error::{ServiceError, StartupError};
 use crate::head_registry::{Heads, LoadedHead};
@@ -20,13 +20,10 @@ use crate::templates::Templates;
 use crate::text_cache::TextCache;
 use crate::tokenize::ClipTokenizer;
 use crate::tower::{SessionOptions, TextTower, VisionTower};
-use crate::trajectory::{distinct_indices, features, sample_indices};
-
-/// Longest text accepted, in bytes (CLIP sees at most 77 tokens of it anyway).
-pub const MAX_TEXT_BYTES: usize = 16 * 1024;
-
-/// Most frames a request may ask to sample from one trajectory.
-pub const MAX_SAMPLED_FRAMES: usize = 1024;
+#[cfg(doc)]
+use crate::trajectory::sample_indices;
+use crate::trajectory::{FramePlan, features};
+use crate::validate::{Limits, Scale, ValidEmbed, ValidSimilarity, ValidTrajectories};
 
 /// Everything needed to load an engine.
 #[derive(Debug, Clone)]
@@ -120,23 +117,6 @@ pub struct EngineInfo {
     pub max_template_bytes: usize,
 }
 
-/// A similarity query in domain terms (the `Similarity` RPC after validation of its fields).
-#[derive(Debug, Clone)]
-pub struct SimilarityQuery {
-    /// The frames to score.
-    pub images: Vec<ImageData>,
-    /// The goal text.
-    pub text: String,
-    /// How the goal text becomes prompts.
-    pub templates: Templates,
-    /// Similarity mapped to reward -1.
-    pub low: f32,
-    /// Similarity mapped to reward 0.
-    pub high: f32,
-    /// VLM-RM baseline text and projection strength.
-    pub baseline: Option<(String, f32)>,
-}
-
 /// Similarities and rewards, one per image.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SimilarityResult {
@@ -144,17 +124,6 @@ pub struct SimilarityResult {
     pub similarities: Vec<f32>,
     /// Scaled similarity, or the goal-baseline reward when a baseline was given.
     pub rewards: Vec<f32>,
-}
-
-/// A trajectory-scoring query (the `ScoreTrajectory` RPC after conversion of its fields).
-#[derive(Debug, Clone)]
-pub struct TrajectoryQuery {
-    /// Each trajectory's frames, in time order, and its instruction.
-    pub trajectories: Vec<(Vec<ImageData>, String)>,
-    /// The head's name; empty picks the only head.
-    pub head: String,
-    /// Frames sampled per trajectory; `None` uses the head's own number.
-    pub num_frames: Option<usize>,
 }
 
 /// Trajectory rewards, one per trajectory.
@@ -169,6 +138,7 @@ pub struct TrajectoryScores {
 /// The loaded model behind its batchers.
 pub struct Engine {
     info: EngineInfo,
+    limits: Limits,
     decoder: DecodePool,
     tokenizer: Arc<ClipTokenizer>,
     vision: Batcher<Vec<f32>>,
@@ -186,7 +156,6 @@ impl Engine {
             &model.tokenizer,
             model.context_length,
         )?);
-        let preprocessor = Preprocessor::new(model.image.clone(), config.max_pixels_per_image);
         let threads = config.session;
         let mut vision =
             VisionTower::load(&env, &model.vision_onnx, threads, model.image.crop_size)?;
@@ -199,7 +168,6 @@ impl Engine {
         )?;
 
         // A first run of each tower proves the graphs work and measures the embedding size.
-        use crate::batcher::BatchModel;
         let probe = |r: Result<Vec<Vec<f32>>, String>, path: &std::path::Path| {
             r.map_err(|e| StartupError::malformed(path, format!("test run failed: {e}")))
                 .map(|rows| rows[0].len())
@@ -244,11 +212,41 @@ impl Engine {
         }
         let fingerprint = model.fingerprint()?;
         let heads = Heads::load(&config.heads, &fingerprint, image_dim)?;
+        Self::assemble(
+            config,
+            model,
+            fingerprint,
+            image_dim,
+            tokenizer,
+            vision,
+            text,
+            heads,
+        )
+    }
+
+    /// An engine over any two tower models: what [`Engine::load`] does once the ONNX sessions
+    /// run, and what unit tests do with fake towers (no ONNX Runtime needed).
+    #[allow(clippy::too_many_arguments)]
+    pub fn assemble<V, T>(
+        config: &EngineConfig,
+        model: ModelDir,
+        fingerprint: String,
+        embedding_dim: usize,
+        tokenizer: Arc<ClipTokenizer>,
+        vision: V,
+        text: T,
+        heads: Heads,
+    ) -> Result<Self, StartupError>
+    where
+        V: BatchModel<Input = Vec<f32>>,
+        T: BatchModel<Input = Vec<i64>>,
+    {
         let spawn_failed =
             |e: std::io::Error| StartupError::Serve(format!("cannot start batcher thread: {e}"));
+        let preprocessor = Preprocessor::new(model.image.clone(), config.max_pixels_per_image);
         let info = EngineInfo {
             model,
-            embedding_dim: image_dim,
+            embedding_dim,
             fingerprint,
             vision: config.vision,
             text: config.text,
@@ -261,6 +259,7 @@ impl Engine {
         Ok(Self {
             vision: Batcher::spawn("vision", vision, config.vision).map_err(spawn_failed)?,
             text: Batcher::spawn("text", text, config.text).map_err(spawn_failed)?,
+            limits: Limits::of(&info),
             info,
             decoder: DecodePool::new(preprocessor, config.max_decode_bytes, config.decode_threads),
             tokenizer,
@@ -274,98 +273,34 @@ impl Engine {
         &self.info
     }
 
-    /// The tokenizer in use.
-    pub fn tokenizer(&self) -> &ClipTokenizer {
-        &self.tokenizer
+    /// The per-request limits requests are validated against ([`crate::validate`]).
+    pub fn limits(&self) -> &Limits {
+        &self.limits
     }
 
-    /// Checks the image count of a request before anything is read or queued.
-    pub fn check_image_count(
+    /// Normalised embeddings of a checked Embed request's images and texts, in order.
+    pub async fn embed(
         &self,
-        field: &str,
-        count: usize,
-        allow_empty: bool,
-    ) -> Result<(), ServiceError> {
-        if count == 0 && !allow_empty {
-            return Err(ServiceError::invalid(format!(
-                "{field} is empty: send at least one image"
-            )));
-        }
-        if count > self.info.max_images_per_request {
-            return Err(ServiceError::invalid(format!(
-                "{field} has {count} items, more than the limit of {} per request (--max-images-per-request)",
-                self.info.max_images_per_request
-            )));
-        }
-        Ok(())
+        request: ValidEmbed,
+    ) -> Result<(Vec<Vec<f32>>, Vec<Arc<[f32]>>), ServiceError> {
+        tokio::try_join!(
+            self.embed_images(request.images),
+            self.embed_prompts(&request.texts)
+        )
     }
 
-    /// Normalised embeddings of `images`, in order.
-    pub async fn embed_images(
-        &self,
-        images: Vec<ImageData>,
-    ) -> Result<Vec<Vec<f32>>, ServiceError> {
-        self.check_image_count("images", images.len(), true)?;
+    /// Normalised embeddings of `images` (checked by [`crate::validate`]), in order.
+    async fn embed_images(&self, images: Vec<ImageData>) -> Result<Vec<Vec<f32>>, ServiceError> {
         self.decoder
             .embed(&self.vision, images, |i| format!("images[{i}]"))
             .await
-    }
-
-    /// Checks one text field: present, UTF-8 (guaranteed by the type), not too long.
-    pub fn check_text(field: &str, text: &str) -> Result<(), ServiceError> {
-        if text.trim().is_empty() {
-            return Err(ServiceError::invalid(format!("{field} is empty")));
-        }
-        if text.len() > MAX_TEXT_BYTES {
-            return Err(ServiceError::invalid(format!(
-                "{field} is {} bytes, more than the limit of {MAX_TEXT_BYTES}",
-                text.len()
-            )));
-        }
-        Ok(())
-    }
-
-    /// Checks the texts of an Embed request: their number, and each one.
-    pub fn check_texts(&self, texts: &[String]) -> Result<(), ServiceError> {
-        let limit = self.info.max_texts_per_request;
-        if texts.len() > limit {
-            return Err(ServiceError::invalid(format!(
-                "texts has {} items, more than the limit of {limit} per request (--max-texts-per-request)",
-                texts.len()
-            )));
-        }
-        for (i, t) in texts.iter().enumerate() {
-            Self::check_text(&format!("texts[{i}]"), t)?;
-        }
-        Ok(())
-    }
-
-    /// Checks a custom template list against the template limits.
-    pub fn check_templates(&self, templates: &Templates) -> Result<(), ServiceError> {
-        let Templates::Custom(list) = templates else {
-            return Ok(());
-        };
-        let (count, bytes) = (self.info.max_templates, self.info.max_template_bytes);
-        if list.len() > count {
-            return Err(ServiceError::invalid(format!(
-                "custom_templates has {} items, more than the limit of {count} (--max-templates)",
-                list.len()
-            )));
-        }
-        if let Some((i, t)) = list.iter().enumerate().find(|(_, t)| t.len() > bytes) {
-            return Err(ServiceError::invalid(format!(
-                "custom_templates[{i}] is {} bytes, more than the limit of {bytes} (--max-template-bytes)",
-                t.len()
-            )));
-        }
-        Ok(())
     }
 
     /// Normalised embeddings of `prompts` used verbatim, in order; cached prompts skip the model.
     ///
     /// Each distinct missing prompt is tokenized (on the blocking pool, after its text-queue
     /// slot is reserved) and run once.
-    pub async fn embed_prompts(&self, prompts: &[String]) -> Result<Vec<Arc<[f32]>>, ServiceError> {
+    async fn embed_prompts(&self, prompts: &[String]) -> Result<Vec<Arc<[f32]>>, ServiceError> {
         let mut out: Vec<Option<Arc<[f32]>>> = Vec::with_capacity(prompts.len());
         let mut missing: Vec<String> = Vec::new();
         let mut slot_of: HashMap<&str, usize> = HashMap::new();
@@ -420,72 +355,87 @@ impl Engine {
             .collect())
     }
 
-    /// The embedding of `text` under `templates`: one prompt, or the normalised mean of several.
-    pub async fn text_embedding(
+    /// The embeddings of `texts` under `templates`: one prompt each, or the normalised mean of
+    /// several. Texts go to the text tower in groups whose prompts fit its queue, so many
+    /// distinct goals under the 80 templates still fit; repeated prompts are embedded once.
+    async fn text_embeddings(
         &self,
-        text: &str,
+        texts: &[&str],
         templates: &Templates,
-    ) -> Result<Vec<f32>, ServiceError> {
-        let prompts = templates.prompts(text);
-        let rows = self.embed_prompts(&prompts).await?;
-        Ok(ensemble(rows.iter().map(|r| &r[..])).expect("templates give at least one prompt"))
+    ) -> Result<Vec<Vec<f32>>, ServiceError> {
+        let per_text = templates.prompts("").len();
+        let group = (self.info.text.queue_size / per_text.max(1)).max(1);
+        let mut out = Vec::with_capacity(texts.len());
+        for chunk in texts.chunks(group) {
+            let prompts: Vec<String> = chunk.iter().flat_map(|t| templates.prompts(t)).collect();
+            let rows = self.embed_prompts(&prompts).await?;
+            out.extend(rows.chunks(per_text).map(|rows| {
+                ensemble(rows.iter().map(|r| &r[..])).expect("templates give at least one prompt")
+            }));
+        }
+        Ok(out)
     }
 
-    /// Checks a similarity query's own fields (texts, scaling, baseline) before any work.
-    pub fn check_similarity(&self, q: &SimilarityQuery) -> Result<(), ServiceError> {
-        Self::check_text("text", &q.text)?;
-        if !(q.low.is_finite() && q.high.is_finite() && q.high > q.low) {
-            return Err(ServiceError::invalid(format!(
-                "low ({}) must be below high ({}) and both finite",
-                q.low, q.high
-            )));
-        }
-        if !(1.0 / (q.high - q.low)).is_finite() {
-            return Err(ServiceError::invalid(format!(
-                "low ({}) and high ({}) are too close: 1 / (high - low) overflows f32",
-                q.low, q.high
-            )));
-        }
-        if let Some((baseline, alpha)) = &q.baseline {
-            Self::check_text("baseline", baseline)?;
-            if !(0.0..=1.0).contains(alpha) {
-                return Err(ServiceError::invalid(format!(
-                    "alpha ({alpha}) must be in [0, 1]"
-                )));
-            }
-        }
-        self.check_templates(&q.templates)?;
-        self.check_image_count("images", q.images.len(), false)
-    }
-
-    /// Cosine similarities and rewards of each image against the query's text.
-    pub async fn similarity(&self, q: SimilarityQuery) -> Result<SimilarityResult, ServiceError> {
-        self.check_similarity(&q)?;
+    /// Cosine similarities and rewards of each image against its goal.
+    pub async fn similarity(&self, q: ValidSimilarity) -> Result<SimilarityResult, ServiceError> {
+        let ValidSimilarity {
+            images,
+            goal,
+            templates,
+            scale,
+            baseline,
+            ..
+        } = q;
+        // Each distinct goal is embedded once; image i reads goal goal_of[i].
+        let mut goals: Vec<&str> = Vec::new();
+        let mut position: HashMap<&str, usize> = HashMap::new();
+        let goal_of: Vec<usize> = (0..images.len())
+            .map(|i| {
+                let goal = goal.of(i);
+                *position.entry(goal).or_insert_with(|| {
+                    goals.push(goal);
+                    goals.len() - 1
+                })
+            })
+            .collect();
         let texts = async {
-            let goal = self.text_embedding(&q.text, &q.templates).await?;
-            let baseline = match &q.baseline {
-                Some((b, alpha)) => Some((self.text_embedding(b, &q.templates).await?, *alpha)),
-                None => None,
-            };
-            Ok::<_, ServiceError>((goal, baseline))
+            let mut texts = goals.clone();
+            texts.extend(baseline.as_ref().map(|b| b.text.as_str()));
+            let mut rows = self.text_embeddings(&texts, &templates).await?;
+            let baseline = baseline
+                .as_ref()
+                .map(|b| (rows.pop().expect("baseline row"), b.alpha));
+            Ok::<_, ServiceError>((rows, baseline))
         };
-        let (images, (goal, baseline)) = tokio::try_join!(self.embed_images(q.images), texts)?;
-        let similarities: Vec<f32> = images.iter().map(|x| dot(x, &goal)).collect();
+        let (images, (goals, baseline)) = tokio::try_join!(self.embed_images(images), texts)?;
+        let similarities: Vec<f32> = images
+            .iter()
+            .zip(&goal_of)
+            .map(|(x, &g)| dot(x, &goals[g]))
+            .collect();
+        let Scale { low, high } = scale;
         let rewards: Vec<f32> = match baseline {
             Some((b, alpha)) => {
-                let gb = GoalBaseline::new(&goal, &b, alpha);
-                images.iter().map(|x| gb.reward(x)).collect()
+                let per_goal: Vec<GoalBaseline> = goals
+                    .iter()
+                    .map(|g| GoalBaseline::new(g, &b, alpha))
+                    .collect();
+                images
+                    .iter()
+                    .zip(&goal_of)
+                    .map(|(x, &g)| per_goal[g].reward(x))
+                    .collect()
             }
             None => similarities
                 .iter()
-                .map(|&s| scaled_reward(s, q.low, q.high))
+                .map(|&s| scaled_reward(s, low, high))
                 .collect(),
         };
         // No inf or NaN ever leaves the server: a scale too narrow for f32 is the caller's.
         if let Some(i) = rewards.iter().position(|r| !r.is_finite()) {
             return Err(ServiceError::invalid(format!(
-                "low ({}) and high ({}) are too close: the reward of images[{i}] is {} in f32",
-                q.low, q.high, rewards[i]
+                "low ({low}) and high ({high}) are too close: the reward of images[{i}] is {} in f32",
+                rewards[i]
             )));
         }
         Ok(SimilarityResult {
@@ -501,73 +451,43 @@ impl Engine {
 
     /// Rewards of whole trajectories from a reward head (the RoboReward recipe).
     ///
-    /// Each trajectory's frames are sampled with [`sample_indices`]; only the sampled frames are
-    /// decoded, and those of every trajectory go to the vision batcher together. Instructions are
-    /// embedded verbatim (cached). [`features`] builds the head's input, as in training.
+    /// Each trajectory's frames are sampled with [`sample_indices`] (the [`FramePlan`]); only
+    /// the sampled frames are decoded, and those of every trajectory go to the vision batcher
+    /// together. Instructions are embedded verbatim (cached). [`features`] builds the head's
+    /// input, as in training.
     pub async fn score_trajectories(
         &self,
-        q: TrajectoryQuery,
+        q: ValidTrajectories,
     ) -> Result<TrajectoryScores, ServiceError> {
-        if q.trajectories.is_empty() {
-            return Err(ServiceError::invalid(
-                "trajectories is empty: send at least one trajectory",
-            ));
-        }
-        if let Some(n) = q.num_frames.filter(|&n| n > MAX_SAMPLED_FRAMES) {
-            return Err(ServiceError::invalid(format!(
-                "num_frames is {n}, more than the limit of {MAX_SAMPLED_FRAMES}"
-            )));
-        }
         let (_, loaded) = self.heads.get(&q.head)?;
-        let n = q.num_frames.unwrap_or(loaded.head.meta.num_frames);
-        // Which frames each trajectory contributes, in sampled order (repeats included), as
-        // positions into one list of distinct frames to embed.
-        let mut images = Vec::new();
-        let mut names = Vec::new();
-        let mut picks: Vec<Vec<usize>> = Vec::with_capacity(q.trajectories.len());
-        let mut instructions = Vec::with_capacity(q.trajectories.len());
-        for (t, (frames, instruction)) in q.trajectories.into_iter().enumerate() {
-            if frames.is_empty() {
-                return Err(ServiceError::invalid(format!(
-                    "trajectories[{t}].frames is empty: send at least one frame"
-                )));
-            }
-            Self::check_text(&format!("trajectories[{t}].instruction"), &instruction)?;
-            let sampled = sample_indices(frames.len(), n);
-            let distinct = distinct_indices(frames.len(), n);
-            let mut frames: Vec<Option<ImageData>> = frames.into_iter().map(Some).collect();
-            let base = images.len();
-            for &f in &distinct {
-                let image = frames[f].take().expect("distinct indices");
-                images.push(image);
-                names.push(format!("trajectories[{t}].frames[{f}]"));
-            }
-            picks.push(
-                sampled
-                    .iter()
-                    .map(|f| base + distinct.binary_search(f).expect("sampled frame"))
-                    .collect(),
-            );
-            instructions.push(instruction);
-        }
-        if images.len() > self.info.max_images_per_request {
+        let n = q.frames.resolve(loaded.head.meta.num_frames);
+        let plan = FramePlan::new(q.trajectories.iter().map(|t| t.frames.len()), n);
+        if plan.frames.len() > self.info.max_images_per_request {
             return Err(ServiceError::invalid(format!(
                 "the trajectories' sampled frames number {}, more than the limit of {} images per request; send fewer trajectories per request",
-                images.len(),
+                plan.frames.len(),
                 self.info.max_images_per_request
             )));
         }
+        let mut instructions = Vec::with_capacity(q.trajectories.len());
+        let mut frames: Vec<Vec<Option<ImageData>>> = Vec::with_capacity(q.trajectories.len());
+        for t in q.trajectories {
+            instructions.push(t.instruction);
+            frames.push(t.frames.into_iter().map(Some).collect());
+        }
+        let images: Vec<ImageData> = plan
+            .frames
+            .iter()
+            .map(|&(t, f)| frames[t][f].take().expect("each frame planned once"))
+            .collect();
         let (rows, texts) = tokio::try_join!(
-            self.decoder
-                .embed(&self.vision, images, |i| names[i].clone()),
+            self.decoder.embed(&self.vision, images, |i| {
+                let (t, f) = plan.frames[i];
+                format!("trajectories[{t}].frames[{f}]")
+            }),
             self.embed_prompts(&instructions)
         )?;
-        Ok(score_with(&loaded, &rows, &picks, &texts))
-    }
-
-    /// Jobs waiting in the vision and text queues.
-    pub fn queue_depths(&self) -> (usize, usize) {
-        (self.vision.queue_depth(), self.text.queue_depth())
+        Ok(score_with(&loaded, &rows, &plan.picks, &texts))
     }
 }
 
@@ -593,5 +513,202 @@ fn score_with(
             .map(|&r| head.head.denormalize(r))
             .collect(),
         normalized,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! The engine driven by fake towers: its bookkeeping (goals per image, sampled frames, the
+    //! order rows come back in) checked without ONNX Runtime, on tiny-clip's real files.
+    use std::sync::Mutex;
+
+    use super::*;
+    use crate::proto::{self, EmbedRequest, ScoreTrajectoryRequest, SimilarityRequest};
+    use crate::validate;
+
+    const DIM: usize = 32;
+
+    /// A vision tower whose row is the means of 32 slices of the image tensor.
+    struct MeanVision;
+
+    impl BatchModel for MeanVision {
+        type Input = Vec<f32>;
+        fn run(&mut self, inputs: &[Vec<f32>]) -> Result<Vec<Vec<f32>>, String> {
+            Ok(inputs
+                .iter()
+                .map(|x| {
+                    x.chunks(x.len().div_ceil(DIM))
+                        .map(|c| c.iter().sum::<f32>() / c.len() as f32 + 0.1)
+                        .collect()
+                })
+                .collect())
+        }
+    }
+
+    /// A text tower whose row hashes the tokens; records each batch's size.
+    struct HashText(Arc<Mutex<Vec<usize>>>);
+
+    impl BatchModel for HashText {
+        type Input = Vec<i64>;
+        fn run(&mut self, inputs: &[Vec<i64>]) -> Result<Vec<Vec<f32>>, String> {
+            self.0.lock().unwrap().push(inputs.len());
+            Ok(inputs
+                .iter()
+                .map(|ids| {
+                    (0..DIM as i64)
+                        .map(|k| ids.iter().map(|t| (t * (k + 3)) % 101).sum::<i64>() as f32 - 50.0)
+                        .collect()
+                })
+                .collect())
+        }
+    }
+
+    fn engine(text_queue: usize) -> (Engine, Arc<Mutex<Vec<usize>>>) {
+        let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/tiny-clip");
+        let mut config = EngineConfig::new(&root);
+        config.text.queue_size = text_queue;
+        let model = ModelDir::open(&root, false).unwrap();
+        let fingerprint = model.fingerprint().unwrap();
+        let head = root.join("heads/synth/head.safetensors");
+        let heads = Heads::load(&[("synth".into(), head)], &fingerprint, DIM).unwrap();
+        let tokenizer = ClipTokenizer::from_file(&model.tokenizer, model.context_length).unwrap();
+        let batches = Arc::new(Mutex::new(Vec::new()));
+        let engine = Engine::assemble(
+            &config,
+            model,
+            fingerprint,
+            DIM,
+            Arc::new(tokenizer),
+            MeanVision,
+            HashText(batches.clone()),
+            heads,
+        )
+        .unwrap();
+        (engine, batches)
+    }
+
+    fn frame(seed: u8) -> proto::Image {
+        proto::Image {
+            data: Some(proto::image::Data::Raw(proto::RawImage {
+                width: 8,
+                height: 6,
+                rgb: (0..8 * 6 * 3)
+                    .map(|i| (i as u8).wrapping_mul(seed))
+                    .collect(),
+            })),
+        }
+    }
+
+    async fn similarities(engine: &Engine, request: SimilarityRequest) -> Vec<f32> {
+        let q = validate::similarity(request, engine.limits()).unwrap();
+        engine.similarity(q).await.unwrap().similarities
+    }
+
+    #[tokio::test]
+    async fn per_image_goals_score_as_one_request_per_goal_would() {
+        let (engine, _) = engine(1024);
+        let goals = ["a red snake", "a blue octopus", "a red snake"];
+        let images: Vec<_> = (1..=3).map(frame).collect();
+        let together = similarities(
+            &engine,
+            SimilarityRequest {
+                images: images.clone(),
+                texts: goals.map(String::from).to_vec(),
+                ..Default::default()
+            },
+        )
+        .await;
+        for (i, goal) in goals.iter().enumerate() {
+            let alone = similarities(
+                &engine,
+                SimilarityRequest {
+                    images: vec![images[i].clone()],
+                    text: goal.to_string(),
+                    ..Default::default()
+                },
+            )
+            .await;
+            assert_eq!(together[i], alone[0], "image {i}");
+        }
+        assert_ne!(together[0], together[1]);
+    }
+
+    #[tokio::test]
+    async fn many_ensembled_goals_go_in_groups_that_fit_the_text_queue() {
+        // 160 slots hold two goals' 80 prompts at a time; five goals need three groups.
+        let (engine, batches) = engine(160);
+        let goals: Vec<String> = (0..5).map(|i| format!("goal number {i}")).collect();
+        let request = SimilarityRequest {
+            images: (1..=5).map(frame).collect(),
+            texts: goals.clone(),
+            templates: proto::TemplateSet::Imagenet80 as i32,
+            ..Default::default()
+        };
+        let together = similarities(&engine, request).await;
+        let ran: usize = batches.lock().unwrap().iter().sum();
+        assert_eq!(ran, 5 * 80, "every prompt once");
+        assert!(batches.lock().unwrap().iter().all(|&b| b <= 160));
+        // The same as one goal per request (now all cached).
+        for (i, goal) in goals.iter().enumerate() {
+            let alone = similarities(
+                &engine,
+                SimilarityRequest {
+                    images: vec![frame(i as u8 + 1)],
+                    text: goal.clone(),
+                    templates: proto::TemplateSet::Imagenet80 as i32,
+                    ..Default::default()
+                },
+            )
+            .await;
+            assert!((together[i] - alone[0]).abs() < 1e-6, "goal {i}");
+        }
+        assert_eq!(batches.lock().unwrap().iter().sum::<usize>(), 5 * 80);
+    }
+
+    #[tokio::test]
+    async fn trajectory_scores_read_each_trajectorys_sampled_frames() {
+        let (engine, _) = engine(1024);
+        // Lengths 3 (frames repeat at N = 8) and 12 (frames skipped).
+        let lengths = [3usize, 12];
+        let trajectories: Vec<proto::Trajectory> = lengths
+            .iter()
+            .enumerate()
+            .map(|(t, &n)| proto::Trajectory {
+                frames: (0..n).map(|f| frame((t * 20 + f + 1) as u8)).collect(),
+                instruction: format!("task {t}"),
+            })
+            .collect();
+        let q = validate::score_trajectory(ScoreTrajectoryRequest {
+            trajectories: trajectories.clone(),
+            head: String::new(),
+            num_frames: None,
+        })
+        .unwrap();
+        let scores = engine.score_trajectories(q).await.unwrap();
+
+        // By hand: embed every frame and the instruction, sample, pool, run the head.
+        let (_, loaded) = engine.heads().get("synth").unwrap();
+        for (t, traj) in trajectories.into_iter().enumerate() {
+            let v = validate::embed(
+                EmbedRequest {
+                    images: traj.frames,
+                    texts: vec![traj.instruction],
+                },
+                engine.limits(),
+            )
+            .unwrap();
+            let (rows, text) = engine.embed(v).await.unwrap();
+            let sampled = crate::trajectory::sample_indices(lengths[t], 8);
+            let z = features(sampled.iter().map(|&f| &rows[f][..]), &text[0]).unwrap();
+            let expected = loaded.head.forward(&z);
+            assert!(
+                (scores.normalized[t] - expected).abs() < 1e-5,
+                "trajectory {t}"
+            );
+            assert_eq!(
+                scores.rewards[t],
+                loaded.head.denormalize(scores.normalized[t])
+            );
+        }
     }
 }

@@ -9,7 +9,8 @@
 //! - [`server`] wires it all and owns shutdown; [`connection`] accepts sockets and puts
 //!   deadlines on them; [`tls`] serves TLS with reloadable certificates;
 //!   [`requests`] accounts for every request (admission, deadlines, status metrics) and
-//!   [`auth`] checks API keys; [`service`] turns proto messages into engine calls;
+//!   [`auth`] checks API keys; [`service`] turns proto messages into engine calls after
+//!   [`validate`] has checked each request once;
 //!   [`codec`] explains undecodable messages; [`error`] maps failures to gRPC codes.
 //! - [`engine`] is the request pipeline; [`decode_pool`] preprocesses images under the memory
 //!   budget; [`preprocess`] and [`resize`] are OpenAI's image transform; [`tokenize`] and
@@ -19,6 +20,8 @@
 //! - [`similarity`] is the CLIP Snake reward math; [`trajectory`], [`head`] and
 //!   [`head_registry`] are the RoboReward recipe (shared with the `reward-train` crate, with
 //!   [`f32_tensors`] and [`atomic`] for its files); [`metrics`] serves Prometheus.
+//! - [`client`] is the other side: how the Rust client tools (`reward-server health`,
+//!   `snake-ppo`, `reward-head`) dial a server, with TLS and API keys.
 
 #![warn(missing_docs)]
 
@@ -49,6 +52,7 @@ pub mod tls;
 pub mod tokenize;
 pub mod tower;
 pub mod trajectory;
+pub mod validate;
 
 /// Generated gRPC types and stubs of `proto/reward/v1/reward.proto`.
 #[allow(missing_docs)]

@@ -101,10 +101,44 @@ fn describe() {
         "reward_accept_errors_total",
         "connections that could not be accepted (e.g. out of file descriptors)"
     );
+    describe_counter!(
+        "reward_connections_closed_total",
+        "connections the server closed by reason (handshake: no HTTP/2 preface or TLS handshake in time; idle: no request within --idle-timeout)"
+    );
+    describe_counter!(
+        "reward_tls_handshake_failures_total",
+        "TLS handshakes that failed (bad certificate, wrong protocol, plaintext on the TLS port)"
+    );
+    describe_counter!(
+        "reward_tls_reloads_total",
+        "changed TLS certificate files swapped in (ok) or refused (error)"
+    );
+    describe_counter!(
+        "reward_api_key_reloads_total",
+        "changed API-key files swapped in (ok) or refused (error)"
+    );
+    describe_counter!(
+        "reward_auth_refused_total",
+        "RPCs refused UNAUTHENTICATED by reason (missing or invalid key)"
+    );
     // Exported from the start, so dashboards see 0 rather than no data.
     metrics::gauge!("reward_text_cache_bytes").set(0.0);
     metrics::counter!("reward_accept_errors_total").increment(0);
+    for reason in ["handshake", "idle"] {
+        metrics::counter!("reward_connections_closed_total", "reason" => reason).increment(0);
+    }
+    // The security series too, TLS and keys on or not: one dashboard for every deployment.
+    metrics::counter!("reward_tls_handshake_failures_total").increment(0);
+    for result in ["ok", "error"] {
+        metrics::counter!("reward_tls_reloads_total", "result" => result).increment(0);
+        metrics::counter!("reward_api_key_reloads_total", "result" => result).increment(0);
+    }
+    for reason in ["missing", "invalid"] {
+        metrics::counter!("reward_auth_refused_total", "reason" => reason).increment(0);
+    }
 }
+
+
 
 /// Drains the recorder's histogram samples into their buckets every 5 s, forever.
 ///

@@ -1,8 +1,8 @@
 //! The gRPC layer: proto messages in, engine calls, proto messages out.
 //!
-//! It knows nothing of ONNX. It converts and validates fields, calls the [`Engine`], maps
-//! [`ServiceError`] to a status, and logs each request inside a tracing span (counts and
-//! latencies are recorded by [`crate::requests`]).
+//! It knows nothing of ONNX. Each RPC checks its request once ([`crate::validate`]), calls the
+//! [`Engine`] with the checked value, maps [`ServiceError`] to a status, and logs each request
+//! inside a tracing span (counts and latencies are recorded by [`crate::requests`]).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -10,16 +10,14 @@ use std::time::Instant;
 use tonic::{Request, Response, Status};
 use tracing::Instrument;
 
-use crate::engine::{Engine, SimilarityQuery, TrajectoryQuery};
+use crate::engine::Engine;
 use crate::error::ServiceError;
-use crate::preprocess::ImageData;
 use crate::proto::{
     self, EmbedRequest, EmbedResponse, Embedding, HeadInfo, InfoRequest, InfoResponse,
     ScoreTrajectoryRequest, ScoreTrajectoryResponse, SimilarityRequest, SimilarityResponse,
-    TemplateSet, TowerInfo, image::Data,
+    TowerInfo,
 };
-use crate::similarity::{DEFAULT_HIGH, DEFAULT_LOW};
-use crate::templates::Templates;
+use crate::validate;
 
 /// The `reward.v1.RewardService` implementation over an engine.
 #[derive(Clone)]
@@ -32,46 +30,6 @@ impl RewardApi {
     pub fn new(engine: Arc<Engine>) -> Self {
         Self { engine }
     }
-}
-
-/// Converts proto images, naming the first one that carries no data.
-pub fn images_from_proto(images: Vec<proto::Image>) -> Result<Vec<ImageData>, ServiceError> {
-    images_named(images, "images")
-}
-
-/// Converts proto images of the list called `field` in error messages.
-fn images_named(images: Vec<proto::Image>, field: &str) -> Result<Vec<ImageData>, ServiceError> {
-    images
-        .into_iter()
-        .enumerate()
-        .map(|(i, image)| match image.data {
-            Some(Data::Encoded(bytes)) => Ok(ImageData::Encoded(bytes)),
-            Some(Data::Raw(raw)) => Ok(ImageData::Raw {
-                width: raw.width,
-                height: raw.height,
-                rgb: raw.rgb,
-            }),
-            None => Err(ServiceError::invalid(format!(
-                "{field}[{i}] has no data: set `encoded` (PNG/JPEG bytes) or `raw` (RGB pixels)"
-            ))),
-        })
-        .collect()
-}
-
-fn templates_from_proto(set: i32, custom: Vec<String>) -> Result<Templates, ServiceError> {
-    let set = TemplateSet::try_from(set)
-        .map_err(|_| ServiceError::invalid(format!("templates has unknown value {set}")))?;
-    if set != TemplateSet::Custom && !custom.is_empty() {
-        return Err(ServiceError::invalid(
-            "custom_templates is set but templates is not TEMPLATE_SET_CUSTOM",
-        ));
-    }
-    Ok(match set {
-        TemplateSet::None => Templates::None,
-        TemplateSet::Photo => Templates::Photo,
-        TemplateSet::Imagenet80 => Templates::ImageNet80,
-        TemplateSet::Custom => Templates::custom(custom)?,
-    })
 }
 
 fn embedding(values: impl Into<Vec<f32>>) -> Embedding {
@@ -108,19 +66,8 @@ impl proto::reward_service_server::RewardService for RewardApi {
         let req = request.into_inner();
         let span = tracing::info_span!("embed", images = req.images.len(), texts = req.texts.len());
         observe("Embed", span, async {
-            if req.images.is_empty() && req.texts.is_empty() {
-                return Err(ServiceError::invalid(
-                    "request is empty: send images, texts or both",
-                ));
-            }
-            self.engine.check_texts(&req.texts)?;
-            self.engine
-                .check_image_count("images", req.images.len(), true)?;
-            let images = images_from_proto(req.images)?;
-            let (images, texts) = tokio::try_join!(
-                self.engine.embed_images(images),
-                self.engine.embed_prompts(&req.texts)
-            )?;
+            let request = validate::embed(req, self.engine.limits())?;
+            let (images, texts) = self.engine.embed(request).await?;
             Ok(EmbedResponse {
                 images: images.into_iter().map(embedding).collect(),
                 texts: texts.iter().map(|t| embedding(t.to_vec())).collect(),
@@ -137,22 +84,11 @@ impl proto::reward_service_server::RewardService for RewardApi {
         let span = tracing::info_span!(
             "similarity",
             images = req.images.len(),
-            templates = req.templates
+            templates = req.templates,
+            texts = req.texts.len()
         );
         observe("Similarity", span, async {
-            let templates = templates_from_proto(req.templates, req.custom_templates)?;
-            let baseline = (!req.baseline.is_empty()).then_some((req.baseline, req.alpha));
-            if baseline.is_none() && req.alpha != 0.0 {
-                return Err(ServiceError::invalid("alpha is set but baseline is empty"));
-            }
-            let query = SimilarityQuery {
-                images: images_from_proto(req.images)?,
-                text: req.text,
-                templates,
-                low: req.low.unwrap_or(DEFAULT_LOW),
-                high: req.high.unwrap_or(DEFAULT_HIGH),
-                baseline,
-            };
+            let query = validate::similarity(req, self.engine.limits())?;
             let result = self.engine.similarity(query).await?;
             Ok(SimilarityResponse {
                 similarities: result.similarities,
@@ -219,20 +155,7 @@ impl proto::reward_service_server::RewardService for RewardApi {
             head = %crate::error::quoted(&req.head)
         );
         observe("ScoreTrajectory", span, async {
-            let trajectories = req
-                .trajectories
-                .into_iter()
-                .enumerate()
-                .map(|(t, traj)| {
-                    let frames = images_named(traj.frames, &format!("trajectories[{t}].frames"))?;
-                    Ok((frames, traj.instruction))
-                })
-                .collect::<Result<Vec<_>, ServiceError>>()?;
-            let query = TrajectoryQuery {
-                trajectories,
-                head: req.head,
-                num_frames: (req.num_frames > 0).then_some(req.num_frames as usize),
-            };
+            let query = validate::score_trajectory(req)?;
             let scores = self.engine.score_trajectories(query).await?;
             Ok(ScoreTrajectoryResponse {
                 rewards: scores.rewards,

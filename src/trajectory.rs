@@ -39,6 +39,61 @@ pub fn distinct_indices(total: usize, n: usize) -> Vec<usize> {
     idx
 }
 
+/// How many frames a request samples from each trajectory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameCount {
+    /// The head's own number (what it was trained on).
+    HeadDefault,
+    /// Every frame.
+    All,
+    /// This many, uniformly (at least one).
+    Uniform(usize),
+}
+
+impl FrameCount {
+    /// The `n` of [`sample_indices`] for a head trained on `head_n` frames (0 there is all).
+    pub fn resolve(self, head_n: usize) -> usize {
+        match self {
+            Self::HeadDefault => head_n,
+            Self::All => 0,
+            Self::Uniform(n) => n,
+        }
+    }
+}
+
+/// Which frames of a batch of trajectories to embed, and how each trajectory reads them back.
+///
+/// Sampling repeats frames of short trajectories; each distinct frame is embedded once, so
+/// `frames` lists them (trajectory, frame) in order and `picks[t]` is trajectory `t`'s sampled
+/// sequence as positions into `frames`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FramePlan {
+    /// The distinct frames to embed, as (trajectory, frame index), trajectory by trajectory.
+    pub frames: Vec<(usize, usize)>,
+    /// Each trajectory's sampled frames, repeats included, as positions into `frames`.
+    pub picks: Vec<Vec<usize>>,
+}
+
+impl FramePlan {
+    /// The plan for trajectories of `lengths` frames, `n` sampled from each ([`sample_indices`]).
+    pub fn new(lengths: impl IntoIterator<Item = usize>, n: usize) -> Self {
+        let mut frames = Vec::new();
+        let mut picks = Vec::new();
+        for (t, total) in lengths.into_iter().enumerate() {
+            let distinct = distinct_indices(total, n);
+            let base = frames.len();
+            frames.extend(distinct.iter().map(|&f| (t, f)));
+            picks.push(
+                sample_indices(total, n)
+                    .iter()
+                    .map(|f| base + distinct.binary_search(f).expect("a sampled frame"))
+                    .collect(),
+            );
+        }
+        Self { frames, picks }
+    }
+}
+
 /// The pooled, L2-normalised mean of frame embeddings (each normalised first); `None` when empty.
 ///
 /// It is the same normalised mean as prompt ensembling ([`ensemble`]), over frames.
@@ -75,6 +130,30 @@ pub fn zero_shot(features: &[f32]) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_frame_plan_embeds_each_frame_once_and_reads_repeats_back() {
+        // A 3-frame trajectory sampled at 5 repeats frames; a 9-frame one does not.
+        let plan = FramePlan::new([3, 9], 5);
+        assert_eq!(&plan.frames[..3], &[(0, 0), (0, 1), (0, 2)]);
+        assert_eq!(&plan.frames[3..], &[(1, 0), (1, 2), (1, 4), (1, 6), (1, 8)]);
+        let read = |t: usize| -> Vec<(usize, usize)> {
+            plan.picks[t].iter().map(|&p| plan.frames[p]).collect()
+        };
+        let sampled = |t: usize, total| -> Vec<(usize, usize)> {
+            sample_indices(total, 5)
+                .into_iter()
+                .map(|f| (t, f))
+                .collect()
+        };
+        assert_eq!(read(0), sampled(0, 3));
+        assert_eq!(read(1), sampled(1, 9));
+        assert_eq!(
+            FramePlan::new([4], FrameCount::All.resolve(8)).picks,
+            [vec![0, 1, 2, 3]]
+        );
+        assert_eq!(FrameCount::HeadDefault.resolve(8), 8);
+    }
 
     #[test]
     fn first_and_last_frames_are_always_sampled() {

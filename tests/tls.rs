@@ -63,6 +63,18 @@ async fn tls_serves_and_plaintext_does_not() {
         "--tls-key",
         &files.path("tls.key"),
     ]);
+    // The security series exist from the start, at 0.
+    let metrics = server.metrics();
+    for series in [
+        "reward_tls_handshake_failures_total 0",
+        "reward_tls_reloads_total{result=\"error\"} 0",
+        "reward_connections_closed_total{reason=\"idle\"} 0",
+    ] {
+        assert!(
+            metrics.lines().any(|l| l == series),
+            "{series} in {metrics}"
+        );
+    }
     let mut client = tls_client(&server.addr, &ca, None).await.unwrap();
     assert!(info_ok(&mut client).await);
     // A plaintext client gets no answer from a TLS port.
@@ -80,6 +92,13 @@ async fn tls_serves_and_plaintext_does_not() {
                 .is_err()
         );
     }
+    // Counted as a failed handshake.
+    let failed = || server.metric("reward_tls_handshake_failures_total");
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while failed() < 1.0 && Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(failed() >= 1.0);
     // A client that does not trust the certificate's CA is refused.
     assert!(
         tls_client(&server.addr, &Ca::new("other CA"), None)

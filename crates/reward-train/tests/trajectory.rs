@@ -168,7 +168,7 @@ async fn served_trajectory_rewards_equal_the_trainers_and_heads_reload() {
             .map(|&i| trajectory(&synth, &lines[i]))
             .collect(),
         head: "synth".into(),
-        num_frames: 0,
+        num_frames: None,
     };
     let check = |resp: ScoreTrajectoryResponse, preds: &[Value]| {
         let (rewards, normalized) = (resp.rewards, resp.normalized);
@@ -292,7 +292,7 @@ async fn served_trajectory_rewards_equal_the_trainers_and_heads_reload() {
             "trajectories[2].instruction is empty",
         ),
         (
-            edited(&|r| r.num_frames = 1 << 30),
+            edited(&|r| r.num_frames = Some(1 << 30)),
             InvalidArgument,
             "num_frames is 1073741824, more than the limit",
         ),
@@ -311,9 +311,37 @@ async fn served_trajectory_rewards_equal_the_trainers_and_heads_reload() {
 
     // Another N than the head's own is honoured (the first and last frames only, here).
     let mut two = request();
-    two.num_frames = 2;
+    two.num_frames = Some(2);
     let r2 = client.score_trajectory(two).await.unwrap().into_inner();
     assert_ne!(r2.rewards, resp.rewards);
+
+    // 0 is every frame: for one trajectory of T frames that is N = T (index i samples frame i),
+    // and not the head's own 8.
+    let one = |n: Option<u32>| {
+        let mut r = request();
+        r.trajectories.truncate(1);
+        r.num_frames = n;
+        r
+    };
+    let frames = one(None).trajectories[0].frames.len() as u32;
+    assert!(
+        frames > 8,
+        "the test needs a trajectory longer than the head's N"
+    );
+    let score = |r| {
+        let mut client = client.clone();
+        async move {
+            client
+                .score_trajectory(r)
+                .await
+                .unwrap()
+                .into_inner()
+                .rewards
+        }
+    };
+    let all = score(one(Some(0))).await;
+    assert_eq!(all, score(one(Some(frames))).await);
+    assert_ne!(all, score(one(None)).await);
 }
 
 #[test]
@@ -369,7 +397,7 @@ async fn the_shipped_head_serves_out_of_the_box_and_a_server_without_heads_says_
         .score_trajectory(ScoreTrajectoryRequest {
             trajectories: lines.iter().map(|l| trajectory(dir.path(), l)).collect(),
             head: "synth".into(),
-            num_frames: 0,
+            num_frames: None,
         })
         .await
         .unwrap()

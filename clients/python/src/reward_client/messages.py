@@ -131,7 +131,11 @@ def trajectory_request(
     """A ScoreTrajectoryRequest; num_frames 0 lets the server use the head's own number."""
     if num_frames < 0:
         raise InvalidArgument(f"num_frames must be 0 (the head's own) or more, got {num_frames}")
-    request = pb.ScoreTrajectoryRequest(head=head, num_frames=int(num_frames))
+    request = pb.ScoreTrajectoryRequest(head=head)
+    # 0 is left unset: the head's own number (num_frames is `optional`: an explicit 0 asks for
+    # every frame).
+    if num_frames:
+        request.num_frames = int(num_frames)
     for t, (frames, instruction) in enumerate(trajectories):
         images = to_images(frames, field=f"trajectories[{t}].frames")
         request.trajectories.append(pb.Trajectory(frames=images, instruction=instruction))

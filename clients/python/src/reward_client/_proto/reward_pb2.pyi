@@ -59,7 +59,7 @@ class EmbedResponse(_message.Message):
     def __init__(self, images: _Optional[_Iterable[_Union[Embedding, _Mapping]]] = ..., texts: _Optional[_Iterable[_Union[Embedding, _Mapping]]] = ...) -> None: ...
 
 class SimilarityRequest(_message.Message):
-    __slots__ = ("images", "text", "templates", "custom_templates", "low", "high", "baseline", "alpha")
+    __slots__ = ("images", "text", "templates", "custom_templates", "low", "high", "baseline", "alpha", "texts")
     IMAGES_FIELD_NUMBER: _ClassVar[int]
     TEXT_FIELD_NUMBER: _ClassVar[int]
     TEMPLATES_FIELD_NUMBER: _ClassVar[int]
@@ -68,6 +68,7 @@ class SimilarityRequest(_message.Message):
     HIGH_FIELD_NUMBER: _ClassVar[int]
     BASELINE_FIELD_NUMBER: _ClassVar[int]
     ALPHA_FIELD_NUMBER: _ClassVar[int]
+    TEXTS_FIELD_NUMBER: _ClassVar[int]
     images: _containers.RepeatedCompositeFieldContainer[Image]
     text: str
     templates: TemplateSet
@@ -76,7 +77,8 @@ class SimilarityRequest(_message.Message):
     high: float
     baseline: str
     alpha: float
-    def __init__(self, images: _Optional[_Iterable[_Union[Image, _Mapping]]] = ..., text: _Optional[str] = ..., templates: _Optional[_Union[TemplateSet, str]] = ..., custom_templates: _Optional[_Iterable[str]] = ..., low: _Optional[float] = ..., high: _Optional[float] = ..., baseline: _Optional[str] = ..., alpha: _Optional[float] = ...) -> None: ...
+    texts: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, images: _Optional[_Iterable[_Union[Image, _Mapping]]] = ..., text: _Optional[str] = ..., templates: _Optional[_Union[TemplateSet, str]] = ..., custom_templates: _Optional[_Iterable[str]] = ..., low: _Optional[float] = ..., high: _Optional[float] = ..., baseline: _Optional[str] = ..., alpha: _Optional[float] = ..., texts: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class SimilarityResponse(_message.Message):
     __slots__ = ("similarities", "rewards")

@@ -1,0 +1,482 @@
+//! One step per RPC turns a proto request into checked domain types.
+//!
+//! Checks used to be spread over the service, the engine and the preprocessor: an image count was
+//! checked three times on its way, Embed's text checks lived in the service and Similarity's in
+//! the engine. Here each request is checked once, against the server's [`Limits`], before anything
+//! is decoded, tokenized or queued, and becomes a `Valid*` value that only this module can build
+//! (text-embeddings-inference's `ValidEncoding` is the model). The engine takes only those and
+//! re-checks nothing. What needs an image's bytes (header, size, pixel format) is checked once by
+//! [`crate::preprocess::Preprocessor::inspect`] on the blocking pool, the one place that reads
+//! them; what needs the loaded head (its frame count) is checked where the head is resolved.
+
+use crate::engine::EngineInfo;
+use crate::error::ServiceError;
+use crate::preprocess::ImageData;
+use crate::proto::{
+    self, EmbedRequest, ScoreTrajectoryRequest, SimilarityRequest, TemplateSet, image::Data,
+};
+use crate::similarity::{DEFAULT_HIGH, DEFAULT_LOW};
+use crate::templates::Templates;
+use crate::trajectory::FrameCount;
+
+/// Longest text accepted, in bytes (CLIP sees at most 77 tokens of it anyway).
+pub const MAX_TEXT_BYTES: usize = 16 * 1024;
+
+/// Most frames a request may ask to sample from one trajectory.
+pub const MAX_SAMPLED_FRAMES: usize = 1024;
+
+/// The server's per-request limits, from its flags.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    /// Most images in one request (`--max-images-per-request`).
+    pub max_images: usize,
+    /// Most texts in one Embed request (`--max-texts-per-request`).
+    pub max_texts: usize,
+    /// Most custom templates (`--max-templates`).
+    pub max_templates: usize,
+    /// Longest custom template in bytes (`--max-template-bytes`).
+    pub max_template_bytes: usize,
+}
+
+impl Limits {
+    /// The limits an engine serves under.
+    pub fn of(info: &EngineInfo) -> Self {
+        Self {
+            max_images: info.max_images_per_request,
+            max_texts: info.max_texts_per_request,
+            max_templates: info.max_templates,
+            max_template_bytes: info.max_template_bytes,
+        }
+    }
+}
+
+/// Proof that a value came out of this module's checks; nothing else can make one.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Checked(());
+
+/// A checked Embed request: images and texts within their limits, at least one of them.
+#[derive(Debug, Clone)]
+pub struct ValidEmbed {
+    /// The images, each carrying data, at most `max_images`.
+    pub images: Vec<ImageData>,
+    /// The texts, each non-empty and short enough, at most `max_texts`.
+    pub texts: Vec<String>,
+    /// Sealed: built only by [`embed`].
+    pub checked: Checked,
+}
+
+/// What the images of a Similarity request are scored against.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Goal {
+    /// One goal for every image (`text`).
+    Shared(String),
+    /// One goal per image, in image order (`texts`).
+    PerImage(Vec<String>),
+}
+
+impl Goal {
+    /// The goal of image `i`.
+    pub fn of(&self, i: usize) -> &str {
+        match self {
+            Self::Shared(text) => text,
+            Self::PerImage(texts) => &texts[i],
+        }
+    }
+}
+
+/// The similarity range mapped onto rewards -1 to 0, checked usable in f32.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Scale {
+    /// Similarity mapped to reward -1.
+    pub low: f32,
+    /// Similarity mapped to reward 0.
+    pub high: f32,
+}
+
+/// The VLM-RM goal-baseline option.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Baseline {
+    /// The baseline text.
+    pub text: String,
+    /// Projection strength in [0, 1].
+    pub alpha: f32,
+}
+
+/// A checked Similarity request.
+#[derive(Debug, Clone)]
+pub struct ValidSimilarity {
+    /// The frames to score, at least one, at most `max_images`.
+    pub images: Vec<ImageData>,
+    /// The goal text(s); per-image goals number exactly as many as the images.
+    pub goal: Goal,
+    /// How each goal becomes prompts, within the template limits.
+    pub templates: Templates,
+    /// The reward scaling.
+    pub scale: Scale,
+    /// The goal-baseline option.
+    pub baseline: Option<Baseline>,
+    /// Sealed: built only by [`similarity`].
+    pub checked: Checked,
+}
+
+/// One trajectory of a ScoreTrajectory request.
+#[derive(Debug, Clone)]
+pub struct Trajectory {
+    /// Its frames in time order, at least one.
+    pub frames: Vec<ImageData>,
+    /// Its instruction, non-empty and short enough.
+    pub instruction: String,
+}
+
+/// A checked ScoreTrajectory request.
+#[derive(Debug, Clone)]
+pub struct ValidTrajectories {
+    /// At least one trajectory.
+    pub trajectories: Vec<Trajectory>,
+    /// The head's name; empty picks the only head.
+    pub head: String,
+    /// Frames to sample from each.
+    pub frames: FrameCount,
+    /// Sealed: built only by [`score_trajectory`].
+    pub checked: Checked,
+}
+
+/// Checks an Embed request.
+pub fn embed(req: EmbedRequest, limits: &Limits) -> Result<ValidEmbed, ServiceError> {
+    if req.images.is_empty() && req.texts.is_empty() {
+        return Err(ServiceError::invalid(
+            "request is empty: send images, texts or both",
+        ));
+    }
+    count(
+        "texts",
+        req.texts.len(),
+        limits.max_texts,
+        "--max-texts-per-request",
+    )?;
+    for (i, t) in req.texts.iter().enumerate() {
+        text(&format!("texts[{i}]"), t)?;
+    }
+    Ok(ValidEmbed {
+        images: images("images", req.images, limits)?,
+        texts: req.texts,
+        checked: Checked(()),
+    })
+}
+
+/// Checks a Similarity request.
+pub fn similarity(
+    req: SimilarityRequest,
+    limits: &Limits,
+) -> Result<ValidSimilarity, ServiceError> {
+    let templates = templates(req.templates, req.custom_templates, limits)?;
+    if req.baseline.is_empty() && req.alpha != 0.0 {
+        return Err(ServiceError::invalid("alpha is set but baseline is empty"));
+    }
+    let goal = match (req.text.is_empty(), req.texts.is_empty()) {
+        (false, false) => {
+            return Err(ServiceError::invalid(
+                "text and texts are both set: set `text` (one goal for every image) or `texts` (one per image)",
+            ));
+        }
+        (_, true) => {
+            text("text", &req.text)?;
+            Goal::Shared(req.text)
+        }
+        (true, false) => {
+            if req.texts.len() != req.images.len() {
+                return Err(ServiceError::invalid(format!(
+                    "texts has {} items but images has {}: send one text per image, or one `text` for all",
+                    req.texts.len(),
+                    req.images.len()
+                )));
+            }
+            for (i, t) in req.texts.iter().enumerate() {
+                text(&format!("texts[{i}]"), t)?;
+            }
+            Goal::PerImage(req.texts)
+        }
+    };
+    let scale = scale(
+        req.low.unwrap_or(DEFAULT_LOW),
+        req.high.unwrap_or(DEFAULT_HIGH),
+    )?;
+    let baseline = if req.baseline.is_empty() {
+        None
+    } else {
+        text("baseline", &req.baseline)?;
+        if !(0.0..=1.0).contains(&req.alpha) {
+            return Err(ServiceError::invalid(format!(
+                "alpha ({}) must be in [0, 1]",
+                req.alpha
+            )));
+        }
+        Some(Baseline {
+            text: req.baseline,
+            alpha: req.alpha,
+        })
+    };
+    if req.images.is_empty() {
+        return Err(ServiceError::invalid(
+            "images is empty: send at least one image",
+        ));
+    }
+    Ok(ValidSimilarity {
+        images: images("images", req.images, limits)?,
+        goal,
+        templates,
+        scale,
+        baseline,
+        checked: Checked(()),
+    })
+}
+
+/// Checks a ScoreTrajectory request (the sampled-frame total is checked once the head is known).
+pub fn score_trajectory(req: ScoreTrajectoryRequest) -> Result<ValidTrajectories, ServiceError> {
+    if req.trajectories.is_empty() {
+        return Err(ServiceError::invalid(
+            "trajectories is empty: send at least one trajectory",
+        ));
+    }
+    let frames = match req.num_frames {
+        None => FrameCount::HeadDefault,
+        Some(0) => FrameCount::All,
+        Some(n) if n as usize > MAX_SAMPLED_FRAMES => {
+            return Err(ServiceError::invalid(format!(
+                "num_frames is {n}, more than the limit of {MAX_SAMPLED_FRAMES}"
+            )));
+        }
+        Some(n) => FrameCount::Uniform(n as usize),
+    };
+    let trajectories = req
+        .trajectories
+        .into_iter()
+        .enumerate()
+        .map(|(t, traj)| {
+            if traj.frames.is_empty() {
+                return Err(ServiceError::invalid(format!(
+                    "trajectories[{t}].frames is empty: send at least one frame"
+                )));
+            }
+            text(&format!("trajectories[{t}].instruction"), &traj.instruction)?;
+            Ok(Trajectory {
+                frames: image_data(traj.frames, &format!("trajectories[{t}].frames"))?,
+                instruction: traj.instruction,
+            })
+        })
+        .collect::<Result<Vec<_>, ServiceError>>()?;
+    Ok(ValidTrajectories {
+        trajectories,
+        head: req.head,
+        frames,
+        checked: Checked(()),
+    })
+}
+
+/// Checks one text field: present, not too long (UTF-8 is the type's guarantee).
+fn text(field: &str, text: &str) -> Result<(), ServiceError> {
+    if text.trim().is_empty() {
+        return Err(ServiceError::invalid(format!("{field} is empty")));
+    }
+    if text.len() > MAX_TEXT_BYTES {
+        return Err(ServiceError::invalid(format!(
+            "{field} is {} bytes, more than the limit of {MAX_TEXT_BYTES}",
+            text.len()
+        )));
+    }
+    Ok(())
+}
+
+fn count(field: &str, n: usize, limit: usize, flag: &str) -> Result<(), ServiceError> {
+    if n > limit {
+        return Err(ServiceError::invalid(format!(
+            "{field} has {n} items, more than the limit of {limit} per request ({flag})"
+        )));
+    }
+    Ok(())
+}
+
+/// A request's image list: within the count limit, each carrying data.
+fn images(
+    field: &str,
+    images: Vec<proto::Image>,
+    limits: &Limits,
+) -> Result<Vec<ImageData>, ServiceError> {
+    count(
+        field,
+        images.len(),
+        limits.max_images,
+        "--max-images-per-request",
+    )?;
+    image_data(images, field)
+}
+
+/// Proto images as image data, naming the first one that carries none.
+fn image_data(images: Vec<proto::Image>, field: &str) -> Result<Vec<ImageData>, ServiceError> {
+    images
+        .into_iter()
+        .enumerate()
+        .map(|(i, image)| match image.data {
+            Some(Data::Encoded(bytes)) => Ok(ImageData::Encoded(bytes)),
+            Some(Data::Raw(raw)) => Ok(ImageData::Raw {
+                width: raw.width,
+                height: raw.height,
+                rgb: raw.rgb,
+            }),
+            None => Err(ServiceError::invalid(format!(
+                "{field}[{i}] has no data: set `encoded` (PNG/JPEG bytes) or `raw` (RGB pixels)"
+            ))),
+        })
+        .collect()
+}
+
+fn templates(set: i32, custom: Vec<String>, limits: &Limits) -> Result<Templates, ServiceError> {
+    let set = TemplateSet::try_from(set)
+        .map_err(|_| ServiceError::invalid(format!("templates has unknown value {set}")))?;
+    if set != TemplateSet::Custom && !custom.is_empty() {
+        return Err(ServiceError::invalid(
+            "custom_templates is set but templates is not TEMPLATE_SET_CUSTOM",
+        ));
+    }
+    Ok(match set {
+        TemplateSet::None => Templates::None,
+        TemplateSet::Photo => Templates::Photo,
+        TemplateSet::Imagenet80 => Templates::ImageNet80,
+        TemplateSet::Custom => {
+            let (most, bytes) = (limits.max_templates, limits.max_template_bytes);
+            if custom.len() > most {
+                return Err(ServiceError::invalid(format!(
+                    "custom_templates has {} items, more than the limit of {most} (--max-templates)",
+                    custom.len()
+                )));
+            }
+            if let Some((i, t)) = custom.iter().enumerate().find(|(_, t)| t.len() > bytes) {
+                return Err(ServiceError::invalid(format!(
+                    "custom_templates[{i}] is {} bytes, more than the limit of {bytes} (--max-template-bytes)",
+                    t.len()
+                )));
+            }
+            Templates::custom(custom)?
+        }
+    })
+}
+
+/// Checks the reward scaling: finite, ordered, and with 1 / (high - low) finite in f32.
+fn scale(low: f32, high: f32) -> Result<Scale, ServiceError> {
+    if !(low.is_finite() && high.is_finite() && high > low) {
+        return Err(ServiceError::invalid(format!(
+            "low ({low}) must be below high ({high}) and both finite"
+        )));
+    }
+    if !(1.0 / (high - low)).is_finite() {
+        return Err(ServiceError::invalid(format!(
+            "low ({low}) and high ({high}) are too close: 1 / (high - low) overflows f32"
+        )));
+    }
+    Ok(Scale { low, high })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::proto::{Image, RawImage};
+
+    const LIMITS: Limits = Limits {
+        max_images: 4,
+        max_texts: 2,
+        max_templates: 2,
+        max_template_bytes: 16,
+    };
+
+    fn image() -> Image {
+        Image {
+            data: Some(Data::Raw(RawImage {
+                width: 1,
+                height: 1,
+                rgb: vec![0, 0, 0],
+            })),
+        }
+    }
+
+    fn request(images: usize) -> SimilarityRequest {
+        SimilarityRequest {
+            images: vec![image(); images],
+            text: "a red snake".into(),
+            ..Default::default()
+        }
+    }
+
+    fn refused(r: Result<impl std::fmt::Debug, ServiceError>) -> String {
+        match r {
+            Err(ServiceError::InvalidArgument(m)) => m,
+            other => panic!("expected INVALID_ARGUMENT, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_goal_is_one_text_or_one_text_per_image() {
+        let shared = similarity(request(2), &LIMITS).unwrap();
+        assert_eq!(shared.goal, Goal::Shared("a red snake".into()));
+        let mut per_image = request(2);
+        per_image.text.clear();
+        per_image.texts = vec!["a red snake".into(), "a blue snake".into()];
+        let v = similarity(per_image.clone(), &LIMITS).unwrap();
+        assert_eq!(v.goal.of(1), "a blue snake");
+
+        let mut both = per_image.clone();
+        both.text = "a red snake".into();
+        assert!(refused(similarity(both, &LIMITS)).contains("both set"));
+        let mut short = per_image.clone();
+        short.texts.pop();
+        assert!(refused(similarity(short, &LIMITS)).contains("texts has 1 items but images has 2"));
+        let mut blank = per_image;
+        blank.texts[1] = " ".into();
+        assert_eq!(refused(similarity(blank, &LIMITS)), "texts[1] is empty");
+        let mut none = request(1);
+        none.text.clear();
+        assert_eq!(refused(similarity(none, &LIMITS)), "text is empty");
+    }
+
+    #[test]
+    fn every_limit_is_named_with_its_flag() {
+        assert!(refused(similarity(request(5), &LIMITS)).contains("--max-images-per-request"));
+        assert!(refused(similarity(request(0), &LIMITS)).contains("images is empty"));
+        let texts = EmbedRequest {
+            images: vec![],
+            texts: vec!["a".into(); 3],
+        };
+        assert!(refused(embed(texts, &LIMITS)).contains("--max-texts-per-request"));
+        let mut custom = request(1);
+        custom.templates = TemplateSet::Custom as i32;
+        custom.custom_templates = vec!["{}".into(); 3];
+        assert!(refused(similarity(custom.clone(), &LIMITS)).contains("--max-templates"));
+        custom.custom_templates = vec!["a photo of {} in the dark".into()];
+        assert!(refused(similarity(custom, &LIMITS)).contains("--max-template-bytes"));
+        let mut tight = request(1);
+        (tight.low, tight.high) = (Some(0.3), Some(0.3));
+        assert!(refused(similarity(tight, &LIMITS)).contains("must be below high"));
+        let mut alpha = request(1);
+        alpha.alpha = 0.5;
+        assert!(refused(similarity(alpha, &LIMITS)).contains("baseline is empty"));
+    }
+
+    #[test]
+    fn num_frames_unset_zero_and_n_mean_three_things() {
+        let req = |n: Option<u32>| ScoreTrajectoryRequest {
+            trajectories: vec![proto::Trajectory {
+                frames: vec![image()],
+                instruction: "pick up the cup".into(),
+            }],
+            head: String::new(),
+            num_frames: n,
+        };
+        let frames = |n| score_trajectory(req(n)).unwrap().frames;
+        assert_eq!(frames(None), FrameCount::HeadDefault);
+        assert_eq!(frames(Some(0)), FrameCount::All);
+        assert_eq!(frames(Some(8)), FrameCount::Uniform(8));
+        assert!(refused(score_trajectory(req(Some(5000)))).contains("limit of 1024"));
+        let mut empty = req(None);
+        empty.trajectories[0].frames.clear();
+        assert!(refused(score_trajectory(empty)).contains("trajectories[0].frames is empty"));
+    }
+}
