@@ -1,7 +1,11 @@
 //! Preprocessing cost per frame: a 640x480 JPEG and a 64x64 raw frame to a 224 tensor.
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use reward_server::preprocess::{ImageConfig, ImageData, Preprocessor, synthetic_jpeg_640x480};
+#[path = "fixtures/mod.rs"]
+mod fixtures;
+
+use fixtures::synthetic_jpeg_640x480;
+use reward_server::preprocess::{ImageConfig, ImageData, Preprocessor};
 
 fn frame_64() -> ImageData {
     let rgb = (0..64 * 64)

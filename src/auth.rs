@@ -115,11 +115,6 @@ impl ApiKeys {
         self.keys().digests.len()
     }
 
-    /// Whether no key is in force (never true for a loaded file).
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
     fn keys(&self) -> Arc<KeySet> {
         self.current
             .read()

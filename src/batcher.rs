@@ -18,7 +18,6 @@ use std::collections::VecDeque;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TryRecvError, TrySendError};
@@ -71,7 +70,6 @@ pub struct Batcher<I> {
     shared: Arc<Shared>,
     name: &'static str,
     config: BatcherConfig,
-    thread: Option<Arc<JoinHandle<()>>>,
 }
 
 /// Counters shared by the handles and the thread.
@@ -91,7 +89,6 @@ impl<I> Clone for Batcher<I> {
             shared: self.shared.clone(),
             name: self.name,
             config: self.config,
-            thread: self.thread.clone(),
         }
     }
 }
@@ -212,7 +209,8 @@ impl<I: Send + 'static> Batcher<I> {
             name,
             config,
         };
-        let thread = std::thread::Builder::new()
+        // Detached: the thread ends when the last handle (and so the last sender) is gone.
+        std::thread::Builder::new()
             .name(format!("{name}-batcher"))
             .spawn(move || worker.run())?;
         Ok(Self {
@@ -220,18 +218,7 @@ impl<I: Send + 'static> Batcher<I> {
             shared,
             name,
             config,
-            thread: Some(Arc::new(thread)),
         })
-    }
-
-    /// The limits this batcher runs with.
-    pub fn config(&self) -> BatcherConfig {
-        self.config
-    }
-
-    /// Jobs waiting in the queue now.
-    pub fn queue_depth(&self) -> usize {
-        self.shared.queued.load(Ordering::SeqCst)
     }
 
     /// Announces `count` items that will be submitted soon, so a forming batch waits for them.

@@ -46,11 +46,6 @@ impl DecodePool {
         }
     }
 
-    /// The image transform in use.
-    pub fn preprocessor(&self) -> &Preprocessor {
-        &self.preprocessor
-    }
-
     /// Reads every image's header off the runtime and checks that each could fit the budget.
     /// Returns each image with its working memory in budget units.
     async fn inspect_all(

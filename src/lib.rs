@@ -26,33 +26,33 @@
 #![warn(missing_docs)]
 
 pub mod atomic;
-pub mod auth;
+mod auth;
 pub mod batcher;
 pub mod client;
-pub mod codec;
+mod codec;
 pub mod connection;
-pub mod decode_pool;
-pub mod engine;
-pub mod error;
+mod decode_pool;
+mod engine;
+mod error;
 pub mod f32_tensors;
 pub mod head;
 pub mod head_registry;
-pub mod metrics;
+mod metrics;
 pub mod model_dir;
 pub mod preprocess;
-pub mod requests;
+mod requests;
 pub mod resize;
 pub mod runtime;
-pub mod server;
-pub mod service;
+mod server;
+mod service;
 pub mod similarity;
 pub mod templates;
-pub mod text_cache;
+mod text_cache;
 pub mod tls;
 pub mod tokenize;
 pub mod tower;
 pub mod trajectory;
-pub mod validate;
+mod validate;
 
 /// Generated gRPC types and stubs of `proto/reward/v1/reward.proto`.
 #[allow(missing_docs)]

@@ -138,8 +138,6 @@ fn describe() {
     }
 }
 
-
-
 /// Drains the recorder's histogram samples into their buckets every 5 s, forever.
 ///
 /// The exporter buffers every histogram sample until a scrape or an upkeep folds it in. Without

@@ -126,7 +126,7 @@ impl Preprocessor {
     }
 
     /// Floats in one output tensor: `3 * S * S`.
-    pub fn tensor_len(&self) -> usize {
+    fn tensor_len(&self) -> usize {
         let s = self.config.crop_size as usize;
         3 * s * s
     }
@@ -306,20 +306,6 @@ fn jpeg_is_complete(bytes: &[u8]) -> bool {
         (Some(sos), Some(eoi)) => eoi > sos,
         _ => false,
     }
-}
-
-/// A photo-like 640x480 JPEG (a textured gradient, so it carries real detail), for measuring
-/// the cost of decoding a camera frame; the criterion bench and `reward-bench` both use it.
-pub fn synthetic_jpeg_640x480() -> Vec<u8> {
-    let img = image::RgbImage::from_fn(640, 480, |x, y| {
-        let n = ((x * 7919 + y * 104_729) % 61) as u8;
-        image::Rgb([(x / 3) as u8 ^ n, (y / 2) as u8, ((x + y) / 5) as u8 | n])
-    });
-    let mut out = Vec::new();
-    DynamicImage::ImageRgb8(img)
-        .write_to(&mut Cursor::new(&mut out), ImageFormat::Jpeg)
-        .expect("a JPEG encodes into memory");
-    out
 }
 
 #[cfg(test)]

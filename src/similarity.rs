@@ -24,6 +24,7 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// Cosine similarity of two vectors of any norm (0 when either is zero).
+#[cfg(test)]
 pub fn cosine(a: &[f32], b: &[f32]) -> f32 {
     let na = dot(a, a).sqrt();
     let nb = dot(b, b).sqrt();

@@ -90,16 +90,19 @@ impl TextCache {
     }
 
     /// Prompts cached now.
+    #[cfg(test)]
     pub fn len(&self) -> usize {
         self.lock().map_or(0, |c| c.lru.len())
     }
 
     /// Bytes the cached entries take, by the cache's own accounting.
+    #[cfg(test)]
     pub fn bytes(&self) -> usize {
         self.lock().map_or(0, |c| c.bytes)
     }
 
     /// Whether nothing is cached.
+    #[cfg(test)]
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }

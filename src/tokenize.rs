@@ -64,11 +64,6 @@ impl ClipTokenizer {
         self.context_length
     }
 
-    /// The id of the end-of-text token.
-    pub fn end_id(&self) -> u32 {
-        self.end
-    }
-
     /// Token ids of `text`: start, BPE of the cleaned text (truncated), end. Never longer than the
     /// context length and never padded.
     pub fn encode(&self, text: &str) -> Result<Vec<i64>, String> {

@@ -249,11 +249,6 @@ impl TextTower {
             fixed_len,
         })
     }
-
-    /// Whether the graph has an `attention_mask` input.
-    pub fn has_attention_mask(&self) -> bool {
-        self.mask_input.is_some()
-    }
 }
 
 /// Pads token rows with zeros (OpenAI's padding) to `width`, with the matching attention mask.

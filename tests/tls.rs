@@ -209,3 +209,51 @@ fn unusable_tls_files_refuse_to_start() {
     let last = stderr.lines().last().unwrap_or_default();
     assert!(last.contains("TLS") && last.contains("tls.crt"), "{stderr}");
 }
+
+/// Hundreds of connections that open the TLS port and never finish a handshake (silent ones and
+/// ones that send half a ClientHello) are closed within --handshake-timeout, each in its own task,
+/// while a real TLS client keeps its latency.
+#[tokio::test]
+async fn a_tls_handshake_flood_is_closed_and_costs_callers_nothing() {
+    use std::io::Write;
+    let ca = Ca::new("test CA");
+    let files = Files::new(&ca.issue(false));
+    let server = TestServer::start(&[
+        "--tls-cert",
+        &files.path("tls.crt"),
+        "--tls-key",
+        &files.path("tls.key"),
+        "--handshake-timeout",
+        "1s",
+    ]);
+    let mut hostile: Vec<std::net::TcpStream> = (0..300)
+        .map(|i| {
+            let mut s = std::net::TcpStream::connect(&server.addr).unwrap();
+            if i % 3 == 0 {
+                // A TLS record header announcing a 512-byte handshake message, then nothing.
+                s.write_all(&[0x16, 0x03, 0x01, 0x02, 0x00, 0x01, 0x00, 0x01, 0xfc])
+                    .unwrap();
+            }
+            s
+        })
+        .collect();
+    let mut client = tls_client(&server.addr, &ca, None).await.unwrap();
+    let mut worst = Duration::ZERO;
+    for _ in 0..20 {
+        let t = Instant::now();
+        assert!(info_ok(&mut client).await);
+        worst = worst.max(t.elapsed());
+    }
+    eprintln!("slowest TLS Info with 300 stalled handshakes open: {worst:?}");
+    assert!(worst < Duration::from_millis(500), "{worst:?}");
+    // New TLS clients still get through while the flood is open.
+    let mut fresh = tls_client(&server.addr, &ca, None).await.unwrap();
+    assert!(info_ok(&mut fresh).await);
+    for s in hostile.iter_mut() {
+        assert!(
+            common::closed_within(s, Duration::from_secs(5)),
+            "a stalled TLS handshake stayed open"
+        );
+    }
+    assert!(server.metric("reward_connections_closed_total{reason=\"handshake\"}") >= 300.0);
+}

@@ -7,7 +7,7 @@ use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::time::{Duration, Instant};
 
-use common::{TestServer, frame};
+use common::{TestServer, closed_within, frame};
 use reward_server::proto::{EmbedRequest, InfoRequest};
 use tonic::Code;
 use tonic::metadata::MetadataValue;
@@ -132,22 +132,6 @@ async fn streams_per_connection_are_advertised() {
 }
 
 /// Whether the server has closed `s` (EOF or a reset), waiting up to `limit`.
-fn closed_within(s: &mut TcpStream, limit: Duration) -> bool {
-    s.set_read_timeout(Some(Duration::from_millis(100)))
-        .unwrap();
-    let started = Instant::now();
-    let mut buf = [0u8; 1024];
-    while started.elapsed() < limit {
-        match s.read(&mut buf) {
-            Ok(0) => return true,
-            Ok(_) => {}
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {}
-            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
-            Err(_) => return true,
-        }
-    }
-    false
-}
 
 #[tokio::test]
 async fn silent_slow_and_idle_connections_are_closed_and_cost_callers_nothing() {
@@ -231,4 +215,39 @@ async fn the_server_side_request_timeout_applies_without_a_caller_deadline() {
     let status = server.client().await.embed(request).await.unwrap_err();
     assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
     assert!(status.message().contains("--request-timeout"), "{status:?}");
+}
+
+/// A peer that completes the HTTP/2 handshake and then never answers a PING (a half-dead NAT
+/// mapping, a frozen process) is closed once a keepalive ping goes unanswered.
+#[tokio::test]
+async fn a_peer_that_never_answers_keepalive_pings_is_closed() {
+    let server = TestServer::start(&[
+        "--http2-keepalive-interval",
+        "1s",
+        "--http2-keepalive-timeout",
+        "1s",
+        // Long enough that only the keepalive can close it.
+        "--idle-timeout",
+        "60s",
+    ]);
+    let mut mute = TcpStream::connect(&server.addr).unwrap();
+    mute.write_all(PREFACE).unwrap();
+    mute.write_all(&[0, 0, 0, 4, 0, 0, 0, 0, 0]).unwrap();
+    // It reads what the server sends (SETTINGS, PINGs) and never acknowledges anything.
+    let started = Instant::now();
+    assert!(
+        closed_within(&mut mute, Duration::from_secs(8)),
+        "a peer that answers no ping stayed open"
+    );
+    let took = started.elapsed();
+    eprintln!("closed {took:?} after the handshake");
+    assert!(
+        took >= Duration::from_secs(1),
+        "closed before any ping was due: {took:?}"
+    );
+    // A real client answers the pings and keeps its connection past several intervals.
+    let mut client = server.client().await;
+    client.info(InfoRequest {}).await.unwrap();
+    tokio::time::sleep(Duration::from_secs(4)).await;
+    assert!(client.info(InfoRequest {}).await.is_ok());
 }

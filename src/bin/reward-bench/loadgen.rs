@@ -160,7 +160,7 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
     let preprocess_raw64_ms = median_ms(200, || {
         pre.preprocess(&raw64).expect("raw frame");
     });
-    let jpeg = ImageData::Encoded(reward_server::preprocess::synthetic_jpeg_640x480());
+    let jpeg = ImageData::Encoded(crate::fixtures::synthetic_jpeg_640x480());
     let preprocess_jpeg640_ms = median_ms(50, || {
         pre.preprocess(&jpeg).expect("jpeg frame");
     });

@@ -2,6 +2,8 @@
 use std::path::PathBuf;
 
 use clap::Parser;
+#[path = "../../../benches/fixtures/mod.rs"]
+mod fixtures;
 mod loadgen;
 mod soak;
 
