@@ -17,22 +17,27 @@ the CLIP Snake scale are mostly negative (r = 5 s - 2 with s around 0.2 to 0.3),
 an episode when the pole falls, so a policy paid only in CLIP reward can learn to end episodes
 early: keep some of the environment's reward (the default `--env-weight 1`) when shaping.
 
-Each sub-environment wraps its own ClipReward, so each asks the server on its own; the server
-batches requests that arrive together. With a gymnasium vector env instead of SB3's, use
-`reward_client.gym.ClipRewardVec`, which sends all due frames in one call.
+The VecEnv is wrapped in `reward_client.sb3.ClipRewardVecEnv` (made by `make_clip_vec_env`),
+which sends the due frames of all sub-environments in one Similarity call per step, so the server
+runs them as one batch. (Wrapping each sub-environment in `ClipReward` instead makes SB3's
+DummyVecEnv ask the server once per env, one image at a time.) At the end the example prints the
+server's mean vision batch size during training, from its Prometheus metrics (`--metrics-url`).
+SB3's `ep_rew_mean` is the environment's own return: its Monitor sits inside the reward wrapper.
+With a gymnasium vector env instead of SB3's, use `reward_client.gym.ClipRewardVec`.
 """
 
 from __future__ import annotations
 
 import argparse
+import urllib.request
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from reward_client import RewardClient
-from reward_client.gym import ClipReward
+from reward_client.sb3 import make_clip_vec_env
+from reward_client.testing import metric_sum, parse_metrics
 from stable_baselines3 import PPO
-from stable_baselines3.common.env_util import make_vec_env
 
 
 class PixelObservation(gym.ObservationWrapper):
@@ -52,13 +57,17 @@ class PixelObservation(gym.ObservationWrapper):
 
 
 def main() -> None:
-    """Trains PPO and prints the mean CLIP similarity of the last evaluated frames."""
+    """Trains PPO, then prints the server's mean batch size and the mean CLIP similarity of the
+    trained policy's evaluated frames."""
     parser = argparse.ArgumentParser(
         description="PPO on pixels with the reward server's CLIP reward"
     )
     parser.add_argument(
-        "--target", default="127.0.0.1:50051", help="reward server (host:port, list or dns:///)"
+        "--target",
+        default="127.0.0.1:50051",
+        help="reward server: host:port, http:// or https:// URL, list, or dns:/// name",
     )
+    parser.add_argument("--tls-ca", default=None, help="PEM CA of a TLS server (implies TLS)")
     parser.add_argument("--env-id", default="CartPole-v1")
     parser.add_argument("--prompt", default="a pole standing upright on a cart")
     parser.add_argument("--timesteps", type=int, default=20_000)
@@ -67,31 +76,54 @@ def main() -> None:
     parser.add_argument("--env-weight", type=float, default=1.0)
     parser.add_argument("--clip-weight", type=float, default=1.0)
     parser.add_argument("--templates", default="imagenet80", help="none, photo or imagenet80")
+    parser.add_argument(
+        "--metrics-url",
+        default="http://127.0.0.1:9464/metrics",
+        help="the server's Prometheus metrics, for its mean batch size ('' to skip)",
+    )
     args = parser.parse_args()
 
-    client = RewardClient(args.target, timeout=30)
+    # The API key, if the server wants one, comes from REWARD_API_KEY.
+    client = RewardClient(args.target, timeout=30, root_certificates=args.tls_ca)
     client.wait_ready(30)
     info = client.info()
     print(f"reward server: {info.model_path} (dim {info.embedding_dim}, {info.server_version})")
 
-    def make_env() -> gym.Env:
-        env = gym.make(args.env_id, render_mode="rgb_array")
-        env = ClipReward(
-            env,
-            client,
-            args.prompt,
-            n_eval=args.n_eval,
-            env_weight=args.env_weight,
-            clip_weight=args.clip_weight,
-            templates=args.templates,
+    def vision_batches() -> tuple[float, float]:
+        """(batches, images) the server's vision tower has run so far."""
+        if not args.metrics_url:
+            return 0.0, 0.0
+        with urllib.request.urlopen(args.metrics_url, timeout=10) as response:
+            samples = parse_metrics(response.read().decode())
+        return (
+            metric_sum(samples, "reward_batch_size_count", tower="vision"),
+            metric_sum(samples, "reward_batch_size_sum", tower="vision"),
         )
-        return PixelObservation(env)
 
-    envs = make_vec_env(make_env, n_envs=args.n_envs, seed=0)
+    # Every sub-environment renders rgb_array frames, is seen as pixels by the policy, and keeps
+    # its final frame for the reward; ClipRewardVecEnv scores all due frames in one call.
+    envs = make_clip_vec_env(
+        args.env_id,
+        args.n_envs,
+        client,
+        args.prompt,
+        seed=0,
+        wrapper_class=PixelObservation,
+        n_eval=args.n_eval,
+        env_weight=args.env_weight,
+        clip_weight=args.clip_weight,
+        templates=args.templates,
+    )
+    batches_before, images_before = vision_batches()
     model = PPO(
         "CnnPolicy", envs, n_steps=256, batch_size=256, learning_rate=2.5e-4, verbose=1, seed=0
     )
     model.learn(total_timesteps=args.timesteps)
+    batches, images = vision_batches()
+    if batches > batches_before:
+        mean = (images - images_before) / (batches - batches_before)
+        print(f"server vision batches during training: {batches - batches_before:.0f}, "
+              f"mean size {mean:.2f} images ({args.n_envs} envs)")
 
     obs = envs.reset()
     similarities = []

@@ -13,6 +13,7 @@ import struct
 import zlib
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from reward_client.testing import LocalServer, repo_root
@@ -49,6 +50,14 @@ def start_head_server(*args: str) -> LocalServer:
     return LocalServer(
         server_binary(), SNAKE_MODEL, args=["--threads", "1", *head, *args], cwd=REPO
     ).start()
+
+
+def cartpole(width: int = 150, height: int = 100) -> gym.Env:
+    """CartPole-v1 rendering rgb_array frames of width x height (600 x 400 by default in
+    gymnasium; smaller frames keep the debug server's resizing, and so the tests, fast)."""
+    env = gym.make("CartPole-v1", render_mode="rgb_array")
+    env.unwrapped.screen_width, env.unwrapped.screen_height = width, height
+    return env
 
 
 def snake_frames(color: tuple[int, int, int], n: int = 8) -> np.ndarray:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import inspect
 
 import grpc
 import numpy as np
@@ -51,6 +52,28 @@ def test_concurrent_async_calls_each_get_their_own_rows(
     np.testing.assert_allclose(got, client.similarity(batch, "a cart").similarities, atol=1e-5)
 
 
+def test_async_per_frame_texts_match_the_blocking_client(
+    server: LocalServer, client: RewardClient
+) -> None:
+    batch = frames(4, seed=13)
+    texts = ["a pole", "a cart", "a cart", "a pole"]
+
+    async def calls():
+        async with AsyncRewardClient(server.address) as c:
+            with pytest.raises(InvalidArgument, match="texts has 3 items but frames has 4"):
+                await c.similarity(batch, texts=texts[:3])
+            with pytest.raises(InvalidArgument, match="text and texts are both given"):
+                await c.similarity(batch, "a pole", texts=texts)
+            return await c.similarity(batch, texts=texts, templates="photo")
+
+    got = run(calls())
+    expected = client.similarity(batch, texts=texts, templates="photo")
+    np.testing.assert_allclose(got.similarities, expected.similarities, atol=1e-5)
+    np.testing.assert_allclose(got.rewards, expected.rewards, atol=1e-4)
+    pole = client.similarity(batch[[0, 3]], "a pole", templates="photo").similarities
+    np.testing.assert_allclose(got.similarities[[0, 3]], pole, atol=1e-5)
+
+
 def test_async_errors_are_typed(server: LocalServer) -> None:
     async def calls():
         async with AsyncRewardClient(server.address) as c:
@@ -73,3 +96,18 @@ def test_async_unavailable_after_retries() -> None:
     with pytest.raises(Unavailable) as caught:
         run(call())
     assert caught.value.code == grpc.StatusCode.UNAVAILABLE
+
+
+def test_the_asyncio_client_has_the_blocking_clients_methods_and_arguments() -> None:
+    public = {n for n in dir(RewardClient) if not n.startswith("_")}
+    assert public == {n for n in dir(AsyncRewardClient) if not n.startswith("_")}
+    assert inspect.signature(AsyncRewardClient) == inspect.signature(RewardClient)
+    for name in sorted(public):
+        blocking, twin = getattr(RewardClient, name), getattr(AsyncRewardClient, name)
+        if not callable(blocking):
+            continue
+        assert twin.__doc__, f"AsyncRewardClient.{name} has a docstring"
+        params = lambda f: list(inspect.signature(f).parameters.values())  # noqa: E731
+        assert params(twin) == params(blocking), name
+        # Calls that wait are coroutines; the rest (supports) are plain methods in both.
+        assert inspect.iscoroutinefunction(twin) == (name != "supports"), name

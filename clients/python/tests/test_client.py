@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from helpers import frames, normalize, png, start_server, vlm_rm_reward
 from reward_client import (
+    NO_RETRY,
     DeadlineExceeded,
     Embeddings,
     InvalidArgument,
@@ -15,7 +16,7 @@ from reward_client import (
     RewardError,
     Similarities,
 )
-from reward_client.testing import LocalServer
+from reward_client.testing import LocalServer, free_port
 
 TOL = 1e-5
 
@@ -107,15 +108,78 @@ def test_baseline_gives_the_vlm_rm_reward(client: RewardClient) -> None:
     np.testing.assert_allclose(result.similarities, e.images @ e.texts[0], atol=TOL)
 
 
+GOALS = ("a red snake", "a cart on a track", "a pole standing upright")
+"""Three goals of a multi-task batch."""
+
+
+@pytest.mark.parametrize(
+    "templates",
+    [None, "photo", "imagenet80", ["a {} on a track", "the {} moves"]],
+    ids=["verbatim", "photo", "imagenet80", "custom"],
+)
+def test_per_frame_texts_equal_one_call_per_goal(client: RewardClient, templates) -> None:
+    batch = frames(6, seed=8)
+    texts = [GOALS[g] for g in (0, 1, 2, 0, 2, 1)]  # each goal twice, out of order
+    got = client.similarity(batch, texts=texts, templates=templates, low=0.1, high=0.3)
+    assert got.similarities.shape == (6,) and got.rewards.shape == (6,)
+    for goal in GOALS:
+        rows = [i for i, t in enumerate(texts) if t == goal]
+        alone = client.similarity(batch[rows], goal, templates=templates, low=0.1, high=0.3)
+        np.testing.assert_allclose(got.similarities[rows], alone.similarities, atol=TOL)
+        np.testing.assert_allclose(got.rewards[rows], alone.rewards, atol=1e-4)
+    # The goals matter: one shared goal scores the same frames differently.
+    shared = client.similarity(batch, GOALS[0], templates=templates, low=0.1, high=0.3)
+    assert not np.allclose(got.similarities, shared.similarities, atol=1e-4)
+
+
+def test_per_frame_texts_with_a_baseline_give_each_goals_vlm_rm_reward(
+    client: RewardClient,
+) -> None:
+    batch = frames(4, seed=9)
+    texts = ["pole upright", "cart moving", "cart moving", "pole upright"]
+    got = client.similarity(batch, texts=texts, baseline="pole", alpha=0.5)
+    e = client.embed(batch, ["pole upright", "cart moving", "pole"])
+    goal = e.texts[[0, 1, 1, 0]]
+    expected = [vlm_rm_reward(e.images[i], goal[i], e.texts[2], 0.5) for i in range(4)]
+    np.testing.assert_allclose(got.rewards, expected, atol=1e-4)
+    np.testing.assert_allclose(got.similarities, np.sum(e.images * goal, axis=1), atol=TOL)
+    for goal_text in ("pole upright", "cart moving"):
+        rows = [i for i, t in enumerate(texts) if t == goal_text]
+        alone = client.similarity(batch[rows], goal_text, baseline="pole", alpha=0.5)
+        np.testing.assert_allclose(got.rewards[rows], alone.rewards, atol=1e-4)
+
+
+@pytest.mark.parametrize(
+    ("goals", "message"),
+    [
+        ({"text": "a pole", "texts": ["a pole", "a cart"]}, "text and texts are both given"),
+        ({}, "similarity needs a goal: pass text"),
+        ({"texts": ["a pole"]}, "texts has 1 items but frames has 2 images"),
+        ({"texts": ["a pole", "a cart", "a pole"]}, "texts has 3 items but frames has 2 images"),
+        ({"texts": "ab"}, "texts must be a sequence of strings, one per frame, got a str"),
+        ({"texts": ["a pole", 3]}, r"texts\[1\] must be a str, got int"),
+        ({"text": ["a pole", "a cart"]}, "text must be a str, got list"),
+    ],
+    ids=["both", "neither", "too-few", "too-many", "str", "not-a-str", "text-list"],
+)
+def test_goal_arguments_are_checked_before_sending(goals: dict, message: str) -> None:
+    # Nothing listens on the port: an error other than InvalidArgument would mean it was sent.
+    with RewardClient(f"127.0.0.1:{free_port()}", timeout=5, retry=NO_RETRY) as c:
+        with pytest.raises(InvalidArgument, match=message) as caught:
+            c.similarity(frames(2), **goals)
+    assert caught.value.code == grpc.StatusCode.INVALID_ARGUMENT
+
+
 @pytest.mark.parametrize(
     ("call", "message"),
     [
         (lambda c: c.similarity(frames(1), ""), "text is empty"),
+        (lambda c: c.similarity(frames(2), texts=["a pole", " "]), "texts[1] is empty"),
         (lambda c: c.embed(), "request is empty"),
         (lambda c: c.similarity(frames(1), "x", templates=["no placeholder"]), "{}"),
         (lambda c: c.embed([b"not an image"]), "images[0]"),
     ],
-    ids=["empty-text", "empty-embed", "template-without-placeholder", "undecodable-bytes"],
+    ids=["empty-text", "empty-goal-in-texts", "empty-embed", "template-without-placeholder", "undecodable-bytes"],
 )
 def test_server_rejections_raise_invalid_argument(client: RewardClient, call, message: str) -> None:
     with pytest.raises(InvalidArgument) as caught:

@@ -6,13 +6,16 @@ from __future__ import annotations
 import asyncio
 from collections.abc import Iterator
 from concurrent import futures
+import warnings
 
 import grpc
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
 from helpers import HEAD_NAME, HEAD_PATH, frames, snake_frames
 from reward_client import (
+    NO_RETRY,
     InvalidArgument,
     NotFound,
     NotSupportedByServer,
@@ -23,7 +26,7 @@ from reward_client import (
 )
 from reward_client.aio import AsyncRewardClient
 from reward_client.gym import TrajectoryReward
-from reward_client.testing import LocalServer
+from reward_client.testing import LocalServer, free_port
 from reward_client.trajectory import FrameBuffer, uniform_indices
 
 TOL = 1e-5
@@ -133,7 +136,7 @@ def test_scores_are_deterministic_and_independent_of_the_batch(head_client: Rewa
     np.testing.assert_allclose(again.normalized, first.normalized, atol=TOL)
     alone = [head_client.score_trajectory([t]).rewards[0] for t in trajectories]
     np.testing.assert_allclose(alone, first.rewards, atol=TOL)
-    # An empty head picks the only one; 0 frames (the default) is the head's own 8.
+    # An empty head picks the only one; num_frames None (the default) is the head's own 8.
     named = head_client.score_trajectory(trajectories, head=HEAD_NAME, num_frames=8)
     np.testing.assert_allclose(named.rewards, first.rewards, atol=TOL)
 
@@ -164,6 +167,30 @@ def test_the_clients_sampling_is_the_servers(head_client: RewardClient) -> None:
     alone = head_client.score_trajectory([(episode[[0, 29]], "turn the snake red")], num_frames=2)
     np.testing.assert_allclose(ends, alone.rewards, atol=TOL)
     assert not np.allclose(ends, whole, atol=TOL)
+
+
+def test_num_frames_0_is_every_frame_and_none_the_heads_own(head_client: RewardClient) -> None:
+    length, instruction = 13, "turn the snake red"
+    episode = [(frames(length, seed=9), instruction)]
+    every = head_client.score_trajectory(episode, num_frames=0)
+    all_of_them = head_client.score_trajectory(episode, num_frames=length)
+    np.testing.assert_allclose(every.rewards, all_of_them.rewards, atol=TOL)
+    np.testing.assert_allclose(every.normalized, all_of_them.normalized, atol=TOL)
+    default = head_client.score_trajectory(episode)
+    own = head_client.score_trajectory(episode, num_frames=8)
+    np.testing.assert_allclose(default.rewards, own.rewards, atol=TOL)
+    # 8 of the 13 frames are not all 13: an unset num_frames is not 0.
+    assert abs(float(every.rewards[0]) - float(default.rewards[0])) > 1e-3, (every, default)
+
+
+@pytest.mark.parametrize(
+    "num_frames", [-1, True, 2.5, "8", 2**32], ids=["negative", "bool", "float", "str", "uint32"]
+)
+def test_bad_num_frames_are_refused_before_sending(num_frames) -> None:
+    # Nothing listens on the port: an error other than InvalidArgument would mean it was sent.
+    with RewardClient(f"127.0.0.1:{free_port()}", timeout=5, retry=NO_RETRY) as c:
+        with pytest.raises(InvalidArgument, match=r"num_frames must be None \(the head's own N\)"):
+            c.score_trajectory([(frames(2), "x")], num_frames=num_frames)
 
 
 def test_an_unknown_head_is_not_found(head_client: RewardClient) -> None:
@@ -312,6 +339,28 @@ def test_trajectory_reward_normalized_and_own_num_frames(head_client: RewardClie
     env.close()
 
 
+def test_trajectory_reward_num_frames_0_sends_every_frame(head_client: RewardClient) -> None:
+    instruction = "balance the pole"
+    env = TrajectoryReward(cartpole(6), head_client, instruction, num_frames=0)
+    assert env.num_frames == 0
+    env.reset(seed=4)
+    rendered = [env.render()]
+    done = False
+    while not done:
+        _, reward, terminated, truncated, info = env.step(0)
+        rendered.append(env.render())
+        done = terminated or truncated
+    assert info["trajectory_steps"] == list(range(len(rendered)))
+    episode = [(np.stack(rendered), instruction)]
+    every = head_client.score_trajectory(episode, num_frames=0)
+    assert info["trajectory_reward"] == pytest.approx(float(every.rewards[0]), abs=TOL)
+    assert reward == pytest.approx(info["trajectory_reward"])
+    # The head's own 8 frames of this 7-frame episode (repeats) score otherwise.
+    own = head_client.score_trajectory(episode)
+    assert abs(info["trajectory_reward"] - float(own.rewards[0])) > 1e-4
+    env.close()
+
+
 def test_trajectory_reward_checks_the_head_at_construction(
     head_client: RewardClient, client: RewardClient
 ) -> None:
@@ -323,3 +372,19 @@ def test_trajectory_reward_checks_the_head_at_construction(
         TrajectoryReward(gym.make("CartPole-v1"), head_client, "x")
     with pytest.raises(ValueError, match="num_frames"):
         TrajectoryReward(cartpole(5), head_client, "x", num_frames=-1)
+    with pytest.raises(ValueError, match="num_frames"):
+        TrajectoryReward(cartpole(5), head_client, "x", num_frames=2.0)
+
+
+def test_trajectory_reward_passes_check_env(head_client: RewardClient) -> None:
+    env = TrajectoryReward(cartpole(50), head_client, "balance the pole", head=HEAD_NAME)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env)
+    expected = ("different from the unwrapped version", "Box observation space")
+    assert [str(w.message) for w in caught if not any(e in str(w.message) for e in expected)] == []
+    rebuilt = env.spec.make()
+    assert isinstance(rebuilt, TrajectoryReward) and rebuilt.client is head_client
+    assert (rebuilt.instruction, rebuilt.head) == ("balance the pole", HEAD_NAME)
+    rebuilt.close()
+    env.close()

@@ -4,6 +4,7 @@
     with RewardClient("127.0.0.1:50051") as client:
         result = client.similarity(frames, "a pole standing upright")   # frames: uint8 (N, H, W, 3)
         result.similarities, result.rewards                             # float32 (N,)
+        client.similarity(frames, texts=goals)                          # one goal per frame
 
 `reward_client.aio.AsyncRewardClient` is the asyncio twin, `reward_client.gym` has the gymnasium
 reward wrappers, and every failure is a `RewardError` subclass carrying the gRPC code.
@@ -20,6 +21,7 @@ from .errors import (
     NotSupportedByServer,
     ResourceExhausted,
     RewardError,
+    TlsError,
     Unauthenticated,
     Unavailable,
     Unimplemented,
@@ -42,6 +44,7 @@ __all__ = [
     "RewardClient",
     "RewardError",
     "Similarities",
+    "TlsError",
     "TrajectoryScores",
     "Unauthenticated",
     "Unavailable",

@@ -2,120 +2,98 @@
 
 Vectorised or event-loop trainers keep many requests in flight from one thread; the server
 batches concurrent requests into one ONNX run, so `asyncio.gather` over sub-environments is the
-cheapest way to fill its batches. Requests, results, errors and retries are the blocking
-client's (see `reward_client.messages` and `reward_client.channel`). Create it inside the event
-loop that uses it.
+cheapest way to fill its batches. Arguments, requests, results, errors and retries are the
+blocking client's (`reward_client.core` and `reward_client.messages`); this module only awaits.
+Create it inside the event loop that uses it.
 """
 
 from __future__ import annotations
 
-import os
-
 import asyncio
 from collections.abc import Sequence
-from typing import Any, Callable
+from typing import Any, TypeVar
 
 import grpc
 import grpc.aio
 
 from . import messages
 from ._proto import reward_pb2 as pb
-from ._proto import reward_pb2_grpc as pb_grpc
-from .channel import (
-    DEFAULT_MAX_MESSAGE_BYTES,
-    DEFAULT_RETRY,
-    Retry,
-    Target,
-    channel_options,
-    channel_target,
-    to_compression,
-)
-from .client import Compression
-from .errors import NotSupportedByServer, Unavailable, Unimplemented, from_rpc_error
+from .core import READY_POLL, ClientCore
+from .errors import Unavailable
 from .frames import Frames
-from .messages import Embeddings, Similarities, Templates, Trajectory, TrajectoryScores
+from .messages import Call, Embeddings, Similarities, Templates, Trajectory, TrajectoryScores
+
+__all__ = ["AsyncRewardClient"]
+
+R = TypeVar("R")
 
 
-class AsyncRewardClient:
-    """asyncio client of reward.v1.RewardService; use it with `async with`."""
+class AsyncRewardClient(ClientCore):
+    """asyncio client of reward.v1.RewardService; use it with `async with`.
 
-    def __init__(
-        self,
-        target: Target,
-        timeout: float | None = 30.0,
-        compression: Compression = None,
-        retry: Retry = DEFAULT_RETRY,
-        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-        options: Sequence[tuple[str, Any]] = (),
-        api_key: str | None = None,
-    ) -> None:
-        self.target = channel_target(target)
-        # Sent as `authorization: Bearer <key>` on every call (servers run with --api-key-file);
-        # REWARD_API_KEY when not given.
-        api_key = api_key or os.environ.get("REWARD_API_KEY") or None
-        self._metadata = (("authorization", f"Bearer {api_key}"),) if api_key else None
-        self.timeout = timeout
-        self.retry = retry
-        self._channel = grpc.aio.insecure_channel(
-            self.target,
-            options=channel_options(retry, max_message_bytes, self.target) + list(options),
-            compression=to_compression(compression),
-        )
-        self._stub = pb_grpc.RewardServiceStub(self._channel)
+    Takes RewardClient's arguments (see `ClientCore`); every call is a coroutine with the
+    blocking client's arguments, results and errors.
+    """
+
+    _grpc = grpc.aio
 
     async def embed(
         self, images: Frames | None = None, texts: Sequence[str] | str | None = None
     ) -> Embeddings:
-        """L2-normalised embeddings of frames and texts (texts verbatim), as float32 arrays."""
-        response = await self._call("Embed", messages.embed_request(images, texts))
-        return messages.parse_embed(response)
+        """L2-normalised embeddings of frames and texts (see RewardClient.embed)."""
+        return await self._run(messages.embed_call(images, texts))
 
     async def similarity(
         self,
         frames: Frames,
-        text: str,
+        text: str | None = None,
         templates: Templates = None,
         baseline: str | None = None,
         alpha: float = 0.0,
         low: float | None = None,
         high: float | None = None,
+        *,
+        texts: Sequence[str] | None = None,
     ) -> Similarities:
-        """Cosine similarity of each frame to `text` and its reward (see SimilarityRequest)."""
-        request = messages.similarity_request(frames, text, templates, baseline, alpha, low, high)
-        return messages.parse_similarity(await self._call("Similarity", request))
+        """Cosine similarity of each frame to its goal, `text` (one for every frame) or `texts`
+        (one per frame), and its reward (see RewardClient.similarity)."""
+        return await self._run(
+            messages.similarity_call(frames, text, templates, baseline, alpha, low, high, texts)
+        )
 
     async def score_trajectory(
-        self, trajectories: Sequence[Trajectory], head: str = "", num_frames: int = 0
+        self, trajectories: Sequence[Trajectory], head: str = "", num_frames: int | None = None
     ) -> TrajectoryScores:
-        """Rewards of (frames, instruction) trajectories from the reward head `head`.
-
-        The server samples `num_frames` frames uniformly from each trajectory (first and last
-        always in; 0 = the head's own number, see `info().heads`), pools their embeddings and
-        feeds them with the instruction's to the head. An empty `head` picks the server's only
-        head. Raises NotFound for a head the server does not serve, InvalidArgument naming the
-        trajectory for bad input, and NotSupportedByServer when the server predates the RPC.
-        """
-        request = messages.trajectory_request(trajectories, head, num_frames)
-        try:
-            return messages.parse_trajectory(await self._call("ScoreTrajectory", request))
-        except Unimplemented as e:
-            raise NotSupportedByServer(e.message, rpc="ScoreTrajectory") from e
+        """Rewards of (frames, instruction) trajectories from the reward head `head`; num_frames
+        None is the head's own N, 0 every frame, n > 0 n frames (see RewardClient.score_trajectory
+        for the sampling and the errors)."""
+        return await self._run(messages.trajectory_call(trajectories, head, num_frames))
 
     async def info(self) -> pb.InfoResponse:
-        """What the server runs: model, embedding size, limits, fingerprint, and `heads`
-        (one `HeadInfo` per reward head: name, num_frames, reward_mean, reward_std, ...)."""
-        return await self._call("Info", pb.InfoRequest())
-
-    def supports(self, rpc: str) -> bool:
-        """Whether these stubs have `rpc` (e.g. "ScoreTrajectory"); the server may still lack it."""
-        return callable(getattr(self._stub, rpc, None))
+        """What the server runs: model, embedding size, limits, fingerprint, and `heads`."""
+        return await self._run(messages.info_call())
 
     async def wait_ready(self, timeout: float = 30.0) -> None:
-        """Waits until the channel connects to a server, or raises Unavailable after `timeout`."""
-        try:
-            await asyncio.wait_for(self._channel.channel_ready(), timeout)
-        except asyncio.TimeoutError:
-            raise Unavailable(f"no server at {self.target} within {timeout} s") from None
+        """Waits until the channel connects to a server, or raises Unavailable after `timeout`
+        (TlsError as soon as a TLS channel's handshake fails)."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        while True:
+            remaining = deadline - loop.time()
+            wait = max(min(remaining, READY_POLL if self.tls else remaining), 0)
+            try:
+                await asyncio.wait_for(self._channel.channel_ready(), wait)
+                return
+            except asyncio.TimeoutError:
+                pass
+            if self.tls:
+                try:
+                    await self._probe()(b"", timeout=max(min(remaining, 5.0), 0.1))
+                    return
+                except grpc.RpcError as failure:
+                    self._raise_tls_failure(failure)
+            if loop.time() >= deadline:
+                raise Unavailable(f"no server at {self.target} within {timeout} s")
 
     async def close(self) -> None:
         """Closes the channel; calls in flight are cancelled."""
@@ -127,18 +105,16 @@ class AsyncRewardClient:
     async def __aexit__(self, *exc: object) -> None:
         await self.close()
 
-    async def _call(self, rpc: str, request: Any) -> Any:
-        method: Callable[..., Any] | None = getattr(self._stub, rpc, None)
-        if method is None:
-            raise NotSupportedByServer(f"these stubs have no {rpc} RPC", rpc=rpc)
+    async def _run(self, call: Call[R]) -> R:
+        """Makes `call`, sleeping between retried attempts (see ClientCore._backoff)."""
+        method = self._method(call)
         delays = self.retry.delays()
         while True:
             try:
-                return await method(request, timeout=self.timeout, metadata=self._metadata)
-            except grpc.RpcError as e:
-                if e.code() == grpc.StatusCode.UNAVAILABLE:
-                    delay = next(delays, None)
-                    if delay is not None:
-                        await asyncio.sleep(delay)
-                        continue
-                raise from_rpc_error(e, rpc) from None
+                response: Any = await method(
+                    call.request, timeout=self.timeout, metadata=self._metadata
+                )
+            except grpc.RpcError as failure:
+                await asyncio.sleep(self._backoff(failure, call, delays))
+                continue
+            return call.parse(response)

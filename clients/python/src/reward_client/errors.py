@@ -51,6 +51,13 @@ class Unavailable(RewardError, ConnectionError):
     default_code = grpc.StatusCode.UNAVAILABLE
 
 
+class TlsError(Unavailable):
+    """The TLS connection failed (code UNAVAILABLE, as gRPC reports it), and the message says why:
+    the server's certificate is not signed by `root_certificates` or does not name the host, the
+    server wants a client certificate or refuses this one, or the server does not speak TLS.
+    Retrying cannot mend a configuration, so the client raises it at once."""
+
+
 class DeadlineExceeded(RewardError, TimeoutError):
     """The call did not finish within the client's timeout (DEADLINE_EXCEEDED)."""
 
@@ -102,9 +109,61 @@ _BY_CODE: dict[grpc.StatusCode, type[RewardError]] = {
 }
 
 
-def from_rpc_error(error: grpc.RpcError, rpc: str = "") -> RewardError:
-    """The typed error for a grpc.RpcError (sync or asyncio); unknown codes give a RewardError."""
+def _tls_hint(details: str, target: str, mutual: bool) -> str | None:
+    """What a TLS client's UNAVAILABLE means when gRPC's details show a TLS failure, else None."""
+    if "CERTIFICATE_VERIFY_FAILED" in details:
+        reason = details.split("CERTIFICATE_VERIFY_FAILED", 1)[1].lstrip(": ").split(":", 1)[0]
+        reason = f" ({reason.strip()})" if reason.strip() else ""
+        return (
+            f"TLS: the certificate of the server at {target} was not accepted{reason}: pass "
+            "root_certificates= with the CA that signed it (gRPC's public roots are used without)"
+        )
+    if "Hostname Verification" in details or "Peer name" in details:
+        return (
+            f"TLS: the certificate of the server at {target} does not name that host: connect by "
+            "a name or address it lists, or set the option grpc.ssl_target_name_override"
+        )
+    if "WRONG_VERSION_NUMBER" in details:
+        return (
+            f"TLS: the server at {target} does not speak TLS: connect in plaintext "
+            "(host:port or http://, without tls=True)"
+        )
+    if "TSI_DATA_CORRUPTED" in details or "CERTIFICATE_REQUIRED" in details or "ALERT" in details:
+        if mutual:
+            return (
+                f"TLS: the server at {target} refused this client certificate: it must be "
+                "signed by the CA the server trusts (--tls-client-ca) and be valid now"
+            )
+        return (
+            f"TLS: the server at {target} closed the connection after the handshake: it "
+            "requires a client certificate (mutual TLS): pass client_certificate= and client_key="
+        )
+    if "handshake failed" in details.lower():
+        return f"TLS: the handshake with the server at {target} failed"
+    return None
+
+
+def from_rpc_error(
+    error: grpc.RpcError, rpc: str = "", tls: bool = False, mutual: bool = False, target: str = ""
+) -> RewardError:
+    """The typed error for a grpc.RpcError (sync or asyncio); unknown codes give a RewardError.
+
+    `tls`, `mutual` (a client certificate is presented) and `target` describe the channel: a
+    TLS channel's UNAVAILABLE that gRPC blames on TLS becomes a TlsError saying what to change,
+    and a plaintext channel's closed socket says that the server may want TLS.
+    """
     code = error.code() if callable(getattr(error, "code", None)) else grpc.StatusCode.UNKNOWN
     details = error.details() if callable(getattr(error, "details", None)) else str(error)
+    details = details or ""
+    if code == grpc.StatusCode.UNAVAILABLE:
+        where = target or "the target"
+        if tls:
+            hint = _tls_hint(details, where, mutual)
+            if hint is not None:
+                return TlsError(f"{hint} (gRPC: {details})", code=code, rpc=rpc)
+        elif "Socket closed" in details:
+            details += (
+                f" (if the server at {where} serves TLS, connect with tls=True or an https:// target)"
+            )
     cls = _BY_CODE.get(code, RewardError)
-    return cls(details or "", code=code, rpc=rpc)
+    return cls(details, code=code, rpc=rpc)

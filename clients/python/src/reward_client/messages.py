@@ -2,14 +2,15 @@
 
 Both clients differ only in how they wait, so everything about the wire format lives here: the
 proto messages are built from Python arguments, and responses become frozen dataclasses of numpy
-arrays.
+arrays. Each client method is one `Call` (the RPC, its request, how to read its response) made
+by a function below, which the client runs and waits for in its own way.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Union
+from typing import Any, Generic, TypeVar, Union
 
 import numpy as np
 
@@ -96,17 +97,64 @@ def _set_templates(request: pb.SimilarityRequest, templates: Templates) -> None:
     request.custom_templates.extend(list(templates))
 
 
+def _goals(text: str | None, texts: Sequence[str] | None, images: int) -> dict[str, Any]:
+    """The goal fields of a SimilarityRequest: `text` (one goal for every image) or `texts` (one
+    per image, in image order), checked before anything is sent."""
+    if text is not None and texts is not None:
+        raise InvalidArgument(
+            "text and texts are both given: pass text (one goal for every frame) or texts "
+            "(one goal per frame), not both"
+        )
+    if texts is None:
+        if text is None:
+            raise InvalidArgument(
+                "similarity needs a goal: pass text (one goal for every frame) or texts "
+                "(one goal per frame)"
+            )
+        if not isinstance(text, str):
+            raise InvalidArgument(
+                f"text must be a str, got {type(text).__name__} "
+                "(pass texts=[...] for one goal per frame)"
+            )
+        return {"text": text}
+    if isinstance(texts, (str, bytes)):
+        raise InvalidArgument(
+            f"texts must be a sequence of strings, one per frame, got a {type(texts).__name__} "
+            "(pass text=... for one goal for every frame)"
+        )
+    try:
+        goals = list(texts)
+    except TypeError:
+        raise InvalidArgument(
+            f"texts must be a sequence of strings, one per frame, got {type(texts).__name__}"
+        ) from None
+    for i, goal in enumerate(goals):
+        if not isinstance(goal, str):
+            raise InvalidArgument(f"texts[{i}] must be a str, got {type(goal).__name__}")
+    if len(goals) != images:
+        raise InvalidArgument(
+            f"texts has {len(goals)} items but frames has {images} images: texts needs one "
+            "goal per frame, in frame order (or pass text=... for one goal for every frame)"
+        )
+    return {"texts": goals}
+
+
 def similarity_request(
     frames: Frames,
-    text: str,
+    text: str | None = None,
     templates: Templates = None,
     baseline: str | None = None,
     alpha: float = 0.0,
     low: float | None = None,
     high: float | None = None,
+    texts: Sequence[str] | None = None,
 ) -> pb.SimilarityRequest:
-    """A SimilarityRequest; low/high default to the server's 0.2/0.4 when None."""
-    request = pb.SimilarityRequest(images=to_images(frames), text=text)
+    """A SimilarityRequest against `text` (one goal for every frame) or `texts` (one goal per
+    frame, in frame order); exactly one of them. low/high default to the server's 0.2/0.4 when
+    None. Raises InvalidArgument, naming the argument, for both goals or neither, or for `texts`
+    not one string per frame."""
+    images = to_images(frames)
+    request = pb.SimilarityRequest(images=images, **_goals(text, texts, len(images)))
     _set_templates(request, templates)
     if low is not None:
         request.low = low
@@ -125,19 +173,42 @@ def parse_similarity(response: pb.SimilarityResponse) -> Similarities:
     )
 
 
+_MAX_UINT32 = 2**32 - 1
+
+
+def check_num_frames(num_frames: int | None) -> int | None:
+    """`num_frames` checked: None (the head's own N), 0 (every frame) or n > 0 (n frames).
+
+    Raises InvalidArgument naming num_frames for anything else (a negative number, a bool, a
+    float, more than a uint32 holds).
+    """
+    if num_frames is None:
+        return None
+    if isinstance(num_frames, bool) or not isinstance(num_frames, (int, np.integer)):
+        raise InvalidArgument(
+            f"num_frames must be None (the head's own N), 0 (every frame) or a positive int, "
+            f"got {num_frames!r}"
+        )
+    if not 0 <= num_frames <= _MAX_UINT32:
+        raise InvalidArgument(
+            f"num_frames must be None (the head's own N), 0 (every frame) or a positive int, "
+            f"got {num_frames}"
+        )
+    return int(num_frames)
+
+
 def trajectory_request(
-    trajectories: Sequence[Trajectory], head: str = "", num_frames: int = 0
+    trajectories: Sequence[Trajectory], head: str = "", num_frames: int | None = None
 ) -> pb.ScoreTrajectoryRequest:
-    """A ScoreTrajectoryRequest; num_frames 0 lets the server use the head's own number."""
-    if num_frames < 0:
-        raise InvalidArgument(f"num_frames must be 0 (the head's own) or more, got {num_frames}")
+    """A ScoreTrajectoryRequest. `num_frames`: None leaves the field unset (the head's own N),
+    0 asks for every frame of each trajectory, n > 0 for n frames sampled uniformly."""
+    frames = check_num_frames(num_frames)
     request = pb.ScoreTrajectoryRequest(head=head)
-    # 0 is left unset: the head's own number (num_frames is `optional`: an explicit 0 asks for
-    # every frame).
-    if num_frames:
-        request.num_frames = int(num_frames)
-    for t, (frames, instruction) in enumerate(trajectories):
-        images = to_images(frames, field=f"trajectories[{t}].frames")
+    if frames is not None:
+        # `optional` in the proto: an explicit 0 goes on the wire and means every frame.
+        request.num_frames = frames
+    for t, (frames_t, instruction) in enumerate(trajectories):
+        images = to_images(frames_t, field=f"trajectories[{t}].frames")
         request.trajectories.append(pb.Trajectory(frames=images, instruction=instruction))
     return request
 
@@ -173,3 +244,53 @@ def find_head(info: pb.InfoResponse, head: str = "") -> pb.HeadInfo:
         if h.name == head:
             return h
     raise NotFound(f"no head named {head!r}; loaded heads: {names}")
+
+
+R = TypeVar("R")
+
+
+@dataclass(frozen=True)
+class Call(Generic[R]):
+    """One RPC to make: its name, the request message, and `parse` for its response.
+
+    `newer_rpc` marks an RPC that older servers lack: their UNIMPLEMENTED becomes
+    NotSupportedByServer.
+    """
+
+    rpc: str
+    request: Any
+    parse: Callable[[Any], R]
+    newer_rpc: bool = False
+
+
+def embed_call(images: Frames | None, texts: Sequence[str] | str | None) -> Call[Embeddings]:
+    """The Embed call of `client.embed`."""
+    return Call("Embed", embed_request(images, texts), parse_embed)
+
+
+def similarity_call(
+    frames: Frames,
+    text: str | None = None,
+    templates: Templates = None,
+    baseline: str | None = None,
+    alpha: float = 0.0,
+    low: float | None = None,
+    high: float | None = None,
+    texts: Sequence[str] | None = None,
+) -> Call[Similarities]:
+    """The Similarity call of `client.similarity`."""
+    request = similarity_request(frames, text, templates, baseline, alpha, low, high, texts)
+    return Call("Similarity", request, parse_similarity)
+
+
+def trajectory_call(
+    trajectories: Sequence[Trajectory], head: str = "", num_frames: int | None = None
+) -> Call[TrajectoryScores]:
+    """The ScoreTrajectory call of `client.score_trajectory`."""
+    request = trajectory_request(trajectories, head, num_frames)
+    return Call("ScoreTrajectory", request, parse_trajectory, newer_rpc=True)
+
+
+def info_call() -> Call[pb.InfoResponse]:
+    """The Info call of `client.info` (the response is returned as it is)."""
+    return Call("Info", pb.InfoRequest(), lambda response: response)
