@@ -15,6 +15,7 @@ use crate::error::{ServiceError, StartupError};
 use crate::head_registry::{Heads, LoadedHead};
 use crate::model_dir::ModelDir;
 use crate::preprocess::{ImageData, Preprocessor};
+use crate::prompts::Prompts;
 use crate::similarity::{GoalBaseline, dot, ensemble, scaled_reward};
 use crate::templates::Templates;
 use crate::text_cache::TextCache;
@@ -23,7 +24,7 @@ use crate::tower::{SessionOptions, TextTower, VisionTower};
 #[cfg(doc)]
 use crate::trajectory::sample_indices;
 use crate::trajectory::{FramePlan, features};
-use crate::validate::{Limits, Scale, ValidEmbed, ValidSimilarity, ValidTrajectories};
+use crate::validate::{Goal, Limits, Scale, ValidEmbed, ValidSimilarity, ValidTrajectories};
 
 /// Everything needed to load an engine.
 #[derive(Debug, Clone)]
@@ -62,6 +63,8 @@ pub struct EngineConfig {
     pub pad_text_to_context: bool,
     /// Trajectory reward heads to serve, `(name, file)`.
     pub heads: Vec<(String, PathBuf)>,
+    /// Learned prompts to serve, `(name, file)`.
+    pub prompts: Vec<(String, PathBuf)>,
 }
 
 impl EngineConfig {
@@ -88,6 +91,7 @@ impl EngineConfig {
             max_template_bytes: 1024,
             pad_text_to_context: false,
             heads: Vec::new(),
+            prompts: Vec::new(),
         }
     }
 }
@@ -145,6 +149,7 @@ pub struct Engine {
     text: Batcher<Vec<i64>>,
     cache: TextCache,
     heads: Heads,
+    prompts: Prompts,
 }
 
 impl Engine {
@@ -212,30 +217,28 @@ impl Engine {
         }
         let fingerprint = model.fingerprint()?;
         let heads = Heads::load(&config.heads, &fingerprint, image_dim)?;
+        let prompts = Prompts::load(&config.prompts, &fingerprint, image_dim)?;
         Self::assemble(
             config,
             model,
             fingerprint,
             image_dim,
             tokenizer,
-            vision,
-            text,
-            heads,
+            (vision, text),
+            (heads, prompts),
         )
     }
 
     /// An engine over any two tower models: what [`Engine::load`] does once the ONNX sessions
     /// run, and what unit tests do with fake towers (no ONNX Runtime needed).
-    #[allow(clippy::too_many_arguments)]
     pub fn assemble<V, T>(
         config: &EngineConfig,
         model: ModelDir,
         fingerprint: String,
         embedding_dim: usize,
         tokenizer: Arc<ClipTokenizer>,
-        vision: V,
-        text: T,
-        heads: Heads,
+        (vision, text): (V, T),
+        (heads, prompts): (Heads, Prompts),
     ) -> Result<Self, StartupError>
     where
         V: BatchModel<Input = Vec<f32>>,
@@ -265,6 +268,7 @@ impl Engine {
             tokenizer,
             cache: TextCache::new(config.text_cache_size, config.text_cache_bytes),
             heads,
+            prompts,
         })
     }
 
@@ -386,28 +390,55 @@ impl Engine {
             baseline,
             ..
         } = q;
-        // Each distinct goal is embedded once; image i reads goal goal_of[i].
-        let mut goals: Vec<&str> = Vec::new();
-        let mut position: HashMap<&str, usize> = HashMap::new();
-        let goal_of: Vec<usize> = (0..images.len())
-            .map(|i| {
-                let goal = goal.of(i);
-                *position.entry(goal).or_insert_with(|| {
-                    goals.push(goal);
-                    goals.len() - 1
-                })
-            })
-            .collect();
+        // Goal texts to embed (each distinct one once), or a goal vector given whole; image i
+        // reads goal goal_of[i].
+        let n = images.len();
+        let mut goal_texts: Vec<&str> = Vec::new();
+        let mut given: Option<Vec<f32>> = None;
+        let goal_of: Vec<usize> = match &goal {
+            Goal::Shared(text) => {
+                goal_texts.push(text);
+                vec![0; n]
+            }
+            Goal::PerImage(texts) => {
+                let mut position: HashMap<&str, usize> = HashMap::new();
+                texts
+                    .iter()
+                    .map(|t| {
+                        *position.entry(t).or_insert_with(|| {
+                            goal_texts.push(t);
+                            goal_texts.len() - 1
+                        })
+                    })
+                    .collect()
+            }
+            Goal::Prompt(name) => {
+                given = Some(self.prompts.get(name)?.1.embedding.clone());
+                vec![0; n]
+            }
+            Goal::Embedding(vector) => {
+                given = Some(vector.clone());
+                vec![0; n]
+            }
+        };
         let texts = async {
-            let mut texts = goals.clone();
+            let mut texts = goal_texts.clone();
             texts.extend(baseline.as_ref().map(|b| b.text.as_str()));
-            let mut rows = self.text_embeddings(&texts, &templates).await?;
+            let mut rows = if texts.is_empty() {
+                Vec::new()
+            } else {
+                self.text_embeddings(&texts, &templates).await?
+            };
             let baseline = baseline
                 .as_ref()
                 .map(|b| (rows.pop().expect("baseline row"), b.alpha));
             Ok::<_, ServiceError>((rows, baseline))
         };
-        let (images, (goals, baseline)) = tokio::try_join!(self.embed_images(images), texts)?;
+        let (images, (rows, baseline)) = tokio::try_join!(self.embed_images(images), texts)?;
+        let goals = match given {
+            Some(vector) => vec![vector],
+            None => rows,
+        };
         let similarities: Vec<f32> = images
             .iter()
             .zip(&goal_of)
@@ -447,6 +478,11 @@ impl Engine {
     /// The trajectory reward heads.
     pub fn heads(&self) -> &Heads {
         &self.heads
+    }
+
+    /// The learned prompts.
+    pub fn prompts(&self) -> &Prompts {
+        &self.prompts
     }
 
     /// Rewards of whole trajectories from a reward head (the RoboReward recipe).
@@ -579,9 +615,8 @@ mod tests {
             fingerprint,
             DIM,
             Arc::new(tokenizer),
-            MeanVision,
-            HashText(batches.clone()),
-            heads,
+            (MeanVision, HashText(batches.clone())),
+            (heads, Prompts::load(&[], "", DIM).unwrap()),
         )
         .unwrap();
         (engine, batches)

@@ -40,6 +40,8 @@ pub mod head_registry;
 mod metrics;
 pub mod model_dir;
 pub mod preprocess;
+pub mod prompts;
+pub mod registry;
 mod requests;
 pub mod resize;
 pub mod runtime;

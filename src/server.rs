@@ -97,8 +97,12 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         tracing::info!(head = %name, path = %path.display(), sha256 = %loaded.sha256,
             num_frames = loaded.head.meta.num_frames, "reward head loaded");
     }
+    for (name, path, prompt) in engine.prompts().list() {
+        tracing::info!(prompt = %name, path = %path.display(), goal = %prompt.goal,
+            context_vectors = prompt.context_vectors, "learned prompt loaded");
+    }
     let reload_task = match config.head_reload_interval {
-        Some(every) if !engine.heads().is_empty() => {
+        Some(every) if !engine.heads().is_empty() || !engine.prompts().is_empty() => {
             Some(tokio::spawn(watch_heads(engine.clone(), every, stopped())))
         }
         _ => None,
@@ -297,10 +301,11 @@ async fn watch_files(
     .await
 }
 
-/// Reloads changed head files every `every` until `stop` completes.
+/// Reloads changed head and prompt files every `every` until `stop` completes.
 async fn watch_heads(engine: Arc<Engine>, every: Duration, stop: impl Future<Output = ()>) {
     every_until(every, stop, move || {
         engine.heads().reload_changed();
+        engine.prompts().reload_changed();
     })
     .await
 }

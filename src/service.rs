@@ -13,7 +13,7 @@ use tracing::Instrument;
 use crate::engine::Engine;
 use crate::error::ServiceError;
 use crate::proto::{
-    self, EmbedRequest, EmbedResponse, Embedding, HeadInfo, InfoRequest, InfoResponse,
+    self, EmbedRequest, EmbedResponse, Embedding, HeadInfo, InfoRequest, InfoResponse, PromptInfo,
     ScoreTrajectoryRequest, ScoreTrajectoryResponse, SimilarityRequest, SimilarityResponse,
     TowerInfo,
 };
@@ -137,6 +137,20 @@ impl proto::reward_service_server::RewardService for RewardApi {
                             sha256: loaded.sha256.clone(),
                             clip_fingerprint: m.clip_fingerprint.clone(),
                         }
+                    })
+                    .collect(),
+                prompts: self
+                    .engine
+                    .prompts()
+                    .list()
+                    .into_iter()
+                    .map(|(name, path, p)| PromptInfo {
+                        name,
+                        path: path.display().to_string(),
+                        goal: p.goal.clone(),
+                        context_vectors: p.context_vectors as u32,
+                        references: p.references as u32,
+                        sha256: p.sha256.clone(),
                     })
                     .collect(),
             })

@@ -36,6 +36,8 @@ pub struct Limits {
     pub max_templates: usize,
     /// Longest custom template in bytes (`--max-template-bytes`).
     pub max_template_bytes: usize,
+    /// The model's embedding size, which a client's goal vector must have.
+    pub embedding_dim: usize,
 }
 
 impl Limits {
@@ -46,6 +48,7 @@ impl Limits {
             max_texts: info.max_texts_per_request,
             max_templates: info.max_templates,
             max_template_bytes: info.max_template_bytes,
+            embedding_dim: info.embedding_dim,
         }
     }
 }
@@ -68,20 +71,14 @@ pub struct ValidEmbed {
 /// What the images of a Similarity request are scored against.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Goal {
-    /// One goal for every image (`text`).
+    /// One goal text for every image (`text`).
     Shared(String),
-    /// One goal per image, in image order (`texts`).
+    /// One goal text per image, in image order (`texts`).
     PerImage(Vec<String>),
-}
-
-impl Goal {
-    /// The goal of image `i`.
-    pub fn of(&self, i: usize) -> &str {
-        match self {
-            Self::Shared(text) => text,
-            Self::PerImage(texts) => &texts[i],
-        }
-    }
+    /// A learned prompt by name (`prompt`), for every image.
+    Prompt(String),
+    /// A goal vector, L2-normalised and of the model's size (`goal_embedding`), for every image.
+    Embedding(Vec<f32>),
 }
 
 /// The similarity range mapped onto rewards -1 to 0, checked usable in f32.
@@ -173,17 +170,24 @@ pub fn similarity(
     if req.baseline.is_empty() && req.alpha != 0.0 {
         return Err(ServiceError::invalid("alpha is set but baseline is empty"));
     }
-    let goal = match (req.text.is_empty(), req.texts.is_empty()) {
-        (false, false) => {
-            return Err(ServiceError::invalid(
-                "text and texts are both set: set `text` (one goal for every image) or `texts` (one per image)",
-            ));
-        }
-        (_, true) => {
-            text("text", &req.text)?;
-            Goal::Shared(req.text)
-        }
-        (true, false) => {
+    let set: Vec<&str> = [
+        (!req.text.is_empty(), "text"),
+        (!req.texts.is_empty(), "texts"),
+        (!req.prompt.is_empty(), "prompt"),
+        (req.goal_embedding.is_some(), "goal_embedding"),
+    ]
+    .into_iter()
+    .filter_map(|(set, name)| set.then_some(name))
+    .collect();
+    if set.len() > 1 {
+        return Err(ServiceError::invalid(format!(
+            "{} are {} set: set exactly one of text (one goal for every image), texts (one per image), prompt (a learned prompt) and goal_embedding (a goal vector)",
+            set.join(" and "),
+            if set.len() == 2 { "both" } else { "all" }
+        )));
+    }
+    let goal = match set.first().copied() {
+        Some("texts") => {
             if req.texts.len() != req.images.len() {
                 return Err(ServiceError::invalid(format!(
                     "texts has {} items but images has {}: send one text per image, or one `text` for all",
@@ -195,6 +199,15 @@ pub fn similarity(
                 text(&format!("texts[{i}]"), t)?;
             }
             Goal::PerImage(req.texts)
+        }
+        Some("prompt") => Goal::Prompt(req.prompt),
+        Some("goal_embedding") => Goal::Embedding(goal_vector(
+            req.goal_embedding.map(|e| e.values).unwrap_or_default(),
+            limits.embedding_dim,
+        )?),
+        _ => {
+            text("text", &req.text)?;
+            Goal::Shared(req.text)
         }
     };
     let scale = scale(
@@ -361,6 +374,30 @@ fn templates(set: i32, custom: Vec<String>, limits: &Limits) -> Result<Templates
     })
 }
 
+/// A client's goal vector: the model's size, finite, not zero; returned L2-normalised.
+fn goal_vector(mut values: Vec<f32>, dim: usize) -> Result<Vec<f32>, ServiceError> {
+    if values.len() != dim {
+        return Err(ServiceError::invalid(format!(
+            "goal_embedding has {} values but this model's embeddings have {dim}",
+            values.len()
+        )));
+    }
+    if let Some(i) = values.iter().position(|x| !x.is_finite()) {
+        return Err(ServiceError::invalid(format!(
+            "goal_embedding[{i}] is {}: every value must be finite",
+            values[i]
+        )));
+    }
+    let norm = values.iter().map(|x| x * x).sum::<f32>().sqrt();
+    if norm == 0.0 || !norm.is_finite() {
+        return Err(ServiceError::invalid(
+            "goal_embedding is all zeros (or its norm overflows f32): it has no direction",
+        ));
+    }
+    values.iter_mut().for_each(|x| *x /= norm);
+    Ok(values)
+}
+
 /// Checks the reward scaling: finite, ordered, and with 1 / (high - low) finite in f32.
 fn scale(low: f32, high: f32) -> Result<Scale, ServiceError> {
     if !(low.is_finite() && high.is_finite() && high > low) {
@@ -386,6 +423,7 @@ mod tests {
         max_texts: 2,
         max_templates: 2,
         max_template_bytes: 16,
+        embedding_dim: 3,
     };
 
     fn image() -> Image {
@@ -421,11 +459,14 @@ mod tests {
         per_image.text.clear();
         per_image.texts = vec!["a red snake".into(), "a blue snake".into()];
         let v = similarity(per_image.clone(), &LIMITS).unwrap();
-        assert_eq!(v.goal.of(1), "a blue snake");
+        assert_eq!(
+            v.goal,
+            Goal::PerImage(vec!["a red snake".into(), "a blue snake".into()])
+        );
 
         let mut both = per_image.clone();
         both.text = "a red snake".into();
-        assert!(refused(similarity(both, &LIMITS)).contains("both set"));
+        assert!(refused(similarity(both, &LIMITS)).contains("text and texts are both set"));
         let mut short = per_image.clone();
         short.texts.pop();
         assert!(refused(similarity(short, &LIMITS)).contains("texts has 1 items but images has 2"));
@@ -435,6 +476,32 @@ mod tests {
         let mut none = request(1);
         none.text.clear();
         assert_eq!(refused(similarity(none, &LIMITS)), "text is empty");
+    }
+
+    #[test]
+    fn a_goal_vector_is_checked_and_normalised_and_exclusive() {
+        let with = |values: Vec<f32>| SimilarityRequest {
+            images: vec![image()],
+            goal_embedding: Some(proto::Embedding { values }),
+            ..Default::default()
+        };
+        let v = similarity(with(vec![0.0, 3.0, 4.0]), &LIMITS).unwrap();
+        assert_eq!(v.goal, Goal::Embedding(vec![0.0, 0.6, 0.8]));
+        assert!(refused(similarity(with(vec![1.0; 4]), &LIMITS)).contains("has 4 values"));
+        assert!(refused(similarity(with(vec![0.0; 3]), &LIMITS)).contains("all zeros"));
+        let nan = refused(similarity(with(vec![1.0, f32::NAN, 0.0]), &LIMITS));
+        assert!(nan.contains("goal_embedding[1]"), "{nan}");
+        let mut two = with(vec![1.0, 0.0, 0.0]);
+        two.prompt = "red_W".into();
+        let e = refused(similarity(two, &LIMITS));
+        assert!(e.contains("prompt and goal_embedding are both set"), "{e}");
+        let mut prompt = request(1);
+        prompt.text.clear();
+        prompt.prompt = "red_W".into();
+        assert_eq!(
+            similarity(prompt, &LIMITS).unwrap().goal,
+            Goal::Prompt("red_W".into())
+        );
     }
 
     #[test]

@@ -9,8 +9,10 @@ gets a throwaway config, data directory and port; it scrapes every second.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import struct
 import shutil
 import subprocess
 import tempfile
@@ -41,12 +43,47 @@ def server_binary() -> Path:
     return path if path.is_absolute() else REPO / path
 
 
+def model_fingerprint(model: Path = MODEL) -> str:
+    """The server's fingerprint of `model`: SHA-256 over its vision graph, text graph and
+    tokenizer, in that order (src/model_dir.rs)."""
+    digest = hashlib.sha256()
+    for name in ("onnx/vision_model.onnx", "onnx/text_model.onnx", "tokenizer.json"):
+        digest.update((model / name).read_bytes())
+    return digest.hexdigest()
+
+
+def write_learned_prompt(path: Path, embedding: list[float], goal: str, model: Path = MODEL) -> Path:
+    """A learned-prompt file (the safetensors layout tools/tune_prompt.py writes) for `model`,
+    with no context vectors: plumbing, so the prompt series exist in the stack's metrics."""
+    data = struct.pack(f"<{len(embedding)}f", *embedding)
+    header = {
+        "embedding": {"dtype": "F32", "shape": [len(embedding)], "data_offsets": [0, len(data)]},
+        "context": {"dtype": "F32", "shape": [0, 0], "data_offsets": [len(data), len(data)]},
+        "__metadata__": {
+            "format": "reward-server learned prompt v1",
+            "goal": goal,
+            "m": "0",
+            "k": "0",
+            "clip_fingerprint": model_fingerprint(model),
+        },
+    }
+    text = json.dumps(header).encode()
+    text += b" " * (-len(text) % 8)
+    path.write_bytes(struct.pack("<Q", len(text)) + text + data)
+    return path
+
+
 def start_server(*args: str) -> LocalServer:
-    """reward-server on tiny-clip with its reward head, free loopback ports, one intra-op thread,
-    and `args`."""
+    """reward-server on tiny-clip with its reward head and a plumbing learned prompt, free
+    loopback ports, one intra-op thread, and `args`."""
     head = ["--head", f"synth={HEAD.relative_to(REPO)}"]
+    prompt_dir = Path(tempfile.mkdtemp(prefix="reward-prompt-"))
+    prompt = write_learned_prompt(prompt_dir / "plumbing.safetensors", [1.0] * 32, "a robot")
     return LocalServer(
-        server_binary(), MODEL, args=["--threads", "1", *head, *args], cwd=REPO
+        server_binary(),
+        MODEL,
+        args=["--threads", "1", *head, "--prompt", f"plumbing={prompt}", *args],
+        cwd=REPO,
     ).start()
 
 

@@ -25,7 +25,10 @@ REQUIRED_PANELS = {
         "reward_inference_duration_seconds",
     ],
     "Text-cache hit rate": ["reward_text_cache_hits_total", "reward_text_cache_misses_total"],
-    "Reward-head reloads": ["reward_head_reloads_total"],
+    "Reward-head and learned-prompt reloads": [
+        "reward_head_reloads_total",
+        "reward_prompt_reloads_total",
+    ],
 }
 
 

@@ -138,13 +138,21 @@ pub struct Args {
     /// or comma-separated in REWARD_HEADS.
     #[arg(long = "head", env = "REWARD_HEADS", value_delimiter = ',', value_parser = parse_head)]
     heads: Vec<(String, PathBuf)>,
-    /// How often head files are checked for changes and reloaded (e.g. "1s"; "0s" never).
+    /// A learned prompt to serve as NAME=PATH (a `tools/tune_prompt.py` file; Similarity's
+    /// `prompt` names it); repeatable, or comma-separated in REWARD_PROMPTS.
+    #[arg(long = "prompt", env = "REWARD_PROMPTS", value_delimiter = ',', value_parser = parse_prompt)]
+    prompts: Vec<(String, PathBuf)>,
+    /// How often head and prompt files are checked for changes and reloaded (e.g. "1s"; "0s" never).
     #[arg(long, env = "REWARD_HEAD_RELOAD_INTERVAL", default_value = "1s", value_parser = humantime::parse_duration)]
     head_reload_interval: Duration,
 }
 
 fn parse_head(spec: &str) -> Result<(String, PathBuf), String> {
     reward_server::head_registry::parse_spec(spec)
+}
+
+fn parse_prompt(spec: &str) -> Result<(String, PathBuf), String> {
+    reward_server::prompts::parse_spec(spec)
 }
 
 impl Args {
@@ -184,6 +192,7 @@ impl Args {
         engine.max_template_bytes = self.max_template_bytes;
         engine.pad_text_to_context = self.pad_text_to_context;
         engine.heads = self.heads;
+        engine.prompts = self.prompts;
         Ok(ServerConfig {
             head_reload_interval: (!self.head_reload_interval.is_zero())
                 .then_some(self.head_reload_interval),

@@ -24,15 +24,15 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16reward/v1/reward.proto\x12\treward.v1\"F\n\x05Image\x12\x11\n\x07\x65ncoded\x18\x01 \x01(\x0cH\x00\x12\"\n\x03raw\x18\x02 \x01(\x0b\x32\x13.reward.v1.RawImageH\x00\x42\x06\n\x04\x64\x61ta\"6\n\x08RawImage\x12\r\n\x05width\x18\x01 \x01(\r\x12\x0e\n\x06height\x18\x02 \x01(\r\x12\x0b\n\x03rgb\x18\x03 \x01(\x0c\"\x1b\n\tEmbedding\x12\x0e\n\x06values\x18\x01 \x03(\x02\"?\n\x0c\x45mbedRequest\x12 \n\x06images\x18\x01 \x03(\x0b\x32\x10.reward.v1.Image\x12\r\n\x05texts\x18\x02 \x03(\t\"Z\n\rEmbedResponse\x12$\n\x06images\x18\x01 \x03(\x0b\x32\x14.reward.v1.Embedding\x12#\n\x05texts\x18\x02 \x03(\x0b\x32\x14.reward.v1.Embedding\"\xee\x01\n\x11SimilarityRequest\x12 \n\x06images\x18\x01 \x03(\x0b\x32\x10.reward.v1.Image\x12\x0c\n\x04text\x18\x02 \x01(\t\x12)\n\ttemplates\x18\x03 \x01(\x0e\x32\x16.reward.v1.TemplateSet\x12\x18\n\x10\x63ustom_templates\x18\x04 \x03(\t\x12\x10\n\x03low\x18\x05 \x01(\x02H\x00\x88\x01\x01\x12\x11\n\x04high\x18\x06 \x01(\x02H\x01\x88\x01\x01\x12\x10\n\x08\x62\x61seline\x18\x07 \x01(\t\x12\r\n\x05\x61lpha\x18\x08 \x01(\x02\x12\r\n\x05texts\x18\t \x03(\tB\x06\n\x04_lowB\x07\n\x05_high\";\n\x12SimilarityResponse\x12\x14\n\x0csimilarities\x18\x01 \x03(\x02\x12\x0f\n\x07rewards\x18\x02 \x03(\x02\"\r\n\x0bInfoRequest\"[\n\tTowerInfo\x12\x11\n\tmax_batch\x18\x01 \x01(\r\x12\x14\n\x0cmax_delay_us\x18\x02 \x01(\x04\x12\x12\n\nqueue_size\x18\x03 \x01(\r\x12\x11\n\tonnx_file\x18\x04 \x01(\t\"\xd7\x02\n\x0cInfoResponse\x12\x12\n\nmodel_path\x18\x01 \x01(\t\x12\x15\n\rembedding_dim\x18\x02 \x01(\r\x12\x12\n\nimage_size\x18\x03 \x01(\r\x12\x16\n\x0e\x63ontext_length\x18\x04 \x01(\r\x12$\n\x06vision\x18\x05 \x01(\x0b\x32\x14.reward.v1.TowerInfo\x12\"\n\x04text\x18\x06 \x01(\x0b\x32\x14.reward.v1.TowerInfo\x12\x16\n\x0eserver_version\x18\x07 \x01(\t\x12\x11\n\tquantized\x18\x08 \x01(\x08\x12\x1e\n\x16max_images_per_request\x18\t \x01(\r\x12\x1c\n\x14max_pixels_per_image\x18\n \x01(\x04\x12\x19\n\x11model_fingerprint\x18\x0b \x01(\t\x12\"\n\x05heads\x18\x0c \x03(\x0b\x32\x13.reward.v1.HeadInfo\"\xae\x01\n\x08HeadInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0c\n\x04path\x18\x02 \x01(\t\x12\x12\n\nnum_frames\x18\x03 \x01(\r\x12\x0f\n\x07pooling\x18\x04 \x01(\t\x12\x13\n\x0breward_mean\x18\x05 \x01(\x02\x12\x12\n\nreward_std\x18\x06 \x01(\x02\x12\x0e\n\x06hidden\x18\x07 \x01(\r\x12\x0e\n\x06sha256\x18\x08 \x01(\t\x12\x18\n\x10\x63lip_fingerprint\x18\t \x01(\t\"C\n\nTrajectory\x12 \n\x06\x66rames\x18\x01 \x03(\x0b\x32\x10.reward.v1.Image\x12\x13\n\x0binstruction\x18\x02 \x01(\t\"{\n\x16ScoreTrajectoryRequest\x12+\n\x0ctrajectories\x18\x01 \x03(\x0b\x32\x15.reward.v1.Trajectory\x12\x0c\n\x04head\x18\x02 \x01(\t\x12\x17\n\nnum_frames\x18\x03 \x01(\rH\x00\x88\x01\x01\x42\r\n\x0b_num_frames\">\n\x17ScoreTrajectoryResponse\x12\x0f\n\x07rewards\x18\x01 \x03(\x02\x12\x12\n\nnormalized\x18\x02 \x03(\x02*r\n\x0bTemplateSet\x12\x15\n\x11TEMPLATE_SET_NONE\x10\x00\x12\x16\n\x12TEMPLATE_SET_PHOTO\x10\x01\x12\x1b\n\x17TEMPLATE_SET_IMAGENET80\x10\x02\x12\x17\n\x13TEMPLATE_SET_CUSTOM\x10\x03\x32\xa9\x02\n\rRewardService\x12:\n\x05\x45mbed\x12\x17.reward.v1.EmbedRequest\x1a\x18.reward.v1.EmbedResponse\x12I\n\nSimilarity\x12\x1c.reward.v1.SimilarityRequest\x1a\x1d.reward.v1.SimilarityResponse\x12\x37\n\x04Info\x12\x16.reward.v1.InfoRequest\x1a\x17.reward.v1.InfoResponse\x12X\n\x0fScoreTrajectory\x12!.reward.v1.ScoreTrajectoryRequest\x1a\".reward.v1.ScoreTrajectoryResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16reward/v1/reward.proto\x12\treward.v1\"F\n\x05Image\x12\x11\n\x07\x65ncoded\x18\x01 \x01(\x0cH\x00\x12\"\n\x03raw\x18\x02 \x01(\x0b\x32\x13.reward.v1.RawImageH\x00\x42\x06\n\x04\x64\x61ta\"6\n\x08RawImage\x12\r\n\x05width\x18\x01 \x01(\r\x12\x0e\n\x06height\x18\x02 \x01(\r\x12\x0b\n\x03rgb\x18\x03 \x01(\x0c\"\x1b\n\tEmbedding\x12\x0e\n\x06values\x18\x01 \x03(\x02\"?\n\x0c\x45mbedRequest\x12 \n\x06images\x18\x01 \x03(\x0b\x32\x10.reward.v1.Image\x12\r\n\x05texts\x18\x02 \x03(\t\"Z\n\rEmbedResponse\x12$\n\x06images\x18\x01 \x03(\x0b\x32\x14.reward.v1.Embedding\x12#\n\x05texts\x18\x02 \x03(\x0b\x32\x14.reward.v1.Embedding\"\xac\x02\n\x11SimilarityRequest\x12 \n\x06images\x18\x01 \x03(\x0b\x32\x10.reward.v1.Image\x12\x0c\n\x04text\x18\x02 \x01(\t\x12)\n\ttemplates\x18\x03 \x01(\x0e\x32\x16.reward.v1.TemplateSet\x12\x18\n\x10\x63ustom_templates\x18\x04 \x03(\t\x12\x10\n\x03low\x18\x05 \x01(\x02H\x00\x88\x01\x01\x12\x11\n\x04high\x18\x06 \x01(\x02H\x01\x88\x01\x01\x12\x10\n\x08\x62\x61seline\x18\x07 \x01(\t\x12\r\n\x05\x61lpha\x18\x08 \x01(\x02\x12\r\n\x05texts\x18\t \x03(\t\x12\x0e\n\x06prompt\x18\n \x01(\t\x12,\n\x0egoal_embedding\x18\x0b \x01(\x0b\x32\x14.reward.v1.EmbeddingB\x06\n\x04_lowB\x07\n\x05_high\";\n\x12SimilarityResponse\x12\x14\n\x0csimilarities\x18\x01 \x03(\x02\x12\x0f\n\x07rewards\x18\x02 \x03(\x02\"\r\n\x0bInfoRequest\"[\n\tTowerInfo\x12\x11\n\tmax_batch\x18\x01 \x01(\r\x12\x14\n\x0cmax_delay_us\x18\x02 \x01(\x04\x12\x12\n\nqueue_size\x18\x03 \x01(\r\x12\x11\n\tonnx_file\x18\x04 \x01(\t\"\xff\x02\n\x0cInfoResponse\x12\x12\n\nmodel_path\x18\x01 \x01(\t\x12\x15\n\rembedding_dim\x18\x02 \x01(\r\x12\x12\n\nimage_size\x18\x03 \x01(\r\x12\x16\n\x0e\x63ontext_length\x18\x04 \x01(\r\x12$\n\x06vision\x18\x05 \x01(\x0b\x32\x14.reward.v1.TowerInfo\x12\"\n\x04text\x18\x06 \x01(\x0b\x32\x14.reward.v1.TowerInfo\x12\x16\n\x0eserver_version\x18\x07 \x01(\t\x12\x11\n\tquantized\x18\x08 \x01(\x08\x12\x1e\n\x16max_images_per_request\x18\t \x01(\r\x12\x1c\n\x14max_pixels_per_image\x18\n \x01(\x04\x12\x19\n\x11model_fingerprint\x18\x0b \x01(\t\x12\"\n\x05heads\x18\x0c \x03(\x0b\x32\x13.reward.v1.HeadInfo\x12&\n\x07prompts\x18\r \x03(\x0b\x32\x15.reward.v1.PromptInfo\"s\n\nPromptInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0c\n\x04path\x18\x02 \x01(\t\x12\x0c\n\x04goal\x18\x03 \x01(\t\x12\x17\n\x0f\x63ontext_vectors\x18\x04 \x01(\r\x12\x12\n\nreferences\x18\x05 \x01(\r\x12\x0e\n\x06sha256\x18\x06 \x01(\t\"\xae\x01\n\x08HeadInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0c\n\x04path\x18\x02 \x01(\t\x12\x12\n\nnum_frames\x18\x03 \x01(\r\x12\x0f\n\x07pooling\x18\x04 \x01(\t\x12\x13\n\x0breward_mean\x18\x05 \x01(\x02\x12\x12\n\nreward_std\x18\x06 \x01(\x02\x12\x0e\n\x06hidden\x18\x07 \x01(\r\x12\x0e\n\x06sha256\x18\x08 \x01(\t\x12\x18\n\x10\x63lip_fingerprint\x18\t \x01(\t\"C\n\nTrajectory\x12 \n\x06\x66rames\x18\x01 \x03(\x0b\x32\x10.reward.v1.Image\x12\x13\n\x0binstruction\x18\x02 \x01(\t\"{\n\x16ScoreTrajectoryRequest\x12+\n\x0ctrajectories\x18\x01 \x03(\x0b\x32\x15.reward.v1.Trajectory\x12\x0c\n\x04head\x18\x02 \x01(\t\x12\x17\n\nnum_frames\x18\x03 \x01(\rH\x00\x88\x01\x01\x42\r\n\x0b_num_frames\">\n\x17ScoreTrajectoryResponse\x12\x0f\n\x07rewards\x18\x01 \x03(\x02\x12\x12\n\nnormalized\x18\x02 \x03(\x02*r\n\x0bTemplateSet\x12\x15\n\x11TEMPLATE_SET_NONE\x10\x00\x12\x16\n\x12TEMPLATE_SET_PHOTO\x10\x01\x12\x1b\n\x17TEMPLATE_SET_IMAGENET80\x10\x02\x12\x17\n\x13TEMPLATE_SET_CUSTOM\x10\x03\x32\xa9\x02\n\rRewardService\x12:\n\x05\x45mbed\x12\x17.reward.v1.EmbedRequest\x1a\x18.reward.v1.EmbedResponse\x12I\n\nSimilarity\x12\x1c.reward.v1.SimilarityRequest\x1a\x1d.reward.v1.SimilarityResponse\x12\x37\n\x04Info\x12\x16.reward.v1.InfoRequest\x1a\x17.reward.v1.InfoResponse\x12X\n\x0fScoreTrajectory\x12!.reward.v1.ScoreTrajectoryRequest\x1a\".reward.v1.ScoreTrajectoryResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'reward.v1.reward_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_TEMPLATESET']._serialized_start=1542
-  _globals['_TEMPLATESET']._serialized_end=1656
+  _globals['_TEMPLATESET']._serialized_start=1761
+  _globals['_TEMPLATESET']._serialized_end=1875
   _globals['_IMAGE']._serialized_start=37
   _globals['_IMAGE']._serialized_end=107
   _globals['_RAWIMAGE']._serialized_start=109
@@ -44,23 +44,25 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_EMBEDRESPONSE']._serialized_start=259
   _globals['_EMBEDRESPONSE']._serialized_end=349
   _globals['_SIMILARITYREQUEST']._serialized_start=352
-  _globals['_SIMILARITYREQUEST']._serialized_end=590
-  _globals['_SIMILARITYRESPONSE']._serialized_start=592
-  _globals['_SIMILARITYRESPONSE']._serialized_end=651
-  _globals['_INFOREQUEST']._serialized_start=653
-  _globals['_INFOREQUEST']._serialized_end=666
-  _globals['_TOWERINFO']._serialized_start=668
-  _globals['_TOWERINFO']._serialized_end=759
-  _globals['_INFORESPONSE']._serialized_start=762
-  _globals['_INFORESPONSE']._serialized_end=1105
-  _globals['_HEADINFO']._serialized_start=1108
-  _globals['_HEADINFO']._serialized_end=1282
-  _globals['_TRAJECTORY']._serialized_start=1284
-  _globals['_TRAJECTORY']._serialized_end=1351
-  _globals['_SCORETRAJECTORYREQUEST']._serialized_start=1353
-  _globals['_SCORETRAJECTORYREQUEST']._serialized_end=1476
-  _globals['_SCORETRAJECTORYRESPONSE']._serialized_start=1478
-  _globals['_SCORETRAJECTORYRESPONSE']._serialized_end=1540
-  _globals['_REWARDSERVICE']._serialized_start=1659
-  _globals['_REWARDSERVICE']._serialized_end=1956
+  _globals['_SIMILARITYREQUEST']._serialized_end=652
+  _globals['_SIMILARITYRESPONSE']._serialized_start=654
+  _globals['_SIMILARITYRESPONSE']._serialized_end=713
+  _globals['_INFOREQUEST']._serialized_start=715
+  _globals['_INFOREQUEST']._serialized_end=728
+  _globals['_TOWERINFO']._serialized_start=730
+  _globals['_TOWERINFO']._serialized_end=821
+  _globals['_INFORESPONSE']._serialized_start=824
+  _globals['_INFORESPONSE']._serialized_end=1207
+  _globals['_PROMPTINFO']._serialized_start=1209
+  _globals['_PROMPTINFO']._serialized_end=1324
+  _globals['_HEADINFO']._serialized_start=1327
+  _globals['_HEADINFO']._serialized_end=1501
+  _globals['_TRAJECTORY']._serialized_start=1503
+  _globals['_TRAJECTORY']._serialized_end=1570
+  _globals['_SCORETRAJECTORYREQUEST']._serialized_start=1572
+  _globals['_SCORETRAJECTORYREQUEST']._serialized_end=1695
+  _globals['_SCORETRAJECTORYRESPONSE']._serialized_start=1697
+  _globals['_SCORETRAJECTORYRESPONSE']._serialized_end=1759
+  _globals['_REWARDSERVICE']._serialized_start=1878
+  _globals['_REWARDSERVICE']._serialized_end=2175
 # @@protoc_insertion_point(module_scope)

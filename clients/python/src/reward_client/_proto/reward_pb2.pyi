@@ -59,7 +59,7 @@ class EmbedResponse(_message.Message):
     def __init__(self, images: _Optional[_Iterable[_Union[Embedding, _Mapping]]] = ..., texts: _Optional[_Iterable[_Union[Embedding, _Mapping]]] = ...) -> None: ...
 
 class SimilarityRequest(_message.Message):
-    __slots__ = ("images", "text", "templates", "custom_templates", "low", "high", "baseline", "alpha", "texts")
+    __slots__ = ("images", "text", "templates", "custom_templates", "low", "high", "baseline", "alpha", "texts", "prompt", "goal_embedding")
     IMAGES_FIELD_NUMBER: _ClassVar[int]
     TEXT_FIELD_NUMBER: _ClassVar[int]
     TEMPLATES_FIELD_NUMBER: _ClassVar[int]
@@ -69,6 +69,8 @@ class SimilarityRequest(_message.Message):
     BASELINE_FIELD_NUMBER: _ClassVar[int]
     ALPHA_FIELD_NUMBER: _ClassVar[int]
     TEXTS_FIELD_NUMBER: _ClassVar[int]
+    PROMPT_FIELD_NUMBER: _ClassVar[int]
+    GOAL_EMBEDDING_FIELD_NUMBER: _ClassVar[int]
     images: _containers.RepeatedCompositeFieldContainer[Image]
     text: str
     templates: TemplateSet
@@ -78,7 +80,9 @@ class SimilarityRequest(_message.Message):
     baseline: str
     alpha: float
     texts: _containers.RepeatedScalarFieldContainer[str]
-    def __init__(self, images: _Optional[_Iterable[_Union[Image, _Mapping]]] = ..., text: _Optional[str] = ..., templates: _Optional[_Union[TemplateSet, str]] = ..., custom_templates: _Optional[_Iterable[str]] = ..., low: _Optional[float] = ..., high: _Optional[float] = ..., baseline: _Optional[str] = ..., alpha: _Optional[float] = ..., texts: _Optional[_Iterable[str]] = ...) -> None: ...
+    prompt: str
+    goal_embedding: Embedding
+    def __init__(self, images: _Optional[_Iterable[_Union[Image, _Mapping]]] = ..., text: _Optional[str] = ..., templates: _Optional[_Union[TemplateSet, str]] = ..., custom_templates: _Optional[_Iterable[str]] = ..., low: _Optional[float] = ..., high: _Optional[float] = ..., baseline: _Optional[str] = ..., alpha: _Optional[float] = ..., texts: _Optional[_Iterable[str]] = ..., prompt: _Optional[str] = ..., goal_embedding: _Optional[_Union[Embedding, _Mapping]] = ...) -> None: ...
 
 class SimilarityResponse(_message.Message):
     __slots__ = ("similarities", "rewards")
@@ -105,7 +109,7 @@ class TowerInfo(_message.Message):
     def __init__(self, max_batch: _Optional[int] = ..., max_delay_us: _Optional[int] = ..., queue_size: _Optional[int] = ..., onnx_file: _Optional[str] = ...) -> None: ...
 
 class InfoResponse(_message.Message):
-    __slots__ = ("model_path", "embedding_dim", "image_size", "context_length", "vision", "text", "server_version", "quantized", "max_images_per_request", "max_pixels_per_image", "model_fingerprint", "heads")
+    __slots__ = ("model_path", "embedding_dim", "image_size", "context_length", "vision", "text", "server_version", "quantized", "max_images_per_request", "max_pixels_per_image", "model_fingerprint", "heads", "prompts")
     MODEL_PATH_FIELD_NUMBER: _ClassVar[int]
     EMBEDDING_DIM_FIELD_NUMBER: _ClassVar[int]
     IMAGE_SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -118,6 +122,7 @@ class InfoResponse(_message.Message):
     MAX_PIXELS_PER_IMAGE_FIELD_NUMBER: _ClassVar[int]
     MODEL_FINGERPRINT_FIELD_NUMBER: _ClassVar[int]
     HEADS_FIELD_NUMBER: _ClassVar[int]
+    PROMPTS_FIELD_NUMBER: _ClassVar[int]
     model_path: str
     embedding_dim: int
     image_size: int
@@ -130,7 +135,24 @@ class InfoResponse(_message.Message):
     max_pixels_per_image: int
     model_fingerprint: str
     heads: _containers.RepeatedCompositeFieldContainer[HeadInfo]
-    def __init__(self, model_path: _Optional[str] = ..., embedding_dim: _Optional[int] = ..., image_size: _Optional[int] = ..., context_length: _Optional[int] = ..., vision: _Optional[_Union[TowerInfo, _Mapping]] = ..., text: _Optional[_Union[TowerInfo, _Mapping]] = ..., server_version: _Optional[str] = ..., quantized: _Optional[bool] = ..., max_images_per_request: _Optional[int] = ..., max_pixels_per_image: _Optional[int] = ..., model_fingerprint: _Optional[str] = ..., heads: _Optional[_Iterable[_Union[HeadInfo, _Mapping]]] = ...) -> None: ...
+    prompts: _containers.RepeatedCompositeFieldContainer[PromptInfo]
+    def __init__(self, model_path: _Optional[str] = ..., embedding_dim: _Optional[int] = ..., image_size: _Optional[int] = ..., context_length: _Optional[int] = ..., vision: _Optional[_Union[TowerInfo, _Mapping]] = ..., text: _Optional[_Union[TowerInfo, _Mapping]] = ..., server_version: _Optional[str] = ..., quantized: _Optional[bool] = ..., max_images_per_request: _Optional[int] = ..., max_pixels_per_image: _Optional[int] = ..., model_fingerprint: _Optional[str] = ..., heads: _Optional[_Iterable[_Union[HeadInfo, _Mapping]]] = ..., prompts: _Optional[_Iterable[_Union[PromptInfo, _Mapping]]] = ...) -> None: ...
+
+class PromptInfo(_message.Message):
+    __slots__ = ("name", "path", "goal", "context_vectors", "references", "sha256")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    PATH_FIELD_NUMBER: _ClassVar[int]
+    GOAL_FIELD_NUMBER: _ClassVar[int]
+    CONTEXT_VECTORS_FIELD_NUMBER: _ClassVar[int]
+    REFERENCES_FIELD_NUMBER: _ClassVar[int]
+    SHA256_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    path: str
+    goal: str
+    context_vectors: int
+    references: int
+    sha256: str
+    def __init__(self, name: _Optional[str] = ..., path: _Optional[str] = ..., goal: _Optional[str] = ..., context_vectors: _Optional[int] = ..., references: _Optional[int] = ..., sha256: _Optional[str] = ...) -> None: ...
 
 class HeadInfo(_message.Message):
     __slots__ = ("name", "path", "num_frames", "pooling", "reward_mean", "reward_std", "hidden", "sha256", "clip_fingerprint")
