@@ -11,6 +11,7 @@ use std::sync::Arc;
 
 use crate::batcher::{BatchModel, Batcher, BatcherConfig};
 use crate::decode_pool::DecodePool;
+use crate::device::Provider;
 use crate::error::{ServiceError, StartupError};
 use crate::head_registry::{Heads, LoadedHead};
 use crate::model_dir::ModelDir;
@@ -65,6 +66,8 @@ pub struct EngineConfig {
     pub heads: Vec<(String, PathBuf)>,
     /// Learned prompts to serve, `(name, file)`.
     pub prompts: Vec<(String, PathBuf)>,
+    /// Most items in one run when the towers turn out to run on a GPU (`None`: as on the CPU).
+    pub gpu_max_batch: Option<usize>,
 }
 
 impl EngineConfig {
@@ -74,10 +77,9 @@ impl EngineConfig {
             model_dir: model_dir.into(),
             quantized: false,
             ort_lib: None,
-            session: SessionOptions {
-                threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
-                spinning: true,
-            },
+            session: SessionOptions::cpu(
+                std::thread::available_parallelism().map_or(1, |n| n.get()),
+            ),
             vision: BatcherConfig::default(),
             text: BatcherConfig::default(),
             max_images_per_request: 256,
@@ -92,6 +94,7 @@ impl EngineConfig {
             pad_text_to_context: false,
             heads: Vec::new(),
             prompts: Vec::new(),
+            gpu_max_batch: None,
         }
     }
 }
@@ -105,6 +108,8 @@ pub struct EngineInfo {
     pub embedding_dim: usize,
     /// SHA-256 over the graphs and tokenizer in use.
     pub fingerprint: String,
+    /// The execution provider the towers run on.
+    pub provider: Provider,
     /// The vision batcher's limits.
     pub vision: BatcherConfig,
     /// The text batcher's limits.
@@ -161,13 +166,13 @@ impl Engine {
             &model.tokenizer,
             model.context_length,
         )?);
-        let threads = config.session;
+        let session = &config.session;
         let mut vision =
-            VisionTower::load(&env, &model.vision_onnx, threads, model.image.crop_size)?;
+            VisionTower::load(&env, &model.vision_onnx, session, model.image.crop_size)?;
         let mut text = TextTower::load(
             &env,
             &model.text_onnx,
-            threads,
+            session,
             model.context_length,
             config.pad_text_to_context,
         )?;
@@ -215,13 +220,26 @@ impl Engine {
                 "embedding size differs from config.json's projection_dim; using the measured one"
             );
         }
+        let provider = vision.provider().clone();
+        if *text.provider() != provider {
+            tracing::warn!(vision = %provider, text = %text.provider(), "the towers run on different providers");
+        }
+        let mut config = config.clone();
+        if let Some(batch) = config.gpu_max_batch.filter(|_| provider.is_gpu()) {
+            config.vision.max_batch = batch;
+            config.text.max_batch = batch;
+        }
+        if provider != Provider::Cpu {
+            warm_up(&mut vision, config.vision.max_batch, &model.vision_onnx)?;
+        }
+        tracing::info!(device = %provider, "execution provider");
         let fingerprint = model.fingerprint()?;
         let heads = Heads::load(&config.heads, &fingerprint, image_dim)?;
         let prompts = Prompts::load(&config.prompts, &fingerprint, image_dim)?;
         Self::assemble(
-            config,
+            &config,
             model,
-            fingerprint,
+            (fingerprint, provider),
             image_dim,
             tokenizer,
             (vision, text),
@@ -234,7 +252,7 @@ impl Engine {
     pub fn assemble<V, T>(
         config: &EngineConfig,
         model: ModelDir,
-        fingerprint: String,
+        (fingerprint, provider): (String, Provider),
         embedding_dim: usize,
         tokenizer: Arc<ClipTokenizer>,
         (vision, text): (V, T),
@@ -251,6 +269,7 @@ impl Engine {
             model,
             embedding_dim,
             fingerprint,
+            provider,
             vision: config.vision,
             text: config.text,
             max_images_per_request: config.max_images_per_request,
@@ -527,6 +546,29 @@ impl Engine {
     }
 }
 
+/// Runs the vision tower once at every batch size a batch can take (powers of two up to
+/// `max_batch`, and `max_batch`), so the first requests on a GPU do not pay for kernel selection
+/// or a TensorRT engine build.
+fn warm_up(
+    vision: &mut VisionTower,
+    max_batch: usize,
+    path: &std::path::Path,
+) -> Result<(), StartupError> {
+    let started = std::time::Instant::now();
+    let mut sizes: Vec<usize> = std::iter::successors(Some(1usize), |n| n.checked_mul(2))
+        .take_while(|&n| n < max_batch)
+        .collect();
+    sizes.push(max_batch.max(1));
+    let tensor = vec![0.0f32; vision.input_len()];
+    for &n in &sizes {
+        vision.run(&vec![tensor.clone(); n]).map_err(|e| {
+            StartupError::malformed(path, format!("warm-up at batch {n} failed: {e}"))
+        })?;
+    }
+    tracing::info!(batches = ?sizes, elapsed_ms = started.elapsed().as_millis() as u64, "vision tower warmed up");
+    Ok(())
+}
+
 /// Runs `head` over each trajectory's sampled rows (`picks` index into `rows`) and instruction.
 fn score_with(
     head: &LoadedHead,
@@ -612,7 +654,7 @@ mod tests {
         let engine = Engine::assemble(
             &config,
             model,
-            fingerprint,
+            (fingerprint, Provider::Cpu),
             DIM,
             Arc::new(tokenizer),
             (MeanVision, HashText(batches.clone())),

@@ -32,6 +32,7 @@ pub mod client;
 mod codec;
 pub mod connection;
 mod decode_pool;
+pub mod device;
 mod engine;
 mod error;
 pub mod f32_tensors;

@@ -101,6 +101,10 @@ fn describe() {
         "reward_accept_errors_total",
         "connections that could not be accepted (e.g. out of file descriptors)"
     );
+    describe_gauge!(
+        "reward_device_info",
+        "1, labelled with the execution provider the towers run on (cpu, cuda:0, ...)"
+    );
     describe_counter!(
         "reward_connections_closed_total",
         "connections the server closed by reason (handshake: no HTTP/2 preface or TLS handshake in time; idle: no request within --idle-timeout)"

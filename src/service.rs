@@ -119,6 +119,7 @@ impl proto::reward_service_server::RewardService for RewardApi {
                 max_images_per_request: info.max_images_per_request as u32,
                 max_pixels_per_image: info.max_pixels_per_image,
                 model_fingerprint: info.fingerprint.clone(),
+                device: info.provider.to_string(),
                 heads: self
                     .engine
                     .heads()

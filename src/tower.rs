@@ -12,36 +12,55 @@ use ort::session::builder::GraphOptimizationLevel;
 use ort::value::{TensorElementType, TensorRef, ValueType};
 
 use crate::batcher::BatchModel;
+use crate::device::{Device, Provider, ProviderOptions};
 use crate::error::StartupError;
 use crate::similarity::l2_normalize;
 
 /// How each tower's ONNX session runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct SessionOptions {
     /// Intra-op threads.
     pub threads: usize,
     /// Let idle intra-op threads spin for new work (ONNX Runtime's default). Measured on a 2-core
     /// machine it cuts single-caller latency by a fifth; turn it off where cores are shared.
     pub spinning: bool,
+    /// The execution providers to try ([`crate::device`]).
+    pub device: Device,
+    /// Their settings.
+    pub provider_options: ProviderOptions,
 }
 
-/// Opens one ONNX graph.
+impl SessionOptions {
+    /// `threads` intra-op threads with spinning, on the CPU.
+    pub fn cpu(threads: usize) -> Self {
+        Self {
+            threads,
+            spinning: true,
+            device: Device::default(),
+            provider_options: ProviderOptions::default(),
+        }
+    }
+}
+
+/// Opens one ONNX graph on the first provider of `options.device` that runs.
 fn open_session(
     env: &Environment,
     path: &Path,
-    options: SessionOptions,
-) -> Result<Session, StartupError> {
+    options: &SessionOptions,
+) -> Result<(Session, Provider), StartupError> {
     let fail = |e: &dyn std::fmt::Display| StartupError::malformed(path, e);
-    Session::builder(env)
+    let builder = Session::builder(env)
         .map_err(|e| fail(&e))?
         .with_optimization_level(GraphOptimizationLevel::Level3)
         .map_err(|e| fail(&e))?
         .with_intra_threads(options.threads.max(1))
         .map_err(|e| fail(&e))?
         .with_intra_op_spinning(options.spinning)
-        .map_err(|e| fail(&e))?
-        .commit_from_file(path)
-        .map_err(|e| fail(&e))
+        .map_err(|e| fail(&e))?;
+    let (mut builder, provider) =
+        crate::device::apply(builder, &options.device, &options.provider_options)?;
+    let session = builder.commit_from_file(path).map_err(|e| fail(&e))?;
+    Ok((session, provider))
 }
 
 /// Finds the input called `name`, or the only input of element type `ty`.
@@ -123,20 +142,26 @@ fn normalised_rows(shape: &[i64], data: &[f32], n: usize) -> Result<Vec<Vec<f32>
 /// The image encoder: `pixel_values [N, 3, S, S]` to `image_embeds [N, D]`.
 pub struct VisionTower {
     session: Session,
+    provider: Provider,
     input: String,
     output: String,
     size: usize,
 }
 
 impl VisionTower {
+    /// The execution provider the session runs on.
+    pub fn provider(&self) -> &Provider {
+        &self.provider
+    }
+
     /// Loads the vision graph for `size x size` inputs and checks that it runs.
     pub fn load(
         env: &Environment,
         path: &Path,
-        options: SessionOptions,
+        options: &SessionOptions,
         size: u32,
     ) -> Result<Self, StartupError> {
-        let session = open_session(env, path, options)?;
+        let (session, provider) = open_session(env, path, options)?;
         let (input, shape) =
             find_input(&session, path, "pixel_values", TensorElementType::Float32)?;
         let size = size as usize;
@@ -156,6 +181,7 @@ impl VisionTower {
         let output = find_output(&session, path, "image_embeds")?;
         Ok(Self {
             session,
+            provider,
             input,
             output,
             size,
@@ -198,6 +224,7 @@ impl BatchModel for VisionTower {
 /// `text_embeds [N, D]`.
 pub struct TextTower {
     session: Session,
+    provider: Provider,
     ids_input: String,
     mask_input: Option<String>,
     output: String,
@@ -206,16 +233,21 @@ pub struct TextTower {
 }
 
 impl TextTower {
+    /// The execution provider the session runs on.
+    pub fn provider(&self) -> &Provider {
+        &self.provider
+    }
+
     /// Loads the text graph. With `pad_full`, every batch is padded to `context_length` even where
     /// the graph would take shorter rows (used to measure what padding to the longest row saves).
     pub fn load(
         env: &Environment,
         path: &Path,
-        options: SessionOptions,
+        options: &SessionOptions,
         context_length: usize,
         pad_full: bool,
     ) -> Result<Self, StartupError> {
-        let session = open_session(env, path, options)?;
+        let (session, provider) = open_session(env, path, options)?;
         let (ids_input, shape) = find_input(&session, path, "input_ids", TensorElementType::Int64)?;
         if shape.len() != 2 {
             return Err(StartupError::malformed(
@@ -243,6 +275,7 @@ impl TextTower {
         let fixed_len = graph_len.or(pad_full.then_some(context_length));
         Ok(Self {
             session,
+            provider,
             ids_input,
             mask_input,
             output,

@@ -137,3 +137,49 @@ fn an_address_in_use_is_reported() {
         "{err}"
     );
 }
+
+#[test]
+fn a_device_the_library_lacks_stops_start_up_naming_what_to_install() {
+    for (device, provider, wheel) in [
+        ("cuda", "CUDAExecutionProvider", "onnxruntime-gpu"),
+        ("tensorrt:1", "TensorrtExecutionProvider", "onnxruntime-gpu"),
+        (
+            "openvino:GPU",
+            "OpenVINOExecutionProvider",
+            "onnxruntime-openvino",
+        ),
+    ] {
+        let (ok, err) = run(&["--model", "models/tiny-clip", "--device", device], &[]);
+        assert!(!ok, "{device} started on the CPU-only library");
+        let line = last_line(&err);
+        assert!(
+            line.contains(provider) && line.contains(wheel),
+            "{device}: {err}"
+        );
+    }
+    let (ok, err) = run(&["--model", "models/tiny-clip", "--device", "tpu"], &[]);
+    assert!(!ok);
+    assert!(err.contains("cuda[:ID]"), "{err}");
+}
+
+#[tokio::test]
+async fn a_listed_fallback_is_used_and_reported() {
+    let server = common::TestServer::start(&["--device", "cuda,cpu"]);
+    let mut client = server.client().await;
+    let info = client
+        .info(reward_server::proto::InfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.device, "cpu");
+    // The CPU default batch, not the GPU one.
+    assert_eq!(info.vision.unwrap().max_batch, 32);
+    assert_eq!(server.metric("reward_device_info{provider=\"cpu\"}"), 1.0);
+    assert!(
+        server
+            .stderr()
+            .iter()
+            .any(|l| l.contains("trying the next one of --device")),
+        "the fallback was silent"
+    );
+}

@@ -146,8 +146,8 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
     let env = reward_server::runtime::environment(config.ort_lib.as_deref())?;
     let pre = Preprocessor::new(model.image.clone(), u64::MAX);
     let options = SessionOptions {
-        threads: config.threads,
         spinning: config.spinning,
+        ..SessionOptions::cpu(config.threads)
     };
 
     eprintln!("preprocessing ...");
@@ -168,7 +168,7 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
     let mut raw = Vec::new();
     {
         let mut vision =
-            VisionTower::load(&env, &model.vision_onnx, options, model.image.crop_size)?;
+            VisionTower::load(&env, &model.vision_onnx, &options, model.image.crop_size)?;
         let tensor = pre.preprocess(&raw64)?;
         for batch in [1usize, 32] {
             eprintln!("raw vision batch {batch} ...");
@@ -212,7 +212,7 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
             let mut text = TextTower::load(
                 &env,
                 &model.text_onnx,
-                options,
+                &options,
                 model.context_length,
                 pad_full,
             )?;

@@ -29,9 +29,24 @@ pub struct Args {
     /// Serve no /metrics endpoint.
     #[arg(long, env = "REWARD_NO_METRICS")]
     no_metrics: bool,
-    /// Most items in one ONNX run (both towers). ONNX Runtime's arena grows to the largest batch.
-    #[arg(long, env = "REWARD_MAX_BATCH", default_value_t = 32)]
-    max_batch: usize,
+    /// Most items in one ONNX run (both towers; default 32 on the CPU, 128 on a GPU). ONNX
+    /// Runtime's arena grows to the largest batch.
+    #[arg(long, env = "REWARD_MAX_BATCH")]
+    max_batch: Option<usize>,
+    /// Where the towers run: cpu, cuda[:ID], tensorrt[:ID], openvino[:CPU|GPU|NPU], or a fallback
+    /// list such as cuda,cpu. A provider the ONNX Runtime library or the machine lacks stops
+    /// start-up unless a later one in the list runs.
+    #[arg(long, env = "REWARD_DEVICE", default_value = "cpu")]
+    device: reward_server::device::Device,
+    /// TensorRT: keep built engines and the timing cache in this folder, so restarts skip the build.
+    #[arg(long, env = "REWARD_TRT_ENGINE_CACHE")]
+    trt_engine_cache: Option<PathBuf>,
+    /// TensorRT: allow fp16 kernels.
+    #[arg(long, env = "REWARD_TRT_FP16")]
+    trt_fp16: bool,
+    /// OpenVINO: precision hint (FP32, FP16 or ACCURACY).
+    #[arg(long, env = "REWARD_OPENVINO_PRECISION")]
+    openvino_precision: Option<String>,
     /// Longest a job waits for company that is already on its way, e.g. "5ms".
     #[arg(long, env = "REWARD_MAX_DELAY", default_value = "5ms", value_parser = humantime::parse_duration)]
     max_delay: Duration,
@@ -166,7 +181,7 @@ impl Args {
             );
         };
         let batcher = BatcherConfig {
-            max_batch: self.max_batch.max(1),
+            max_batch: self.max_batch.unwrap_or(32).max(1),
             max_delay: self.max_delay,
             queue_size: self.queue_size.max(1),
         };
@@ -177,6 +192,14 @@ impl Args {
             engine.session.threads = t.max(1);
         }
         engine.session.spinning = self.ort_spinning;
+        engine.session.device = self.device;
+        // Without --max-batch, a GPU gets bigger batches once it is known to be the one in use.
+        engine.gpu_max_batch = self.max_batch.is_none().then_some(128);
+        engine.session.provider_options = reward_server::device::ProviderOptions {
+            trt_engine_cache: self.trt_engine_cache,
+            trt_fp16: self.trt_fp16,
+            openvino_precision: self.openvino_precision,
+        };
         engine.vision = batcher;
         engine.text = batcher;
         engine.max_images_per_request = self.max_images_per_request;
