@@ -8,9 +8,11 @@ was trained on).
 
 from __future__ import annotations
 
+import json
 import os
 import struct
 import zlib
+from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
@@ -50,6 +52,82 @@ def start_head_server(*args: str) -> LocalServer:
     return LocalServer(
         server_binary(), SNAKE_MODEL, args=["--threads", "1", *head, *args], cwd=REPO
     ).start()
+
+
+LEARNED_PROMPT_FORMAT = "reward-server learned prompt v1"
+"""The `format` metadata of the learned-prompt files the server reads."""
+
+
+def write_learned_prompt(
+    path: Path,
+    embedding: np.ndarray,
+    context: np.ndarray,
+    goal: str,
+    references: int,
+    clip_fingerprint: str,
+) -> Path:
+    """A learned-prompt file as tools/tune_prompt.py writes it (safetensors): F32 tensors
+    `embedding` [D] and `context` [M, W], and string metadata format, goal, m, k and
+    clip_fingerprint (the served model's `Info.model_fingerprint`)."""
+    tensors = {
+        "embedding": np.ascontiguousarray(embedding, dtype="<f4"),
+        "context": np.ascontiguousarray(context, dtype="<f4"),
+    }
+    header: dict = {
+        "__metadata__": {
+            "format": LEARNED_PROMPT_FORMAT,
+            "goal": goal,
+            "m": str(tensors["context"].shape[0]),
+            "k": str(references),
+            "clip_fingerprint": clip_fingerprint,
+        }
+    }
+    data, offset = b"", 0
+    for name, array in tensors.items():
+        raw = array.tobytes()
+        header[name] = {
+            "dtype": "F32",
+            "shape": list(array.shape),
+            "data_offsets": [offset, offset + len(raw)],
+        }
+        data, offset = data + raw, offset + len(raw)
+    text = json.dumps(header).encode()
+    text += b" " * (-len(text) % 8)
+    path.write_bytes(struct.pack("<Q", len(text)) + text + data)
+    return path
+
+
+LEARNED_PROMPTS = {
+    "red_W": ("a red snake shaped as the letter W", 2, 8),
+    "blue_circle": ("a blue snake curled into a circle", 4, 6),
+}
+"""The learned prompts the prompt server serves: name -> (goal, M context vectors, K references)."""
+
+
+@dataclass(frozen=True)
+class PromptServer:
+    """A tiny-clip server started with `--prompt NAME=PATH` for each of LEARNED_PROMPTS."""
+
+    server: LocalServer
+    vectors: dict[str, np.ndarray]
+    """The `embedding` stored in each file, as written (not normalised)."""
+    paths: dict[str, Path]
+    """Each prompt's file."""
+
+
+def start_prompt_server(directory: Path, fingerprint: str) -> PromptServer:
+    """Writes LEARNED_PROMPTS for tiny-clip (random vectors of norm about 5, fingerprint
+    `fingerprint`) into `directory` and starts a server with them."""
+    rng = np.random.default_rng(13)
+    vectors, paths, args = {}, {}, []
+    for name, (goal, m, k) in LEARNED_PROMPTS.items():
+        vectors[name] = rng.normal(size=32).astype(np.float32)
+        context = rng.normal(size=(m, 32)).astype(np.float32)
+        paths[name] = write_learned_prompt(
+            directory / f"{name}.safetensors", vectors[name], context, goal, k, fingerprint
+        )
+        args += ["--prompt", f"{name}={paths[name]}"]
+    return PromptServer(start_server(*args), vectors, paths)
 
 
 def cartpole(width: int = 150, height: int = 100) -> gym.Env:

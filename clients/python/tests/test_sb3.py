@@ -17,8 +17,8 @@ pytest.importorskip(
 )
 
 import gymnasium as gym  # noqa: E402
-from helpers import cartpole  # noqa: E402
-from reward_client import RewardClient  # noqa: E402
+from helpers import PromptServer, cartpole  # noqa: E402
+from reward_client import NotFound, RewardClient  # noqa: E402
 from reward_client.gym import ClipReward  # noqa: E402
 from reward_client.sb3 import ClipRewardVecEnv, TerminalFrame, make_clip_vec_env  # noqa: E402
 from reward_client.testing import LocalServer, metric_sum  # noqa: E402
@@ -161,3 +161,54 @@ def test_per_env_prompts_make_one_call_per_step_and_match_clip_reward(
 def test_per_env_prompts_must_number_the_envs(client: RewardClient) -> None:
     with pytest.raises(ValueError, match="prompt has 3 items but ClipRewardVecEnv has 2"):
         make_clip_vec_env(cartpole, 2, client, list(PROMPTS))
+
+
+@pytest.mark.parametrize("kind", ["learned_prompt", "goal_embedding"])
+def test_a_learned_prompt_or_goal_vector_scores_every_env_in_one_call(
+    prompt_server: PromptServer, prompt_client: RewardClient, kind: str
+) -> None:
+    num_envs, steps, n_eval, name = 3, 40, 3, "red_W"
+    goal = {kind: name if kind == "learned_prompt" else prompt_server.vectors[name]}
+
+    def single() -> gym.Env:
+        # The learned prompt itself, which test_prompts.py checks against direct calls.
+        return ClipReward(cartpole(), prompt_client, learned_prompt=name, n_eval=n_eval)
+
+    singles = DummyVecEnv([single] * num_envs)
+    singles.seed(7)
+    singles.reset()
+    batched = make_clip_vec_env(cartpole, num_envs, prompt_client, seed=7, n_eval=n_eval, **goal)
+    assert batched.prompt is None and batched.prompts == ()
+    batched.reset()
+    server = prompt_server.server
+    before = server.metric("reward_requests_total", rpc="Similarity", status="ok")
+    actions = np.random.default_rng(7).integers(0, 2, (steps, num_envs))
+    calls, scored = 0, 0
+    for t in range(steps):
+        _, want_rewards, want_dones, want = singles.step(actions[t])
+        _, got_rewards, got_dones, got = batched.step(actions[t])
+        np.testing.assert_array_equal(got_dones, want_dones)
+        np.testing.assert_allclose(got_rewards, want_rewards, atol=1e-4)
+        for i in range(num_envs):
+            keys = {k for k in CLIP_KEYS if k in want[i]}
+            assert {k for k in CLIP_KEYS if k in got[i]} == keys, (t, i)
+            for key in keys:
+                assert got[i][key] == pytest.approx(want[i][key], abs=1e-4), (t, i, key)
+        due = sum("clip_similarity" in info for info in got)
+        calls += due > 0
+        scored += due
+    batched.close()
+    singles.close()
+    assert scored > calls > 0
+    # The singles make one call per scored frame, the VecEnv wrapper one per step.
+    after = server.metric("reward_requests_total", rpc="Similarity", status="ok")
+    assert after - before == scored + calls
+
+
+def test_goal_kinds_are_checked(prompt_client: RewardClient) -> None:
+    with pytest.raises(ValueError, match="prompt and learned_prompt are both given"):
+        make_clip_vec_env(cartpole, 2, prompt_client, PROMPT, learned_prompt="red_W")
+    with pytest.raises(ValueError, match="learned_prompt must be one name"):
+        make_clip_vec_env(cartpole, 2, prompt_client, learned_prompt=["red_W", "red_W"])
+    with pytest.raises(NotFound, match="loaded prompts"):
+        make_clip_vec_env(cartpole, 2, prompt_client, learned_prompt="green_L")

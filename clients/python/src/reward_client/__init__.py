@@ -5,6 +5,8 @@
         result = client.similarity(frames, "a pole standing upright")   # frames: uint8 (N, H, W, 3)
         result.similarities, result.rewards                             # float32 (N,)
         client.similarity(frames, texts=goals)                          # one goal per frame
+        client.similarity(frames, prompt="red_W")                       # a learned prompt
+        client.similarity(frames, goal_embedding=client.image_goal(pictures))  # an image goal
 
 `reward_client.aio.AsyncRewardClient` is the asyncio twin, `reward_client.gym` has the gymnasium
 reward wrappers, and every failure is a `RewardError` subclass carrying the gRPC code.

@@ -15,13 +15,22 @@ from typing import Any, TypeVar
 
 import grpc
 import grpc.aio
+import numpy as np
 
 from . import messages
 from ._proto import reward_pb2 as pb
 from .core import READY_POLL, ClientCore
 from .errors import Unavailable
 from .frames import Frames
-from .messages import Call, Embeddings, Similarities, Templates, Trajectory, TrajectoryScores
+from .messages import (
+    Call,
+    Embeddings,
+    GoalVector,
+    Similarities,
+    Templates,
+    Trajectory,
+    TrajectoryScores,
+)
 
 __all__ = ["AsyncRewardClient"]
 
@@ -54,12 +63,22 @@ class AsyncRewardClient(ClientCore):
         high: float | None = None,
         *,
         texts: Sequence[str] | None = None,
+        prompt: str | None = None,
+        goal_embedding: GoalVector | None = None,
     ) -> Similarities:
-        """Cosine similarity of each frame to its goal, `text` (one for every frame) or `texts`
-        (one per frame), and its reward (see RewardClient.similarity)."""
+        """Cosine similarity of each frame to its goal, exactly one of `text` (one for every
+        frame), `texts` (one per frame), `prompt` (a learned prompt by name) and
+        `goal_embedding` (a goal vector), and its reward (see RewardClient.similarity)."""
         return await self._run(
-            messages.similarity_call(frames, text, templates, baseline, alpha, low, high, texts)
+            messages.similarity_call(
+                frames, text, templates, baseline, alpha, low, high, texts, prompt, goal_embedding
+            )
         )
+
+    async def image_goal(self, images: Frames) -> np.ndarray:
+        """An image goal, "look like this picture": the normalised mean of the images'
+        embeddings, float32 (D,), for `goal_embedding=` (see RewardClient.image_goal)."""
+        return await self._run(messages.image_goal_call(images))
 
     async def score_trajectory(
         self, trajectories: Sequence[Trajectory], head: str = "", num_frames: int | None = None
@@ -70,7 +89,8 @@ class AsyncRewardClient(ClientCore):
         return await self._run(messages.trajectory_call(trajectories, head, num_frames))
 
     async def info(self) -> pb.InfoResponse:
-        """What the server runs: model, embedding size, limits, fingerprint, and `heads`."""
+        """What the server runs: model, embedding size, limits, fingerprint, `heads` and
+        `prompts` (see RewardClient.info)."""
         return await self._run(messages.info_call())
 
     async def wait_ready(self, timeout: float = 30.0) -> None:

@@ -14,13 +14,22 @@ from collections.abc import Sequence
 from typing import Any, TypeVar
 
 import grpc
+import numpy as np
 
 from . import messages
 from ._proto import reward_pb2 as pb
 from .core import READY_POLL, ClientCore, Compression
 from .errors import Unavailable
 from .frames import Frames
-from .messages import Call, Embeddings, Similarities, Templates, Trajectory, TrajectoryScores
+from .messages import (
+    Call,
+    Embeddings,
+    GoalVector,
+    Similarities,
+    Templates,
+    Trajectory,
+    TrajectoryScores,
+)
 
 __all__ = ["Compression", "RewardClient"]
 
@@ -54,18 +63,45 @@ class RewardClient(ClientCore):
         high: float | None = None,
         *,
         texts: Sequence[str] | None = None,
+        prompt: str | None = None,
+        goal_embedding: GoalVector | None = None,
     ) -> Similarities:
         """Cosine similarity of each frame to its goal, and its reward (see SimilarityRequest).
 
-        The goal is `text`, one for every frame, or `texts`, one per frame in frame order (a
-        multi-task batch: each env its own instruction, in one call); exactly one of the two.
-        `templates`, `low`/`high` and the `baseline` apply to every goal, so each frame scores
-        as it would in a call of its own goal. Raises InvalidArgument, before sending, for both
-        goals or neither and for `texts` not one string per frame.
+        The goal is exactly one of:
+        - `text`, one for every frame;
+        - `texts`, one per frame in frame order (a multi-task batch: each env its own
+          instruction, in one call);
+        - `prompt`, the name of a learned prompt the server serves (`--prompt NAME=PATH`,
+          listed in `info().prompts`);
+        - `goal_embedding`, a goal vector of the model's embedding size (a 1-D numpy array or
+          sequence of floats, normalised by the server), e.g. `image_goal(reference_pictures)`.
+
+        `templates` apply to text goals and to the `baseline` only (a learned prompt or a goal
+        vector is already an embedding); `low`/`high` scaling and the baseline apply to every
+        goal, so each frame scores as it would in a call of its own goal. Raises
+        InvalidArgument, before sending, for several goals or none, `texts` not one string per
+        frame, an empty `prompt`, or a `goal_embedding` that is not a non-empty 1-D vector of
+        finite floats; the server raises NotFound (with the loaded names) for a learned prompt it
+        does not serve and InvalidArgument for a goal vector of the wrong size or all zeros.
         """
         return self._run(
-            messages.similarity_call(frames, text, templates, baseline, alpha, low, high, texts)
+            messages.similarity_call(
+                frames, text, templates, baseline, alpha, low, high, texts, prompt, goal_embedding
+            )
         )
+
+    def image_goal(self, images: Frames) -> np.ndarray:
+        """An image goal, "look like this picture": the normalised mean of the images'
+        embeddings (one Embed call), float32 (D,).
+
+        This is the goal vector g of a VLM-RM reward taken from reference pictures instead of a
+        text: pass it as `similarity(frames, goal_embedding=goal)` (or a gym wrapper's
+        `goal_embedding=`). Raises InvalidArgument for no images (before sending) and for
+        images whose embeddings cancel out; more images than `info().max_images_per_request`
+        are the server's InvalidArgument.
+        """
+        return self._run(messages.image_goal_call(images))
 
     def score_trajectory(
         self, trajectories: Sequence[Trajectory], head: str = "", num_frames: int | None = None
@@ -84,8 +120,10 @@ class RewardClient(ClientCore):
         return self._run(messages.trajectory_call(trajectories, head, num_frames))
 
     def info(self) -> pb.InfoResponse:
-        """What the server runs: model, embedding size, limits, fingerprint, and `heads`
-        (one `HeadInfo` per reward head: name, num_frames, reward_mean, reward_std, ...)."""
+        """What the server runs: model, embedding size, limits, fingerprint, `heads` (one
+        `HeadInfo` per reward head: name, num_frames, reward_mean, reward_std, ...) and `prompts`
+        (one `PromptInfo` per learned prompt: name, path, goal, context_vectors, references,
+        sha256)."""
         return self._run(messages.info_call())
 
     def wait_ready(self, timeout: float = 30.0) -> None:

@@ -8,6 +8,9 @@ frames of all sub-environments in one call, so the server runs them as one batch
 (`reward_client.sb3.ClipRewardVecEnv` is the same for a Stable-Baselines3 VecEnv). The vector
 wrappers take one prompt for every sub-environment or one per sub-environment (multi-task RL:
 each env its own instruction), and still make one call per scored step (Similarity's `texts`).
+Instead of a text, the goal can be a learned prompt the server serves (`learned_prompt="NAME"`,
+from `--prompt NAME=PATH`) or a goal vector (`goal_embedding=vec`, e.g. the image goal
+`client.image_goal(pictures)`), shared by every sub-environment; exactly one goal kind.
 `TrajectoryReward` buffers an episode's frames and scores the episode with a reward head when it
 ends (the ScoreTrajectory RPC; the server must be started with `--head NAME=PATH`).
 
@@ -46,7 +49,17 @@ except ImportError as e:  # pragma: no cover - depends on the installation
 import numpy as np
 
 from .client import RewardClient
-from .messages import Similarities, Templates, check_num_frames, find_head
+from .errors import InvalidArgument
+from .messages import (
+    GoalVector,
+    Similarities,
+    Templates,
+    check_goal_embedding,
+    check_num_frames,
+    check_prompt_name,
+    find_head,
+    find_prompt,
+)
 from .trajectory import FrameBuffer
 
 Prompt = Union[str, Sequence[str]]
@@ -97,20 +110,67 @@ def check_prompt(prompt: Any, num_envs: int | None, owner: str) -> str | tuple[s
     return checked
 
 
-@dataclass
+_GOAL_ARGUMENTS = (
+    "prompt (the goal text), learned_prompt (the name of a learned prompt the server serves) or "
+    "goal_embedding (a goal vector, e.g. client.image_goal(pictures))"
+)
+
+
+def check_goal_kind(prompt: Any, learned_prompt: Any, goal_embedding: Any) -> str:
+    """The one goal argument of a CLIP-reward wrapper that is not None: "prompt",
+    "learned_prompt" or "goal_embedding". Raises ValueError for none or several."""
+    given = [
+        name
+        for name, value in (
+            ("prompt", prompt),
+            ("learned_prompt", learned_prompt),
+            ("goal_embedding", goal_embedding),
+        )
+        if value is not None
+    ]
+    if not given:
+        raise ValueError(f"a CLIP-reward wrapper needs a goal: pass {_GOAL_ARGUMENTS}")
+    if len(given) > 1:
+        names = ", ".join(given[:-1]) + " and " + given[-1]
+        both = "both" if len(given) == 2 else "all"
+        raise ValueError(f"{names} are {both} given: pass exactly one goal: {_GOAL_ARGUMENTS}")
+    return given[0]
+
+
+def check_learned_prompt(name: Any) -> str:
+    """A learned prompt's name for a wrapper, checked: one non-empty string. A sequence is
+    refused: a Similarity call names one learned prompt, so every sub-environment shares it."""
+    if not isinstance(name, (str, bytes, bytearray)) and isinstance(name, Sequence):
+        raise ValueError(
+            "learned_prompt must be one name, shared by every sub-environment (a Similarity "
+            f"call scores against one learned prompt), got a {type(name).__name__}; per-env "
+            "goals are text prompts (prompt=[...])"
+        )
+    return check_prompt_name(name, field="learned_prompt")
+
+
+@dataclass(eq=False)
 class ClipScoring:
     """What a CLIP-reward wrapper sends, when, and how the reward is mixed; every wrapper's
     parameters but the environment and the client (see the module docstring for the timing).
 
-    `prompt` is the text frames are scored against: one string, or (vector wrappers) one per
-    sub-environment, in which case a call sends each frame's own goal (`texts`). `templates`,
-    `baseline`, `alpha`, `low` and `high` are passed to `RewardClient.similarity` and apply to
-    every goal. A step is scored when its count since the last reset is a multiple of `n_eval`,
-    or, with `score_episode_end`, when it ends the episode. The step's reward is
+    The goal is exactly one of (ValueError for none or several):
+    - `prompt`, the text frames are scored against: one string, or (vector wrappers) one per
+      sub-environment, in which case a call sends each frame's own goal (`texts`);
+    - `learned_prompt`, the name of a learned prompt the server serves (`--prompt NAME=PATH`;
+      Similarity's `prompt`), for every sub-environment;
+    - `goal_embedding`, a goal vector of the model's embedding size (a 1-D array or sequence of
+      floats, normalised by the server), for every sub-environment: e.g. the image goal
+      `client.image_goal(pictures)`, "look like this picture".
+
+    `templates`, `baseline`, `alpha`, `low` and `high` are passed to `RewardClient.similarity`:
+    scaling and the baseline apply to every goal, templates to text goals and the baseline. A
+    step is scored when its count since the last reset is a multiple of `n_eval`, or, with
+    `score_episode_end`, when it ends the episode. The step's reward is
     env_weight * r_env + clip_weight * R_clip.
     """
 
-    prompt: Prompt
+    prompt: Prompt | None = None
     n_eval: int = 5
     env_weight: float = 0.0
     clip_weight: float = 1.0
@@ -120,14 +180,39 @@ class ClipScoring:
     low: float | None = None
     high: float | None = None
     score_episode_end: bool = True
+    learned_prompt: str | None = None
+    goal_embedding: GoalVector | None = None
 
     def __post_init__(self) -> None:
-        # A sequence becomes a tuple; its length is the vector wrapper's to check.
-        self.prompt = _prompt_items(self.prompt)
+        kind = check_goal_kind(self.prompt, self.learned_prompt, self.goal_embedding)
+        if kind == "prompt":
+            # A sequence becomes a tuple; its length is the vector wrapper's to check.
+            self.prompt = _prompt_items(self.prompt)
+        elif kind == "learned_prompt":
+            self.learned_prompt = check_learned_prompt(self.learned_prompt)
+        else:
+            self.goal_embedding = check_goal_embedding(self.goal_embedding)
         if isinstance(self.n_eval, bool) or not isinstance(self.n_eval, (int, np.integer)):
             raise ValueError(f"n_eval must be an integer, got {self.n_eval!r}")
         if self.n_eval < 1:
             raise ValueError(f"n_eval must be at least 1, got {self.n_eval}")
+
+    def __eq__(self, other: object) -> bool:
+        """Field by field, the goal vector by value (a dataclass's own == would compare arrays
+        elementwise and fail)."""
+        if not isinstance(other, ClipScoring):
+            return NotImplemented
+        mine, theirs = vars(self), vars(other)
+        vectors = mine["goal_embedding"], theirs["goal_embedding"]
+        same_vector = (vectors[0] is None and vectors[1] is None) or (
+            vectors[0] is not None
+            and vectors[1] is not None
+            and np.array_equal(vectors[0], vectors[1])
+        )
+        rest = [k for k in mine if k != "goal_embedding"]
+        return same_vector and all(mine[k] == theirs[k] for k in rest)
+
+    __hash__ = None  # type: ignore[assignment]  # mutable, like a dataclass with eq
 
     def due(self, steps: Any, done: Any) -> Any:
         """Whether a step is scored, from its count since the reset and whether it ends the
@@ -138,8 +223,13 @@ class ClipScoring:
         return on_schedule if on_schedule.ndim else bool(on_schedule)
 
     def goals(self, envs: Sequence[int] | None = None) -> dict[str, Any]:
-        """The goal arguments of a Similarity call: `text` for a shared prompt, or `texts`, the
-        prompts of the sub-environments `envs` (one per frame) for per-env prompts."""
+        """The goal arguments of a Similarity call: `prompt` for a learned prompt,
+        `goal_embedding` for a goal vector, `text` for a shared prompt, or `texts`, the prompts
+        of the sub-environments `envs` (one per frame) for per-env prompts."""
+        if self.learned_prompt is not None:
+            return {"prompt": self.learned_prompt}
+        if self.goal_embedding is not None:
+            return {"goal_embedding": self.goal_embedding}
         if isinstance(self.prompt, str):
             return {"text": self.prompt}
         if envs is None:
@@ -156,7 +246,7 @@ class ClipScoring:
         frames: Sequence[np.ndarray],
         envs: Sequence[int] | None = None,
     ) -> Similarities:
-        """One Similarity call for `frames` against the prompt; with per-env prompts, `envs`
+        """One Similarity call for `frames` against the goal; with per-env prompts, `envs`
         gives each frame's sub-environment, and the call sends each frame's own goal."""
         return client.similarity(
             list(frames),
@@ -191,24 +281,81 @@ class _Scored:
     place: `self.scoring`."""
 
     scoring: ClipScoring
+    client: RewardClient
     _prompt_envs: int | None = None
     """How many prompts `prompt` may hold: None for a single env (one string only)."""
 
     def _use_scoring(self, scoring: ClipScoring, num_envs: int | None = None) -> None:
-        """Keeps `scoring` and checks its prompt against this wrapper (`num_envs` sub-envs)."""
+        """Keeps `scoring` and checks its goal against this wrapper (`num_envs` sub-envs) and,
+        for a learned prompt or a goal vector, against the server (see `_check_served`)."""
         self._prompt_envs = num_envs
         self.scoring = scoring
-        self.prompt = scoring.prompt
+        if scoring.prompt is not None:
+            self.prompt = scoring.prompt
+        else:
+            self._check_served(scoring.learned_prompt, scoring.goal_embedding)
+
+    def _check_served(self, learned_prompt: str | None, goal_embedding: np.ndarray | None) -> None:
+        """Asks the server (one Info call) whether it serves `learned_prompt` (NotFound with the
+        loaded names if not) and embeds in `goal_embedding`'s size (InvalidArgument if not), so
+        a wrapper fails when it is made rather than at its first scored step."""
+        info = self.client.info()
+        if learned_prompt is not None:
+            find_prompt(info, learned_prompt)
+        dim = info.embedding_dim
+        if goal_embedding is not None and dim and len(goal_embedding) != dim:
+            raise InvalidArgument(
+                f"goal_embedding has {len(goal_embedding)} values but the server's model embeds "
+                f"in {dim} (info().embedding_dim)"
+            )
+
+    def _set_goal(
+        self,
+        prompt: Prompt | None = None,
+        learned_prompt: str | None = None,
+        goal_embedding: np.ndarray | None = None,
+    ) -> None:
+        """Makes the one goal given, already checked, the goal of the next scored steps."""
+        self.scoring.prompt = prompt
+        self.scoring.learned_prompt = learned_prompt
+        self.scoring.goal_embedding = goal_embedding
 
     @property
-    def prompt(self) -> Prompt:
+    def prompt(self) -> Prompt | None:
         """The text frames are scored against: a string, or (vector wrappers) a tuple with one
-        per sub-environment. Setting it checks it like the constructor does."""
+        per sub-environment; None while the goal is a learned prompt or a goal vector. Setting
+        it checks it like the constructor does and makes it the goal."""
         return self.scoring.prompt
 
     @prompt.setter
     def prompt(self, value: Prompt) -> None:
-        self.scoring.prompt = check_prompt(value, self._prompt_envs, type(self).__name__)
+        self._set_goal(prompt=check_prompt(value, self._prompt_envs, type(self).__name__))
+
+    @property
+    def learned_prompt(self) -> str | None:
+        """The name of the learned prompt frames are scored against (every sub-environment's),
+        or None while the goal is something else. Setting it checks the name with the server
+        (NotFound if it does not serve it) and makes it the goal."""
+        return self.scoring.learned_prompt
+
+    @learned_prompt.setter
+    def learned_prompt(self, value: str) -> None:
+        name = check_learned_prompt(value)
+        self._check_served(name, None)
+        self._set_goal(learned_prompt=name)
+
+    @property
+    def goal_embedding(self) -> np.ndarray | None:
+        """The goal vector frames are scored against (every sub-environment's), float32 as sent,
+        or None while the goal is something else. Setting it checks the vector (and its size
+        with the server) and makes it the goal."""
+        return self.scoring.goal_embedding
+
+    @goal_embedding.setter
+    def goal_embedding(self, value: GoalVector) -> None:
+        vector = check_goal_embedding(value)
+        self._check_served(None, vector)
+        self._set_goal(goal_embedding=vector)
 
     @property
     def n_eval(self) -> int:
@@ -243,8 +390,11 @@ class _VecScored(_Scored):
 
     @property
     def prompts(self) -> tuple[str, ...]:
-        """The prompt of each sub-environment, in order (a shared prompt repeated)."""
+        """The prompt of each sub-environment, in order (a shared prompt repeated); empty while
+        the goal is a learned prompt or a goal vector."""
         prompt = self.scoring.prompt
+        if prompt is None:
+            return ()
         if isinstance(prompt, str):
             return (prompt,) * int(self._prompt_envs or 0)
         return tuple(prompt)
@@ -259,6 +409,12 @@ class _VecScored(_Scored):
             raise ValueError(f"index {index} is out of range for {count} sub-environments")
         if not isinstance(prompt, str):
             raise ValueError(f"prompt must be a non-empty string, got {prompt!r}")
+        if self.scoring.prompt is None:
+            raise ValueError(
+                "set_prompt gives one sub-environment its own text prompt, but the goal of every "
+                "sub-environment is a learned prompt or a goal vector: set env.prompt (one "
+                "string, or one per sub-environment) to score texts"
+            )
         prompts = list(self.prompts)
         prompts[int(index)] = prompt
         self.prompt = prompts
@@ -282,8 +438,13 @@ def _rgb_only(metadata: dict[str, Any]) -> dict[str, Any]:
 
 
 class ClipReward(_Scored, gymnasium.Wrapper, RecordConstructorArgs):
-    """Reward from the server's frame-prompt similarity every `n_eval` steps (and on the step
+    """Reward from the server's frame-goal similarity every `n_eval` steps (and on the step
     that ends an episode, with `score_episode_end`), mixed with r_env; see ClipScoring.
+
+    The goal is exactly one of `prompt` (a text), `learned_prompt="NAME"` (a learned prompt the
+    server serves) and `goal_embedding=vec` (a goal vector, e.g. `client.image_goal(pictures)`).
+    For the last two the constructor asks the server (`info()`) and raises NotFound for a
+    learned prompt it does not serve, InvalidArgument for a vector of the wrong size.
 
     Passes gymnasium's `check_env`: its constructor arguments are recorded (`env.spec` rebuilds
     it, sharing the client), `info` holds no NaN, and it declares the one render mode it works
@@ -294,7 +455,7 @@ class ClipReward(_Scored, gymnasium.Wrapper, RecordConstructorArgs):
         self,
         env: gymnasium.Env,
         client: RewardClient,
-        prompt: str,
+        prompt: str | None = None,
         n_eval: int = 5,
         env_weight: float = 0.0,
         clip_weight: float = 1.0,
@@ -304,10 +465,13 @@ class ClipReward(_Scored, gymnasium.Wrapper, RecordConstructorArgs):
         low: float | None = None,
         high: float | None = None,
         score_episode_end: bool = True,
+        *,
+        learned_prompt: str | None = None,
+        goal_embedding: GoalVector | None = None,
     ) -> None:
         scoring = ClipScoring(
             prompt, n_eval, env_weight, clip_weight, templates, baseline, alpha, low, high,
-            score_episode_end,
+            score_episode_end, learned_prompt, goal_embedding,
         )  # fmt: skip
         RecordConstructorArgs.__init__(self, client=client, **vars(scoring))
         gymnasium.Wrapper.__init__(self, env)
@@ -371,14 +535,16 @@ class ClipRewardVec(_VecScored, VectorWrapper):
     sub-environment's prompt, still in one Similarity call (`texts`), and each gets what a
     ClipReward with that prompt would get. `env.prompt = [...]` replaces them all and
     `env.set_prompt(i, text)` one (e.g. when sub-environment i starts a new task); `env.prompts`
-    reads them.
+    reads them. `learned_prompt="NAME"` or `goal_embedding=vec` (instead of `prompt`) score every
+    sub-environment against one learned prompt or goal vector, checked with the server at
+    construction like ClipReward's.
     """
 
     def __init__(
         self,
         env: VectorEnv,
         client: RewardClient,
-        prompt: Prompt,
+        prompt: Prompt | None = None,
         n_eval: int = 5,
         env_weight: float = 0.0,
         clip_weight: float = 1.0,
@@ -388,10 +554,13 @@ class ClipRewardVec(_VecScored, VectorWrapper):
         low: float | None = None,
         high: float | None = None,
         score_episode_end: bool = True,
+        *,
+        learned_prompt: str | None = None,
+        goal_embedding: GoalVector | None = None,
     ) -> None:
         scoring = ClipScoring(
             prompt, n_eval, env_weight, clip_weight, templates, baseline, alpha, low, high,
-            score_episode_end,
+            score_episode_end, learned_prompt, goal_embedding,
         )  # fmt: skip
         super().__init__(env)
         _require_rgb(env.render_mode, "ClipRewardVec")

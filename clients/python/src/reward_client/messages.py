@@ -31,6 +31,10 @@ Templates = Union[str, Sequence[str], None]
 Trajectory = tuple[Frames, str]
 """One trajectory: its frames in time order and its natural-language instruction (verbatim)."""
 
+GoalVector = Union[np.ndarray, Sequence[float]]
+"""A goal vector: a 1-D numpy array or sequence of floats, as many as the model's embeddings
+have (`info().embedding_dim`); the server normalises it."""
+
 
 @dataclass(frozen=True)
 class Embeddings:
@@ -97,20 +101,105 @@ def _set_templates(request: pb.SimilarityRequest, templates: Templates) -> None:
     request.custom_templates.extend(list(templates))
 
 
-def _goals(text: str | None, texts: Sequence[str] | None, images: int) -> dict[str, Any]:
-    """The goal fields of a SimilarityRequest: `text` (one goal for every image) or `texts` (one
-    per image, in image order), checked before anything is sent."""
-    if text is not None and texts is not None:
+_GOAL_KINDS = (
+    "text (one goal for every frame), texts (one goal per frame), prompt (a learned prompt the "
+    "server serves) or goal_embedding (a goal vector)"
+)
+
+
+def _names(names: Sequence[str]) -> str:
+    """The names joined as in "a and b" or "a, b and c"."""
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
+
+
+def check_goal_embedding(goal_embedding: Any, field: str = "goal_embedding") -> np.ndarray:
+    """`goal_embedding` as a float32 vector, checked: 1-D, not empty, numbers that are finite in
+    float32. Raises InvalidArgument naming `field` otherwise. Its size and its norm (not zero)
+    are the server's to check, against the model it serves."""
+    if isinstance(goal_embedding, (str, bytes, bytearray, memoryview)):
         raise InvalidArgument(
-            "text and texts are both given: pass text (one goal for every frame) or texts "
-            "(one goal per frame), not both"
+            f"{field} must be a 1-D vector of floats, got {type(goal_embedding).__name__}"
         )
+    try:
+        array = np.asarray(goal_embedding)
+    except (TypeError, ValueError) as e:
+        raise InvalidArgument(f"{field} must be a 1-D vector of floats: {e}") from None
+    if array.dtype.kind not in "iuf":
+        raise InvalidArgument(
+            f"{field} must be a 1-D vector of floats, got an array of {array.dtype}"
+        )
+    if array.ndim != 1:
+        hint = (
+            " (one goal for every frame; for a goal from pictures, image_goal(images) averages "
+            "their embeddings into one)"
+            if array.ndim == 2
+            else ""
+        )
+        raise InvalidArgument(
+            f"{field} must be a 1-D vector, got an array of shape {tuple(array.shape)}{hint}"
+        )
+    if array.size == 0:
+        raise InvalidArgument(f"{field} is empty: it needs one value per embedding dimension")
+    with np.errstate(over="ignore", invalid="ignore"):
+        values = array.astype(np.float32)
+    bad = np.flatnonzero(~np.isfinite(values))
+    if bad.size:
+        i = int(bad[0])
+        what = "" if not np.isfinite(array[i]) else " in float32"
+        raise InvalidArgument(
+            f"{field}[{i}] is {float(array[i])}, not finite{what}: every value must be finite"
+        )
+    return values
+
+
+def check_prompt_name(prompt: Any, field: str = "prompt") -> str:
+    """A learned prompt's name, checked: a non-empty string (an empty one is an unset field on
+    the wire). Raises InvalidArgument naming `field` otherwise; whether the server serves it is
+    the server's answer (NotFound)."""
+    if not isinstance(prompt, str):
+        raise InvalidArgument(
+            f"{field} must be the name of a learned prompt (a str), got {type(prompt).__name__}"
+        )
+    if not prompt:
+        raise InvalidArgument(
+            f"{field} is empty: name a learned prompt the server serves (info().prompts)"
+        )
+    return prompt
+
+
+def _goals(
+    text: str | None,
+    texts: Sequence[str] | None,
+    images: int,
+    prompt: str | None = None,
+    goal_embedding: GoalVector | None = None,
+) -> dict[str, Any]:
+    """The goal fields of a SimilarityRequest, checked before anything is sent: exactly one of
+    `text` (one goal for every image), `texts` (one per image, in image order), `prompt` (a
+    learned prompt's name) and `goal_embedding` (a goal vector)."""
+    given = [
+        name
+        for name, value in (
+            ("text", text),
+            ("texts", texts),
+            ("prompt", prompt),
+            ("goal_embedding", goal_embedding),
+        )
+        if value is not None
+    ]
+    if len(given) > 1:
+        both = "both" if len(given) == 2 else "all"
+        raise InvalidArgument(
+            f"{_names(given)} are {both} given: pass exactly one goal: {_GOAL_KINDS}"
+        )
+    if not given:
+        raise InvalidArgument(f"similarity needs a goal: pass {_GOAL_KINDS}")
+    if prompt is not None:
+        return {"prompt": check_prompt_name(prompt)}
+    if goal_embedding is not None:
+        vector = check_goal_embedding(goal_embedding)
+        return {"goal_embedding": pb.Embedding(values=vector.tolist())}
     if texts is None:
-        if text is None:
-            raise InvalidArgument(
-                "similarity needs a goal: pass text (one goal for every frame) or texts "
-                "(one goal per frame)"
-            )
         if not isinstance(text, str):
             raise InvalidArgument(
                 f"text must be a str, got {type(text).__name__} "
@@ -148,13 +237,19 @@ def similarity_request(
     low: float | None = None,
     high: float | None = None,
     texts: Sequence[str] | None = None,
+    prompt: str | None = None,
+    goal_embedding: GoalVector | None = None,
 ) -> pb.SimilarityRequest:
-    """A SimilarityRequest against `text` (one goal for every frame) or `texts` (one goal per
-    frame, in frame order); exactly one of them. low/high default to the server's 0.2/0.4 when
-    None. Raises InvalidArgument, naming the argument, for both goals or neither, or for `texts`
-    not one string per frame."""
+    """A SimilarityRequest against exactly one goal: `text` (one for every frame), `texts` (one
+    per frame, in frame order), `prompt` (a learned prompt the server serves, by name) or
+    `goal_embedding` (a goal vector, normalised by the server). Templates apply to text goals
+    and to the baseline only. low/high default to the server's 0.2/0.4 when None. Raises
+    InvalidArgument, naming the argument, for several goals or none, `texts` not one string per
+    frame, an empty or non-string `prompt`, or a `goal_embedding` that is not a non-empty 1-D
+    vector of finite floats."""
     images = to_images(frames)
-    request = pb.SimilarityRequest(images=images, **_goals(text, texts, len(images)))
+    goals = _goals(text, texts, len(images), prompt, goal_embedding)
+    request = pb.SimilarityRequest(images=images, **goals)
     _set_templates(request, templates)
     if low is not None:
         request.low = low
@@ -220,6 +315,46 @@ def parse_trajectory(response: pb.ScoreTrajectoryResponse) -> TrajectoryScores:
     )
 
 
+def mean_goal(embeddings: np.ndarray) -> np.ndarray:
+    """The normalised mean of L2-normalised embeddings (rows), float32 (D,): the image goal of
+    `image_goal`. Raises InvalidArgument when there are none or they cancel out."""
+    rows = np.asarray(embeddings, dtype=np.float64)
+    if rows.ndim != 2 or rows.shape[0] == 0:
+        raise InvalidArgument("image_goal needs at least one image")
+    mean = rows.mean(axis=0)
+    norm = float(np.linalg.norm(mean))
+    if not norm > 1e-6:
+        raise InvalidArgument(
+            "image_goal: the images' embeddings cancel out (their mean is zero), so they give "
+            "no goal direction"
+        )
+    return (mean / norm).astype(np.float32)
+
+
+def parse_image_goal(response: pb.EmbedResponse) -> np.ndarray:
+    """The image goal (see mean_goal) from the EmbedResponse of the reference images."""
+    return mean_goal(_matrix(response.images))
+
+
+def find_prompt(info: pb.InfoResponse, name: str) -> pb.PromptInfo:
+    """The PromptInfo of the learned prompt `name` in `info`.
+
+    Raises NotFound, with the loaded names, when the server does not serve it (or serves none:
+    it was started without --prompt, or is older than learned prompts).
+    """
+    prompts = list(info.prompts)
+    for p in prompts:
+        if p.name == name:
+            return p
+    if not prompts:
+        raise NotFound(
+            f"no learned prompt named {name!r}: the server serves none (start it with "
+            "--prompt NAME=PATH; a server older than learned prompts reports none either)"
+        )
+    names = ", ".join(p.name for p in prompts)
+    raise NotFound(f"no learned prompt named {name!r}; loaded prompts: {names}")
+
+
 def find_head(info: pb.InfoResponse, head: str = "") -> pb.HeadInfo:
     """The HeadInfo `head` names in `info` (an empty name: the only head), as the server picks it.
 
@@ -277,10 +412,23 @@ def similarity_call(
     low: float | None = None,
     high: float | None = None,
     texts: Sequence[str] | None = None,
+    prompt: str | None = None,
+    goal_embedding: GoalVector | None = None,
 ) -> Call[Similarities]:
     """The Similarity call of `client.similarity`."""
-    request = similarity_request(frames, text, templates, baseline, alpha, low, high, texts)
+    request = similarity_request(
+        frames, text, templates, baseline, alpha, low, high, texts, prompt, goal_embedding
+    )
     return Call("Similarity", request, parse_similarity)
+
+
+def image_goal_call(images: Frames) -> Call[np.ndarray]:
+    """The Embed call of `client.image_goal`: the images' embeddings, averaged and normalised.
+    Raises InvalidArgument, before sending, when there are no images."""
+    request = embed_request(images, None)
+    if not request.images:
+        raise InvalidArgument("image_goal needs at least one image")
+    return Call("Embed", request, parse_image_goal)
 
 
 def trajectory_call(

@@ -14,7 +14,9 @@ frame into `info["terminal_frame"]`), which `make_clip_vec_env` does for you:
 
 A multi-task VecEnv gives each env its own prompt (`prompt=[...]`, one per env, or
 `set_prompt(i, text)` later): the due frames still go in one call, each scored against its own
-env's prompt (Similarity's `texts`).
+env's prompt (Similarity's `texts`). Instead of a text, every env can be scored against a
+learned prompt the server serves (`learned_prompt="NAME"`) or a goal vector
+(`goal_embedding=vec`, e.g. `client.image_goal(pictures)`), as in `reward_client.gym.ClipReward`.
 
 Rewards, timing (`n_eval`, `score_episode_end`) and the info keys (`clip_evaluated`,
 `env_reward`, `clip_reward`, and `clip_similarity` on scored steps) are those of
@@ -42,7 +44,7 @@ except ImportError as e:  # pragma: no cover - depends on the installation
 
 from .client import RewardClient
 from .gym import ClipScoring, Prompt, TerminalFrame, _frame, _VecScored, step_info
-from .messages import Templates
+from .messages import GoalVector, Templates
 
 __all__ = ["ClipRewardVecEnv", "TerminalFrame", "make_clip_vec_env"]
 
@@ -56,15 +58,17 @@ class ClipRewardVecEnv(_VecScored, VecEnvWrapper):
     `prompt` is one string for every env, or a sequence of `num_envs` strings, one per env (a
     multi-task VecEnv): each due frame is scored against its env's prompt, still in one call.
     `venv.prompt = [...]` replaces them, `venv.set_prompt(i, text)` sets env i's, and
-    `venv.prompts` reads them. The arguments after `prompt` are ClipReward's (see
-    `reward_client.gym.ClipScoring`).
+    `venv.prompts` reads them. `learned_prompt="NAME"` or `goal_embedding=vec`, instead of
+    `prompt`, score every env against one learned prompt or goal vector (exactly one goal kind;
+    checked with the server at construction). The arguments after `prompt` are ClipReward's
+    (see `reward_client.gym.ClipScoring`).
     """
 
     def __init__(
         self,
         venv: VecEnv,
         client: RewardClient,
-        prompt: Prompt,
+        prompt: Prompt | None = None,
         n_eval: int = 5,
         env_weight: float = 0.0,
         clip_weight: float = 1.0,
@@ -74,10 +78,13 @@ class ClipRewardVecEnv(_VecScored, VecEnvWrapper):
         low: float | None = None,
         high: float | None = None,
         score_episode_end: bool = True,
+        *,
+        learned_prompt: str | None = None,
+        goal_embedding: GoalVector | None = None,
     ) -> None:
         scoring = ClipScoring(
             prompt, n_eval, env_weight, clip_weight, templates, baseline, alpha, low, high,
-            score_episode_end,
+            score_episode_end, learned_prompt, goal_embedding,
         )  # fmt: skip
         if venv.render_mode != "rgb_array":
             raise ValueError(
@@ -135,7 +142,7 @@ def make_clip_vec_env(
     env_id: Union[str, Callable[..., gymnasium.Env]],
     n_envs: int,
     client: RewardClient,
-    prompt: Prompt,
+    prompt: Prompt | None = None,
     *,
     seed: int | None = None,
     vec_env_cls: type[VecEnv] | None = None,
@@ -145,7 +152,8 @@ def make_clip_vec_env(
 ) -> ClipRewardVecEnv:
     """SB3's `make_vec_env` with each env in `TerminalFrame` (after `wrapper_class`, if given)
     and a ClipRewardVecEnv around it; `clip` takes its keyword arguments (n_eval, env_weight,
-    clip_weight, templates, ...). `prompt` is one string, or one per env (`n_envs` of them). An
+    clip_weight, templates, learned_prompt, goal_embedding, ...). `prompt` is one string, or one
+    per env (`n_envs` of them); leave it out for `learned_prompt=` or `goal_embedding=`. An
     env id is made with `render_mode="rgb_array"`; a callable `env_id` must make rgb_array envs
     itself."""
 
