@@ -1,10 +1,14 @@
 //! The load benchmark behind `reward-bench`: raw ONNX throughput against the server's.
 //!
 //! A batching server is only worth its complexity if it gets close to what the model can do on
-//! its own. So one run measures, on the same machine and back to back: `Session::run` at batch 1
-//! and 32 (and the text tower padded to its longest row vs to 77 tokens), preprocessing per
-//! frame, then the real server binary over loopback with 1, 8 and 64 concurrent single-image
-//! callers, and prints the ratios that the README's targets are stated in.
+//! its own. So one run measures, on the same machine: `Session::run` at batch 1 and 32 (and the
+//! text tower padded to its longest row vs to 77 tokens), preprocessing per frame, a plain Python
+//! onnxruntime session at batch 32 when one is installed, and the real server binary over
+//! loopback with 1, 8 and 64 concurrent single-image callers. These VMs drift 20-40% between
+//! minutes, so the windows are interleaved in rounds (raw, Python, server, raw, Python, server,
+//! ...), each server window's ratio is taken against the baselines of its own round, and the
+//! medians are printed. A call that straddles a window's edge counts by the share of it inside
+//! the window, so the 64-caller figure does not move in steps of a whole batch.
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -45,6 +49,10 @@ pub struct BenchConfig {
     pub server_binary: PathBuf,
     /// ONNX Runtime library, if not found automatically.
     pub ort_lib: Option<PathBuf>,
+    /// Rounds of interleaved windows.
+    pub rounds: usize,
+    /// Python interpreter with onnxruntime for the plain reference (`None`: skip it).
+    pub python: Option<PathBuf>,
 }
 
 /// Throughput and latency of one measurement.
@@ -73,14 +81,47 @@ pub struct Report {
     pub threads: usize,
     /// Whether idle ONNX Runtime threads spin.
     pub spinning: bool,
-    /// Raw session runs (vision batch 1 and 32, text padded both ways).
+    /// Rounds of interleaved windows the medians are over.
+    pub rounds: usize,
+    /// Raw session runs (vision batch 1 and 32, text padded both ways), medians over rounds.
     pub raw: Vec<Run>,
-    /// Server runs, one per caller count.
+    /// The plain Python onnxruntime session at vision batch 32, median over rounds.
+    pub python_batch32: Option<Run>,
+    /// Server runs, one per caller count, medians over rounds.
     pub server: Vec<Run>,
+    /// Each server run as a share of the baselines of its own round, medians over rounds.
+    pub ratios: Vec<Ratio>,
     /// Median preprocessing time of a 64x64 raw frame, ms.
     pub preprocess_raw64_ms: f64,
     /// Median preprocessing time of a 640x480 JPEG, ms.
     pub preprocess_jpeg640_ms: f64,
+}
+
+/// One server run's throughput as a share of the baselines measured in the same round.
+#[derive(Debug, Clone, Serialize)]
+pub struct Ratio {
+    /// The server run.
+    pub name: String,
+    /// Median over rounds of server / raw vision batch 32 (this process's own session).
+    pub of_raw_batch32: f64,
+    /// Median over rounds of server / Python onnxruntime batch 32, when measured.
+    pub of_python_batch32: Option<f64>,
+}
+
+fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
+}
+
+/// The median run of several of the same measurement (each figure its own median).
+fn median_run(runs: &[Run]) -> Run {
+    Run {
+        name: runs[0].name.clone(),
+        items_per_second: median(runs.iter().map(|r| r.items_per_second).collect()),
+        p50_ms: median(runs.iter().map(|r| r.p50_ms).collect()),
+        p99_ms: median(runs.iter().map(|r| r.p99_ms).collect()),
+        calls: runs.iter().map(|r| r.calls).sum(),
+    }
 }
 
 fn histogram() -> Histogram<u64> {
@@ -167,23 +208,6 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
 
     let mut raw = Vec::new();
     {
-        let mut vision =
-            VisionTower::load(&env, &model.vision_onnx, &options, model.image.crop_size)?;
-        let tensor = pre.preprocess(&raw64)?;
-        for batch in [1usize, 32] {
-            eprintln!("raw vision batch {batch} ...");
-            let inputs = vec![tensor.clone(); batch];
-            raw.push(measure(
-                &format!("raw vision batch {batch}"),
-                batch,
-                config.seconds,
-                || {
-                    vision.run(&inputs).expect("vision run");
-                },
-            ));
-        }
-    }
-    {
         let tokenizer = ClipTokenizer::from_file(&model.tokenizer, model.context_length)?;
         let prompts = [
             "a red snake",
@@ -222,26 +246,139 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
         }
     }
 
+    let mut vision = VisionTower::load(&env, &model.vision_onnx, &options, model.image.crop_size)?;
+    let tensor = pre.preprocess(&raw64)?;
     let server = serve(config)?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
         .build()?;
-    let mut server_runs = Vec::new();
-    for &callers in &config.callers {
-        eprintln!("server, {callers} concurrent callers ...");
-        server_runs.push(runtime.block_on(load(&server.addr, callers, config.seconds))?);
+    let rounds = config.rounds.max(1);
+    let mut python_ok = config.python.is_some();
+    let (mut raw_rounds, mut python_rounds, mut server_rounds) =
+        (Vec::new(), Vec::new(), Vec::new());
+    for round in 1..=rounds {
+        let mut this_raw = Vec::new();
+        for batch in [1usize, 32] {
+            eprintln!("round {round}/{rounds}: raw vision batch {batch} ...");
+            let inputs = vec![tensor.clone(); batch];
+            this_raw.push(measure(
+                &format!("raw vision batch {batch}"),
+                batch,
+                config.seconds,
+                || {
+                    vision.run(&inputs).expect("vision run");
+                },
+            ));
+        }
+        let python = match (&config.python, python_ok) {
+            (Some(python), true) => {
+                eprintln!("round {round}/{rounds}: Python onnxruntime batch 32 ...");
+                match python_reference(python, &model.vision_onnx, config) {
+                    Ok(run) => Some(run),
+                    Err(e) => {
+                        eprintln!("no Python reference: {e:#}");
+                        python_ok = false;
+                        None
+                    }
+                }
+            }
+            _ => None,
+        };
+        let mut this_server = Vec::new();
+        for &callers in &config.callers {
+            eprintln!("round {round}/{rounds}: server, {callers} concurrent callers ...");
+            this_server.push(runtime.block_on(load(&server.addr, callers, config.seconds))?);
+        }
+        raw_rounds.push(this_raw);
+        python_rounds.push(python);
+        server_rounds.push(this_server);
     }
     drop(server);
+    let column = |rows: &[Vec<Run>], i: usize| -> Run {
+        median_run(&rows.iter().map(|r| r[i].clone()).collect::<Vec<_>>())
+    };
+    raw.splice(0..0, (0..2).map(|i| column(&raw_rounds, i)));
+    let python_batch32 = python_rounds
+        .iter()
+        .cloned()
+        .collect::<Option<Vec<Run>>>()
+        .map(|runs| median_run(&runs));
+    let ratios = (0..config.callers.len())
+        .map(|i| Ratio {
+            name: server_rounds[0][i].name.clone(),
+            of_raw_batch32: median(
+                (0..rounds)
+                    .map(|r| {
+                        server_rounds[r][i].items_per_second / raw_rounds[r][1].items_per_second
+                    })
+                    .collect(),
+            ),
+            of_python_batch32: python_batch32.as_ref().map(|_| {
+                median(
+                    (0..rounds)
+                        .map(|r| {
+                            server_rounds[r][i].items_per_second
+                                / python_rounds[r]
+                                    .as_ref()
+                                    .expect("measured")
+                                    .items_per_second
+                        })
+                        .collect(),
+                )
+            }),
+        })
+        .collect();
     Ok(Report {
         model: config.model.display().to_string(),
         quantized: config.quantized,
         threads: config.threads,
         spinning: config.spinning,
+        rounds,
         raw,
-        server: server_runs,
+        python_batch32,
+        server: (0..config.callers.len())
+            .map(|i| column(&server_rounds, i))
+            .collect(),
+        ratios,
         preprocess_raw64_ms,
         preprocess_jpeg640_ms,
+    })
+}
+
+/// One window of the plain Python onnxruntime session (`ort_reference.py`) at batch 32.
+fn python_reference(python: &Path, vision: &Path, config: &BenchConfig) -> anyhow::Result<Run> {
+    #[derive(serde::Deserialize)]
+    struct Answer {
+        items_per_second: f64,
+        p50_ms: f64,
+        calls: u64,
+    }
+    let out = Command::new(python)
+        .arg("-c")
+        .arg(include_str!("ort_reference.py"))
+        .arg(vision)
+        .arg(config.threads.to_string())
+        .arg(config.spinning.to_string())
+        .arg(config.seconds.to_string())
+        .arg("32")
+        .output()
+        .map_err(|e| anyhow::anyhow!("cannot run {}: {e}", python.display()))?;
+    if !out.status.success() {
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        anyhow::bail!(
+            "{} failed: {}",
+            python.display(),
+            stderr.lines().last().unwrap_or_default()
+        );
+    }
+    let answer: Answer = serde_json::from_slice(&out.stdout)?;
+    Ok(Run {
+        name: "Python onnxruntime vision batch 32".into(),
+        items_per_second: answer.items_per_second,
+        p50_ms: answer.p50_ms,
+        p99_ms: f64::NAN,
+        calls: answer.calls,
     })
 }
 
@@ -321,31 +458,41 @@ async fn load(addr: &str, callers: usize, seconds: f64) -> anyhow::Result<Run> {
                     ..Default::default()
                 };
                 let mut h = histogram();
+                // Items inside the window: a call that straddles an edge counts by its share.
+                let mut share = 0.0f64;
                 loop {
                     let t = Instant::now();
                     if t >= deadline {
                         break;
                     }
                     client.similarity(request.clone()).await?;
+                    let end = Instant::now();
+                    let inside = end.min(deadline).saturating_duration_since(t.max(started));
+                    share += inside.as_secs_f64() / end.duration_since(t).as_secs_f64().max(1e-9);
                     if t >= started {
-                        h.record(t.elapsed().as_micros().max(1) as u64).ok();
+                        h.record(end.duration_since(t).as_micros().max(1) as u64)
+                            .ok();
                     }
                 }
-                Ok::<_, tonic::Status>(h)
+                Ok::<_, tonic::Status>((h, share))
             })
         })
         .collect();
     let mut all = histogram();
+    let mut items = 0.0;
     for t in tasks {
-        all.add(t.await??).ok();
+        let (h, share) = t.await??;
+        all.add(h).ok();
+        items += share;
     }
     let elapsed = deadline.saturating_duration_since(started);
-    Ok(summarize(
-        format!("server, {callers} callers"),
-        &all,
-        all.len(),
-        elapsed,
-    ))
+    Ok(Run {
+        name: format!("server, {callers} callers"),
+        items_per_second: items / elapsed.as_secs_f64(),
+        p50_ms: all.value_at_quantile(0.5) as f64 / 1e3,
+        p99_ms: all.value_at_quantile(0.99) as f64 / 1e3,
+        calls: all.len(),
+    })
 }
 
 /// The report as the README's table, with the ratios the targets are stated in.
@@ -357,7 +504,12 @@ pub fn render(report: &Report) -> String {
         report.threads,
         report.spinning
     );
-    for r in report.raw.iter().chain(&report.server) {
+    for r in report
+        .raw
+        .iter()
+        .chain(&report.python_batch32)
+        .chain(&report.server)
+    {
         out += &format!(
             "| {} | {:.1} | {:.2} | {:.2} |\n",
             r.name, r.items_per_second, r.p50_ms, r.p99_ms
@@ -380,12 +532,26 @@ pub fn render(report: &Report) -> String {
             report.preprocess_jpeg640_ms,
             100.0 * report.preprocess_jpeg640_ms / per_image_ms,
         );
-        for s in &report.server {
-            out += &format!(
-                "{}: {:.1}% of raw batch-32 throughput\n",
-                s.name,
-                100.0 * s.items_per_second / b32.items_per_second
-            );
+    }
+    if let Some(p) = &report.python_batch32 {
+        out += &format!(
+            "Python onnxruntime vision batch 32: {:.1} items/s, p50 {:.2} ms\n",
+            p.items_per_second, p.p50_ms
+        );
+    }
+    out += &format!(
+        "ratios (medians over {} interleaved rounds, each against its own round's baselines):\n",
+        report.rounds
+    );
+    for r in &report.ratios {
+        out += &format!(
+            "{}: {:.1}% of raw batch-32 throughput",
+            r.name,
+            100.0 * r.of_raw_batch32
+        );
+        match r.of_python_batch32 {
+            Some(p) => out += &format!(", {:.1}% of Python onnxruntime batch 32\n", 100.0 * p),
+            None => out += "\n",
         }
     }
     if let (Some(b1), Some(s1)) = (

@@ -44,6 +44,15 @@ struct Args {
     /// Path of libonnxruntime.so.
     #[arg(long, env = "REWARD_ORT_LIB")]
     ort_lib: Option<PathBuf>,
+    /// Rounds of interleaved windows (raw, Python, server); figures are medians over rounds.
+    #[arg(long, default_value_t = 3)]
+    rounds: usize,
+    /// Python with onnxruntime for the plain reference (default: .venv/bin/python, then python3).
+    #[arg(long)]
+    python: Option<PathBuf>,
+    /// Skip the Python onnxruntime reference.
+    #[arg(long)]
+    no_python: bool,
     /// Also write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -68,6 +77,17 @@ fn main() -> anyhow::Result<()> {
             .server_binary
             .unwrap_or_else(loadgen::sibling_server_binary),
         ort_lib: args.ort_lib,
+        rounds: args.rounds.max(1),
+        python: (!args.no_python).then(|| {
+            args.python.unwrap_or_else(|| {
+                let venv = PathBuf::from(".venv/bin/python");
+                if venv.is_file() {
+                    venv
+                } else {
+                    PathBuf::from("python3")
+                }
+            })
+        }),
     };
     if let Some(seconds) = args.soak {
         let report = soak::run(&config, seconds)?;
