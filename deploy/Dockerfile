@@ -49,6 +49,7 @@ COPY --from=build /out/reward-server /usr/local/bin/reward-server
 COPY ${MODEL} /models/model
 ENV ORT_DYLIB_PATH=/opt/onnxruntime/lib/libonnxruntime.so.${ORT_VERSION} \
     REWARD_MODEL=/models/model \
+    REWARD_MODEL_HEADS=true \
     REWARD_LISTEN=0.0.0.0:50051 \
     REWARD_METRICS_LISTEN=0.0.0.0:9464 \
     RUST_LOG=info

@@ -233,6 +233,12 @@ impl Engine {
             warm_up(&mut vision, config.vision.max_batch, &model.vision_onnx)?;
         }
         tracing::info!(device = %provider, "execution provider");
+        if model.random_weights {
+            tracing::warn!(
+                model = %model.root.display(),
+                "this model has random weights (config.json random_weights): its similarities and rewards mean nothing; serve models/snake-clip or a real CLIP (README, \"Serving real CLIP ViT-B/32\")"
+            );
+        }
         let fingerprint = model.fingerprint()?;
         let heads = Heads::load(&config.heads, &fingerprint, image_dim)?;
         let prompts = Prompts::load(&config.prompts, &fingerprint, image_dim)?;

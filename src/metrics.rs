@@ -102,6 +102,10 @@ fn describe() {
         "connections that could not be accepted (e.g. out of file descriptors)"
     );
     describe_gauge!(
+        "reward_build_info",
+        "1, labelled with the server's version and the served model's fingerprint"
+    );
+    describe_gauge!(
         "reward_device_info",
         "1, labelled with the execution provider the towers run on (cpu, cuda:0, ...)"
     );

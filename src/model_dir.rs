@@ -33,6 +33,9 @@ pub struct ModelDir {
     pub context_length: usize,
     /// Whether the `_quantized` graphs are in use.
     pub quantized: bool,
+    /// Whether `config.json` says the weights are random (`"random_weights": true`, as the test
+    /// model tiny-clip does): its rewards mean nothing.
+    pub random_weights: bool,
 }
 
 impl ModelDir {
@@ -50,7 +53,18 @@ impl ModelDir {
         let preprocessor = required(root.join("preprocessor_config.json"))?;
         let config = required(root.join("config.json"))?;
         let image = parse_preprocessor(&preprocessor, &read_json(&preprocessor)?)?;
-        let (projection_dim, context_length) = parse_config(&config, &read_json(&config)?)?;
+        let config_json = read_json(&config)?;
+        let (projection_dim, context_length) = parse_config(&config, &config_json)?;
+        let random_weights = match config_json.get("random_weights") {
+            None | Some(Value::Null) => false,
+            Some(Value::Bool(b)) => *b,
+            Some(v) => {
+                return Err(StartupError::malformed(
+                    &config,
+                    format!("random_weights is {v}, expected true or false"),
+                ));
+            }
+        };
         Ok(Self {
             root: root.to_path_buf(),
             vision_onnx,
@@ -60,6 +74,7 @@ impl ModelDir {
             projection_dim,
             context_length,
             quantized,
+            random_weights,
         })
     }
 

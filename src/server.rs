@@ -95,6 +95,12 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
 
     metrics::gauge!("reward_device_info", "provider" => engine.info().provider.to_string())
         .set(1.0);
+    metrics::gauge!(
+        "reward_build_info",
+        "version" => env!("CARGO_PKG_VERSION"),
+        "model_fingerprint" => engine.info().fingerprint.clone()
+    )
+    .set(1.0);
     for (name, path, loaded) in engine.heads().list() {
         tracing::info!(head = %name, path = %path.display(), sha256 = %loaded.sha256,
             num_frames = loaded.head.meta.num_frames, "reward head loaded");

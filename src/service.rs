@@ -120,6 +120,7 @@ impl proto::reward_service_server::RewardService for RewardApi {
                 max_pixels_per_image: info.max_pixels_per_image,
                 model_fingerprint: info.fingerprint.clone(),
                 device: info.provider.to_string(),
+                random_weights: info.model.random_weights,
                 heads: self
                     .engine
                     .heads()

@@ -33,17 +33,67 @@ fn a_missing_model_directory_is_named_with_where_it_was_looked_for() {
     assert!(line.contains("relative to the working directory"), "{err}");
 }
 
-#[test]
-fn no_model_is_an_error_that_names_the_shipped_one() {
-    // No random-weight default: a server without --model would serve meaningless rewards.
-    let (ok, err) = run(&[], &[]);
-    assert!(!ok);
-    let line = last_line(&err);
+#[tokio::test]
+async fn without_model_the_shipped_snake_clip_and_its_head_serve_from_any_folder() {
+    // Started from a folder that is not the repository's: the default is found next to the
+    // executable, with its head.
+    let elsewhere = tempfile::tempdir().unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_reward-server"))
+        .args(["--listen", "127.0.0.1:0", "--no-metrics", "--threads", "1"])
+        .current_dir(elsewhere.path())
+        .env_remove("REWARD_MODEL")
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufRead::lines(std::io::BufReader::new(child.stdout.take().unwrap()));
+    let addr = lines
+        .find_map(|l| {
+            l.ok()?
+                .strip_prefix("reward-server listening on ")
+                .map(String::from)
+        })
+        .expect("the server listens");
+    let mut client = reward_server::proto::reward_service_client::RewardServiceClient::connect(
+        format!("http://{addr}"),
+    )
+    .await
+    .unwrap();
+    let info = client
+        .info(reward_server::proto::InfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let _ = child.kill();
+    let _ = child.wait();
     assert!(
-        line.contains("--model") && line.contains("REWARD_MODEL"),
-        "{err}"
+        info.model_path.ends_with("models/snake-clip"),
+        "{}",
+        info.model_path
     );
-    assert!(line.contains("models/snake-clip"), "{err}");
+    assert!(!info.random_weights);
+    let heads: Vec<_> = info.heads.iter().map(|h| h.name.as_str()).collect();
+    assert_eq!(heads, ["synth"]);
+}
+
+#[tokio::test]
+async fn a_random_weight_model_says_so_at_start_and_in_info() {
+    let server = common::TestServer::start(&[]);
+    let mut client = server.client().await;
+    let info = client
+        .info(reward_server::proto::InfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(
+        info.random_weights,
+        "tiny-clip's config.json says random_weights"
+    );
+    assert!(
+        server.stderr().iter().any(|l| l.contains("random weights")),
+        "no warning at start"
+    );
 }
 
 #[test]
@@ -182,4 +232,48 @@ async fn a_listed_fallback_is_used_and_reported() {
             .any(|l| l.contains("trying the next one of --device")),
         "the fallback was silent"
     );
+}
+
+#[test]
+fn counts_of_zero_are_refused_with_the_flags_name_not_raised_silently() {
+    for flag in [
+        "--max-batch",
+        "--queue-size",
+        "--threads",
+        "--decode-threads",
+    ] {
+        let (ok, err) = run(&["--model", "models/tiny-clip", flag, "0"], &[]);
+        assert!(!ok, "{flag} 0 was accepted");
+        assert!(
+            err.contains(flag) && err.contains("at least 1"),
+            "{flag}: {err}"
+        );
+    }
+}
+
+#[tokio::test]
+async fn json_logs_parse_and_build_info_names_version_and_model() {
+    let server = common::TestServer::start(&["--log-format", "json"]);
+    let _ = server.client().await;
+    let lines = server.stderr();
+    let parsed: Vec<serde_json::Value> = lines
+        .iter()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}")))
+        .collect();
+    assert!(
+        parsed
+            .iter()
+            .any(|v| v["fields"]["message"] == "execution provider"),
+        "{lines:?}"
+    );
+    let metrics = server.metrics();
+    let build = metrics
+        .lines()
+        .find(|l| l.starts_with("reward_build_info{"))
+        .expect("reward_build_info is exported");
+    assert!(
+        build.contains(&format!("version=\"{}\"", env!("CARGO_PKG_VERSION"))),
+        "{build}"
+    );
+    assert!(build.contains("model_fingerprint=\""), "{build}");
 }

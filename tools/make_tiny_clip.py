@@ -127,9 +127,11 @@ def tiny_config():
 
     # The sub-configs carry their own projection_dim (used only by CLIP*ModelWithProjection); keep them equal to
     # the top-level one so that no reader of config.json can pick up a stale 512.
+    # `random_weights` tells reward-server (and anyone reading config.json) that this model's
+    # embeddings mean nothing: the server warns at start and reports it in Info.
     return CLIPConfig(text_config=dict(TINY_TEXT, projection_dim=TINY_PROJECTION_DIM),
                       vision_config=dict(TINY_VISION, projection_dim=TINY_PROJECTION_DIM),
-                      projection_dim=TINY_PROJECTION_DIM)
+                      projection_dim=TINY_PROJECTION_DIM, random_weights=True)
 
 
 def make_checkpoint(config, directory: Path, seed: int = 0):

@@ -35,7 +35,7 @@ positive pair whenever u is one of image i's captions (a superset of "same capti
 positive pairs, normalised per row, in both directions.
 
 Zero-shot evaluation on the test split (torch, and again through the exported ONNX graphs): dominant colour
-among 8 colours ("a {color} snake" / "a {color} octopus"), shape among 7 shapes (snakes only) and snake vs
+among 8 colours (the captions' "a red snake" / "an orange octopus"), shape among 7 shapes (snakes only) and snake vs
 octopus. Writes training_loss.png, training_report.json and README.md (the model card) into OUT.
 """
 
@@ -81,7 +81,16 @@ ROBOTS = ["snake", "octopus"]
 # Zero-shot prompts, in the phrasings of `snake-ppo dataset`'s captions (crates/reward-train/src/snake/dataset.rs): the text tower is
 # trained from scratch and knows only what it has seen, so `main` warns about any prompt no training caption has.
 # A label with several prompts is a prompt ensemble (normalise each, average, normalise), as the server does.
-COLOR_PROMPT = {"snake": "a {} snake", "octopus": "a {} octopus"}
+def indefinite(phrase: str) -> str:
+    """`phrase` with "a" or "an" in front, by its first letter, as the Rust captions write it ("an orange snake")."""
+    return ("an " if phrase[:1] in ("a", "e", "i", "o", "u") else "a ") + phrase
+
+
+def color_prompt(color: str, robot: str) -> str:
+    """The caption that names a robot's single colour: "a red snake", "an orange octopus"."""
+    return indefinite(f"{color} {robot}")
+
+
 SHAPE_PROMPTS = {
     "line": "a straight line",
     "vertical": "a vertical line",
@@ -92,7 +101,7 @@ SHAPE_PROMPTS = {
     "circle": "a circle",
 }
 # No caption says just "a snake"; the robot is asked with the ensemble of its colour captions.
-ROBOT_PROMPTS = {"snake": [f"a {c} snake" for c in COLORS], "octopus": [f"a {c} octopus" for c in COLORS]}
+ROBOT_PROMPTS = {robot: [color_prompt(c, robot) for c in COLORS] for robot in ROBOTS}
 
 # Architecture. The size budget (25 MB for fp32 + int8 graphs + tokenizer.json) is set by the text tower's token
 # table, 49408 x text hidden: at 128 it would be 25.3 MB in fp32 alone, at 64 it is 12.6 MB fp32 + 3.2 MB int8.
@@ -132,7 +141,9 @@ def _snake_cells(shape: str, rng: random.Random):
 
 
 def synthetic_captions(robot, shape, colors, dominant, rainbow):
-    """A port of `captions` in crates/reward-train/src/snake/dataset.rs (the phrasings the real generator writes)."""
+    """A port of `captions` in crates/reward-train/src/snake/dataset.rs (the phrasings the real generator writes,
+    with its article rule: "an orange snake", "a red L")."""
+    a = indefinite
     if rainbow:
         cw = "rainbow-colored"
     elif dominant:
@@ -140,20 +151,20 @@ def synthetic_captions(robot, shape, colors, dominant, rainbow):
     else:
         distinct = list(dict.fromkeys(colors[1:] if robot == "octopus" else colors))
         cw = f"{distinct[0]} and {distinct[1]}" if len(distinct) == 2 else "multicolored"
-    out = [f"a {cw} {robot}", f"a photo of a {cw} {robot}"]
+    out = [a(f"{cw} {robot}"), f"a photo of {a(f'{cw} {robot}')}"]
     if rainbow:
-        out += ["a rainbow", f"a rainbow {robot}"]
+        out += ["a rainbow", a(f"rainbow {robot}")]
     if robot == "octopus":
-        return out + ["an octopus", f"a {cw} octopus with four arms"]
+        return out + ["an octopus", a(f"{cw} octopus with four arms")]
     c = "rainbow" if rainbow else cw
     shaped = {
-        "line": [f"a {c} line", f"a {c} snake in a straight line", "a straight line"],
-        "vertical": [f"a {c} vertical line", "a vertical line", f"a vertical {c} snake"],
-        "horizontal": [f"a {c} horizontal line", "a horizontal line", f"a horizontal {c} snake"],
-        "L": [f"a {c} L", f"a {c} snake shaped as the letter L", "the letter L"],
-        "U": [f"a {c} U", f"a {c} snake bent into a U", "the letter U"],
-        "W": [f"a {c} W", f"a {c} zigzag", f"a {c} snake shaped as the letter W", "a zigzag"],
-        "circle": [f"a {c} circle", f"a {c} snake curled into a circle", "a circle"],
+        "line": [a(f"{c} line"), a(f"{c} snake in a straight line"), "a straight line"],
+        "vertical": [a(f"{c} vertical line"), "a vertical line", f"a vertical {c} snake"],
+        "horizontal": [a(f"{c} horizontal line"), "a horizontal line", f"a horizontal {c} snake"],
+        "L": [a(f"{c} L"), a(f"{c} snake shaped as the letter L"), "the letter L"],
+        "U": [a(f"{c} U"), a(f"{c} snake bent into a U"), "the letter U"],
+        "W": [a(f"{c} W"), a(f"{c} zigzag"), a(f"{c} snake shaped as the letter W"), "a zigzag"],
+        "circle": [a(f"{c} circle"), a(f"{c} snake curled into a circle"), "a circle"],
     }[shape]
     return out + shaped + [f"a photo of {shaped[0]}"]
 
@@ -309,7 +320,7 @@ def eval_tasks(rows):
     tasks = []
     for robot in ROBOTS:
         tasks.append((f"color_{robot}", lambda r, robot=robot: r["robot"] == robot and r.get("dominant_color"),
-                      COLORS, [COLOR_PROMPT[robot].format(c) for c in COLORS], lambda r: r["dominant_color"]))
+                      COLORS, [color_prompt(c, robot) for c in COLORS], lambda r: r["dominant_color"]))
     tasks.append(("shape", lambda r: r["robot"] == "snake", SHAPES, [SHAPE_PROMPTS[s] for s in SHAPES],
                   lambda r: r["shape"]))
     tasks.append(("robot", lambda r: True, ROBOTS, [ROBOT_PROMPTS[x] for x in ROBOTS], lambda r: r["robot"]))

@@ -15,6 +15,7 @@ groups:
         labels:
           severity: warning
         annotations:
+          runbook_url: "README.md#runbook-rewardserverhigherrorrate"
           summary: "reward-server {{ $labels.rpc }}: {{ $value | humanizePercentage }} of requests fail"
           description: >-
             More than 5% of {{ $labels.rpc }} requests failed on the server side for 10 minutes
@@ -28,6 +29,7 @@ groups:
         labels:
           severity: warning
         annotations:
+          runbook_url: "README.md#runbook-rewardserverhighlatencyp99"
           summary: "reward-server {{ $labels.rpc }}: p99 latency {{ $value | humanizeDuration }}"
           description: >-
             The 99th percentile of successful {{ $labels.rpc }} requests stayed above 2.5 s for 10
@@ -43,7 +45,24 @@ groups:
         labels:
           severity: critical
         annotations:
+          runbook_url: "README.md#runbook-rewardserverqueuefull"
           summary: "reward-server {{ $labels.tower }} queue is full"
           description: >-
             The {{ $labels.tower }} tower has refused jobs with RESOURCE_EXHAUSTED for 5 minutes:
             add replicas (or raise the HPA's maxReplicas) or slow the callers down.
+
+      # A replica Prometheus cannot scrape: crashed, OOM-killed, wedged, or its metrics port
+      # blocked. Probes restart a wedged pod; this says it happened.
+      - alert: RewardServerTargetDown
+        expr: |
+          (1 - up{job="reward-server"})
+            > 0
+        for: 2m
+        labels:
+          severity: critical
+        annotations:
+          runbook_url: "README.md#runbook-rewardservertargetdown"
+          summary: "reward-server target {{ $labels.instance }} is down"
+          description: >-
+            Prometheus has not scraped {{ $labels.instance }} for 2 minutes: the pod crashed, was
+            OOM-killed, is wedged, or its metrics port is unreachable.

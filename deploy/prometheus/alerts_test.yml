@@ -32,6 +32,7 @@ tests:
               severity: warning
               rpc: Similarity
             exp_annotations:
+              runbook_url: "README.md#runbook-rewardserverhigherrorrate"
               summary: "reward-server Similarity: 6% of requests fail"
               description: >-
                 More than 5% of Similarity requests failed on the server side for 10 minutes
@@ -64,6 +65,7 @@ tests:
               severity: warning
               rpc: Similarity
             exp_annotations:
+              runbook_url: "README.md#runbook-rewardserverhighlatencyp99"
               summary: "reward-server Similarity: p99 latency 4.975s"
               description: >-
                 The 99th percentile of successful Similarity requests stayed above 2.5 s for 10
@@ -86,7 +88,31 @@ tests:
               severity: critical
               tower: vision
             exp_annotations:
+              runbook_url: "README.md#runbook-rewardserverqueuefull"
               summary: "reward-server vision queue is full"
               description: >-
                 The vision tower has refused jobs with RESOURCE_EXHAUSTED for 5 minutes:
                 add replicas (or raise the HPA's maxReplicas) or slow the callers down.
+
+  # A target that stops answering scrapes.
+  - interval: 1m
+    input_series:
+      - series: 'up{job="reward-server",instance="10.0.0.7:9464"}'
+        values: '1 1 1 0 0 0 0 0 0 0'
+    alert_rule_test:
+      - eval_time: 4m
+        alertname: RewardServerTargetDown
+        exp_alerts: []
+      - eval_time: 6m
+        alertname: RewardServerTargetDown
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+              job: reward-server
+              instance: 10.0.0.7:9464
+            exp_annotations:
+              runbook_url: "README.md#runbook-rewardservertargetdown"
+              summary: "reward-server target 10.0.0.7:9464 is down"
+              description: >-
+                Prometheus has not scraped 10.0.0.7:9464 for 2 minutes: the pod crashed, was
+                OOM-killed, is wedged, or its metrics port is unreachable.

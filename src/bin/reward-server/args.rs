@@ -14,12 +14,21 @@ pub struct Args {
     /// Something other than serving.
     #[command(subcommand)]
     pub command: Option<Command>,
+    /// Log lines as text (colour only on a terminal) or as JSON objects, one a line.
+    #[arg(long, env = "REWARD_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text, global = true)]
+    pub log_format: LogFormat,
     /// Model directory in the Hugging Face ONNX layout (onnx/vision_model.onnx, onnx/text_model.onnx,
     /// tokenizer.json, preprocessor_config.json, config.json). Required: the repository ships
     /// models/snake-clip (trained on the Snake world); CLIP ViT-B/32 is exported by
     /// tools/export_clip.py (README, "Serving real CLIP ViT-B/32").
+    /// Without it: the shipped models/snake-clip, looked for next to the executable's repository
+    /// (target/*/ two levels up), then in the working directory.
     #[arg(long, env = "REWARD_MODEL")]
     model: Option<PathBuf>,
+    /// Also serve every heads/NAME/head.safetensors inside the model directory as head NAME
+    /// (on when --model is not given, so the default model comes with its head).
+    #[arg(long, env = "REWARD_MODEL_HEADS")]
+    model_heads: bool,
     /// gRPC listen address; port 0 picks a free port (the bound address is printed).
     #[arg(long, env = "REWARD_LISTEN", default_value = "127.0.0.1:50051")]
     listen: SocketAddr,
@@ -31,7 +40,7 @@ pub struct Args {
     no_metrics: bool,
     /// Most items in one ONNX run (both towers; default 32 on the CPU, 128 on a GPU). ONNX
     /// Runtime's arena grows to the largest batch.
-    #[arg(long, env = "REWARD_MAX_BATCH")]
+    #[arg(long, env = "REWARD_MAX_BATCH", value_parser = positive)]
     max_batch: Option<usize>,
     /// Where the towers run: cpu, cuda[:ID], tensorrt[:ID], openvino[:CPU|GPU|NPU], or a fallback
     /// list such as cuda,cpu. A provider the ONNX Runtime library or the machine lacks stops
@@ -51,10 +60,10 @@ pub struct Args {
     #[arg(long, env = "REWARD_MAX_DELAY", default_value = "5ms", value_parser = humantime::parse_duration)]
     max_delay: Duration,
     /// Most jobs waiting per tower; more are refused with RESOURCE_EXHAUSTED.
-    #[arg(long, env = "REWARD_QUEUE_SIZE", default_value_t = 1024)]
+    #[arg(long, env = "REWARD_QUEUE_SIZE", default_value_t = 1024, value_parser = positive)]
     queue_size: usize,
     /// Intra-op threads of each ONNX session (default: all cores).
-    #[arg(long, env = "REWARD_THREADS")]
+    #[arg(long, env = "REWARD_THREADS", value_parser = positive)]
     threads: Option<usize>,
     /// Let idle ONNX Runtime threads spin for work (faster on dedicated cores; pass false where
     /// cores are shared with other work).
@@ -90,7 +99,7 @@ pub struct Args {
     #[arg(long, env = "REWARD_MAX_DECODE_BYTES", default_value_t = 512 << 20)]
     max_decode_bytes: u64,
     /// Most images preprocessed at once (default: all cores).
-    #[arg(long, env = "REWARD_DECODE_THREADS")]
+    #[arg(long, env = "REWARD_DECODE_THREADS", value_parser = positive)]
     decode_threads: Option<usize>,
     /// Most texts in one Embed request.
     #[arg(long, env = "REWARD_MAX_TEXTS", default_value_t = 256)]
@@ -162,6 +171,44 @@ pub struct Args {
     head_reload_interval: Duration,
 }
 
+/// The shipped models/snake-clip: above the executable (a cargo build's target/<profile>/, so
+/// two levels up is the repository), else in the working directory.
+fn default_model() -> Option<PathBuf> {
+    let exe = std::env::current_exe().ok();
+    let above_exe = exe
+        .iter()
+        .flat_map(|e| e.ancestors().skip(1).take(4))
+        .map(|dir| dir.join("models/snake-clip"));
+    above_exe
+        .chain(std::iter::once(PathBuf::from("models/snake-clip")))
+        .find(|dir| dir.join("config.json").is_file())
+}
+
+/// The heads a model directory ships: `heads/NAME/head.safetensors`, by name.
+fn model_heads(model: &std::path::Path) -> Vec<(String, PathBuf)> {
+    let mut found: Vec<(String, PathBuf)> = std::fs::read_dir(model.join("heads"))
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|entry| {
+            let file = entry.path().join("head.safetensors");
+            let name = entry.file_name().to_str()?.to_string();
+            file.is_file().then_some((name, file))
+        })
+        .collect();
+    found.sort();
+    found
+}
+
+/// A count of at least 1: 0 is refused with the flag's name rather than silently raised.
+fn positive(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
 fn parse_head(spec: &str) -> Result<(String, PathBuf), String> {
     reward_server::head_registry::parse_spec(spec)
 }
@@ -173,23 +220,36 @@ fn parse_prompt(spec: &str) -> Result<(String, PathBuf), String> {
 impl Args {
     /// The server configuration these flags describe; an error says what is missing.
     pub fn into_config(self) -> Result<ServerConfig, String> {
-        let Some(model) = self.model else {
-            return Err(
-                "no model given: pass --model DIR or set REWARD_MODEL (the repository \
-                 ships models/snake-clip; README, \"Serving real CLIP ViT-B/32\")"
-                    .into(),
-            );
+        let defaulted = self.model.is_none();
+        let model = match self.model {
+            Some(model) => model,
+            None => default_model().ok_or(
+                "no --model given and the shipped models/snake-clip is neither next to this \
+                 executable's repository nor in the working directory: pass --model DIR or set \
+                 REWARD_MODEL (README, \"Serving real CLIP ViT-B/32\")",
+            )?,
         };
+        if defaulted {
+            tracing::info!(model = %model.display(), "no --model given: serving the shipped snake-clip");
+        }
+        let mut heads = self.heads;
+        if self.model_heads || defaulted {
+            for (name, path) in model_heads(&model) {
+                if !heads.iter().any(|(given, _)| *given == name) {
+                    heads.push((name, path));
+                }
+            }
+        }
         let batcher = BatcherConfig {
-            max_batch: self.max_batch.unwrap_or(32).max(1),
+            max_batch: self.max_batch.unwrap_or(32),
             max_delay: self.max_delay,
-            queue_size: self.queue_size.max(1),
+            queue_size: self.queue_size,
         };
         let mut engine = EngineConfig::new(model);
         engine.quantized = self.quantized;
         engine.ort_lib = self.ort_lib;
         if let Some(t) = self.threads {
-            engine.session.threads = t.max(1);
+            engine.session.threads = t;
         }
         engine.session.spinning = self.ort_spinning;
         engine.session.device = self.device;
@@ -208,13 +268,13 @@ impl Args {
         engine.text_cache_bytes = self.text_cache_bytes;
         engine.max_decode_bytes = self.max_decode_bytes;
         if let Some(t) = self.decode_threads {
-            engine.decode_threads = t.max(1);
+            engine.decode_threads = t;
         }
         engine.max_texts_per_request = self.max_texts_per_request;
         engine.max_templates = self.max_templates;
         engine.max_template_bytes = self.max_template_bytes;
         engine.pad_text_to_context = self.pad_text_to_context;
-        engine.heads = self.heads;
+        engine.heads = heads;
         engine.prompts = self.prompts;
         Ok(ServerConfig {
             head_reload_interval: (!self.head_reload_interval.is_zero())
@@ -247,6 +307,15 @@ impl Args {
             engine,
         })
     }
+}
+
+/// How log lines are written (stderr).
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LogFormat {
+    /// Human-readable lines.
+    Text,
+    /// One JSON object a line, for log collectors.
+    Json,
 }
 
 /// What `reward-server` can do besides serving.

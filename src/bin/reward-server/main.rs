@@ -9,15 +9,17 @@ use std::time::Duration;
 use clap::Parser;
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
+    let args = args::Args::parse();
+    let logs = tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
                 .unwrap_or_else(|_| "info,ort=warn".into()),
         )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::stderr().is_terminal())
-        .init();
-    let args = args::Args::parse();
+        .with_writer(std::io::stderr);
+    match args.log_format {
+        args::LogFormat::Json => logs.json().init(),
+        args::LogFormat::Text => logs.with_ansi(std::io::stderr().is_terminal()).init(),
+    }
     if let Some(args::Command::Health(health)) = &args.command {
         return health::run(health);
     }
