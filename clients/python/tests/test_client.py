@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import grpc
 import numpy as np
 import pytest
@@ -10,12 +12,17 @@ from reward_client import (
     NO_RETRY,
     DeadlineExceeded,
     Embeddings,
+    HeadInfo,
     InvalidArgument,
     NotFound,
+    PromptInfo,
     RewardClient,
     RewardError,
+    ServerInfo,
     Similarities,
+    TowerInfo,
 )
+from reward_client._proto import reward_pb2 as pb
 from reward_client.testing import LocalServer, free_port
 
 TOL = 1e-5
@@ -23,12 +30,83 @@ TOL = 1e-5
 
 def test_info_describes_the_served_model(client: RewardClient) -> None:
     info = client.info()
+    assert isinstance(info, ServerInfo)
     assert info.embedding_dim == 32
     assert info.image_size == 224
     assert info.context_length == 77
     assert info.model_path.endswith("tiny-clip")
     assert len(info.model_fingerprint) == 64
     assert info.max_images_per_request >= 1
+    assert info.device == "cpu" and info.server_version
+    for tower, onnx in ((info.vision, "vision_model"), (info.text, "text_model")):
+        assert isinstance(tower, TowerInfo)
+        assert tower.max_batch >= 1 and tower.queue_size >= 1 and onnx in tower.onnx_file
+    assert info.heads == () and info.prompts == ()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        info.embedding_dim = 64  # type: ignore[misc]
+    assert client.info() == info
+
+
+INFO_TYPES = [
+    (ServerInfo, pb.InfoResponse),
+    (TowerInfo, pb.TowerInfo),
+    (HeadInfo, pb.HeadInfo),
+    (PromptInfo, pb.PromptInfo),
+]
+
+
+@pytest.mark.parametrize(("typed", "message"), INFO_TYPES, ids=lambda t: t.__name__)
+def test_info_dataclasses_have_every_field_of_the_proto(typed, message) -> None:
+    names = [f.name for f in dataclasses.fields(typed)]
+    proto = list(message.DESCRIPTOR.fields_by_name)
+    missing = [name for name in proto if name not in names]
+    assert not missing, f"{typed.__name__} lacks the proto's {missing}: add them"
+    # Only random_weights may be newer than the stubs in use.
+    assert set(names) - set(proto) <= {"random_weights"}
+
+
+def _filled(message_type, seed: int):
+    """A message of `message_type` whose scalar fields all hold values other than the defaults."""
+    values = {}
+    for i, f in enumerate(message_type.DESCRIPTOR.fields):
+        if f.message_type is not None:
+            continue
+        if f.type == f.TYPE_STRING:
+            values[f.name] = f"{f.name}-{seed}"
+        elif f.type == f.TYPE_BOOL:
+            values[f.name] = True
+        elif f.type in (f.TYPE_FLOAT, f.TYPE_DOUBLE):
+            values[f.name] = 0.5 + i + seed
+        else:
+            values[f.name] = 7 + i + seed
+    return message_type(**values)
+
+
+def test_server_info_reads_every_field_of_an_info_response() -> None:
+    response = _filled(pb.InfoResponse, 0)
+    response.vision.CopyFrom(_filled(pb.TowerInfo, 1))
+    response.text.CopyFrom(_filled(pb.TowerInfo, 2))
+    response.heads.extend([_filled(pb.HeadInfo, 3), _filled(pb.HeadInfo, 4)])
+    response.prompts.append(_filled(pb.PromptInfo, 5))
+    info = ServerInfo.from_proto(response)
+
+    def same(typed, message) -> None:
+        for f in message.DESCRIPTOR.fields:
+            value = getattr(typed, f.name)
+            if f.is_repeated:
+                assert isinstance(value, tuple) and len(value) == len(getattr(message, f.name))
+                for item, item_message in zip(value, getattr(message, f.name)):
+                    same(item, item_message)
+            elif f.message_type is not None:
+                same(value, getattr(message, f.name))
+            else:
+                assert value == getattr(message, f.name), f.name
+
+    same(info, response)
+    assert isinstance(info.heads[1], HeadInfo) and info.heads[1].name == "name-4"
+    assert isinstance(info.prompts[0], PromptInfo) and isinstance(info.text, TowerInfo)
+    # An empty response (an older server sends fewer fields) reads as the defaults.
+    assert ServerInfo.from_proto(pb.InfoResponse()) == ServerInfo()
 
 
 def test_embed_returns_unit_float32_arrays_in_request_order(client: RewardClient) -> None:

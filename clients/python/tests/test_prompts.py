@@ -11,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from helpers import LEARNED_PROMPTS, PromptServer, cartpole, frames, normalize, vlm_rm_reward
-from reward_client import NO_RETRY, InvalidArgument, NotFound, RewardClient
+from reward_client import NO_RETRY, InvalidArgument, NotFound, PromptInfo, RewardClient
 from reward_client.aio import AsyncRewardClient
 from reward_client.gym import ClipReward, ClipRewardVec
 from reward_client.testing import free_port
@@ -100,12 +100,13 @@ def test_info_lists_the_learned_prompts(
 ) -> None:
     prompts = {p.name: p for p in prompt_client.info().prompts}
     assert sorted(prompts) == sorted(LEARNED_PROMPTS)
+    assert all(isinstance(p, PromptInfo) for p in prompts.values())
     for name, (goal, m, k) in LEARNED_PROMPTS.items():
         info, path = prompts[name], prompt_server.paths[name]
         assert info.path.endswith(path.name)
         assert (info.goal, info.context_vectors, info.references) == (goal, m, k)
         assert info.sha256 == hashlib.sha256(path.read_bytes()).hexdigest()
-    assert list(client.info().prompts) == []
+    assert client.info().prompts == ()
 
 
 @pytest.mark.parametrize(

@@ -16,11 +16,13 @@ from gymnasium.utils.env_checker import check_env
 from helpers import HEAD_NAME, HEAD_PATH, frames, snake_frames
 from reward_client import (
     NO_RETRY,
+    HeadInfo,
     InvalidArgument,
     NotFound,
     NotSupportedByServer,
     RewardClient,
     RewardError,
+    ServerInfo,
     TrajectoryScores,
     Unimplemented,
 )
@@ -97,6 +99,7 @@ def test_info_describes_the_served_head(head_client: RewardClient) -> None:
     info = head_client.info()
     assert [h.name for h in info.heads] == [HEAD_NAME]
     head = info.heads[0]
+    assert isinstance(info, ServerInfo) and isinstance(head, HeadInfo)
     assert head.path == HEAD_PATH
     assert head.num_frames == 8 and head.pooling == "mean" and head.hidden > 0
     assert head.reward_std > 0 and np.isfinite(head.reward_mean)
@@ -105,7 +108,7 @@ def test_info_describes_the_served_head(head_client: RewardClient) -> None:
 
 
 def test_a_server_without_heads_reports_none(client: RewardClient) -> None:
-    assert len(client.info().heads) == 0
+    assert client.info().heads == ()
 
 
 def test_rewards_are_one_per_trajectory_on_the_heads_scale(head_client: RewardClient) -> None:
@@ -257,7 +260,7 @@ def test_async_score_trajectory_matches_the_blocking_client(
             return scores, (await c.info()).heads
 
     scores, heads = asyncio.run(calls())
-    assert [h.name for h in heads] == [HEAD_NAME]
+    assert heads == head_client.info().heads
     expected = head_client.score_trajectory(trajectories)
     np.testing.assert_allclose(scores.rewards, expected.rewards, atol=TOL)
     np.testing.assert_allclose(scores.normalized, expected.normalized, atol=TOL)

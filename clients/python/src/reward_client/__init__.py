@@ -7,6 +7,7 @@
         client.similarity(frames, texts=goals)                          # one goal per frame
         client.similarity(frames, prompt="red_W")                       # a learned prompt
         client.similarity(frames, goal_embedding=client.image_goal(pictures))  # an image goal
+        client.info().heads[0].num_frames                               # ServerInfo, a dataclass
 
 `reward_client.aio.AsyncRewardClient` is the asyncio twin, `reward_client.gym` has the gymnasium
 reward wrappers, and every failure is a `RewardError` subclass carrying the gRPC code.
@@ -19,6 +20,7 @@ from .errors import (
     DeadlineExceeded,
     Internal,
     InvalidArgument,
+    MessageTooLarge,
     NotFound,
     NotSupportedByServer,
     ResourceExhausted,
@@ -28,7 +30,15 @@ from .errors import (
     Unavailable,
     Unimplemented,
 )
-from .messages import Embeddings, Similarities, TrajectoryScores
+from .messages import (
+    Embeddings,
+    HeadInfo,
+    PromptInfo,
+    ServerInfo,
+    Similarities,
+    TowerInfo,
+    TrajectoryScores,
+)
 
 __version__ = "0.1.0"
 
@@ -37,16 +47,21 @@ __all__ = [
     "Cancelled",
     "DeadlineExceeded",
     "Embeddings",
+    "HeadInfo",
     "Internal",
     "InvalidArgument",
+    "MessageTooLarge",
     "NotFound",
     "NotSupportedByServer",
+    "PromptInfo",
     "ResourceExhausted",
     "Retry",
     "RewardClient",
     "RewardError",
+    "ServerInfo",
     "Similarities",
     "TlsError",
+    "TowerInfo",
     "TrajectoryScores",
     "Unauthenticated",
     "Unavailable",

@@ -18,14 +18,13 @@ import grpc.aio
 import numpy as np
 
 from . import messages
-from ._proto import reward_pb2 as pb
-from .core import READY_POLL, ClientCore
-from .errors import Unavailable
+from .core import ClientCore, ReadyWait
 from .frames import Frames
 from .messages import (
     Call,
     Embeddings,
     GoalVector,
+    ServerInfo,
     Similarities,
     Templates,
     Trajectory,
@@ -88,32 +87,25 @@ class AsyncRewardClient(ClientCore):
         for the sampling and the errors)."""
         return await self._run(messages.trajectory_call(trajectories, head, num_frames))
 
-    async def info(self) -> pb.InfoResponse:
-        """What the server runs: model, embedding size, limits, fingerprint, `heads` and
-        `prompts` (see RewardClient.info)."""
+    async def info(self) -> ServerInfo:
+        """What the server runs, as a ServerInfo: model, embedding size, limits, device,
+        fingerprint, `heads` and `prompts` (see RewardClient.info)."""
         return await self._run(messages.info_call())
 
     async def wait_ready(self, timeout: float = 30.0) -> None:
-        """Waits until the channel connects to a server, or raises Unavailable after `timeout`
-        (TlsError as soon as a TLS channel's handshake fails)."""
+        """Waits until the server's grpc.health.v1 check answers SERVING, or raises Unavailable
+        after `timeout` s; TlsError and Unimplemented at once (see RewardClient.wait_ready)."""
         loop = asyncio.get_running_loop()
-        deadline = loop.time() + timeout
+        wait = ReadyWait(self, timeout, loop.time())
+        check = self._health_check()
         while True:
-            remaining = deadline - loop.time()
-            wait = max(min(remaining, READY_POLL if self.tls else remaining), 0)
+            attempt = wait.attempt_timeout(loop.time())
             try:
-                await asyncio.wait_for(self._channel.channel_ready(), wait)
-                return
-            except asyncio.TimeoutError:
-                pass
-            if self.tls:
-                try:
-                    await self._probe()(b"", timeout=max(min(remaining, 5.0), 0.1))
+                if wait.answered(await check(b"", timeout=attempt, metadata=self._metadata)):
                     return
-                except grpc.RpcError as failure:
-                    self._raise_tls_failure(failure)
-            if loop.time() >= deadline:
-                raise Unavailable(f"no server at {self.target} within {timeout} s")
+            except grpc.RpcError as failure:
+                wait.failed(failure)
+            await asyncio.sleep(wait.pause(loop.time()))
 
     async def close(self) -> None:
         """Closes the channel; calls in flight are cancelled."""

@@ -17,14 +17,13 @@ import grpc
 import numpy as np
 
 from . import messages
-from ._proto import reward_pb2 as pb
-from .core import READY_POLL, ClientCore, Compression
-from .errors import Unavailable
+from .core import ClientCore, Compression, ReadyWait
 from .frames import Frames
 from .messages import (
     Call,
     Embeddings,
     GoalVector,
+    ServerInfo,
     Similarities,
     Templates,
     Trajectory,
@@ -119,33 +118,30 @@ class RewardClient(ClientCore):
         """
         return self._run(messages.trajectory_call(trajectories, head, num_frames))
 
-    def info(self) -> pb.InfoResponse:
-        """What the server runs: model, embedding size, limits, fingerprint, `heads` (one
-        `HeadInfo` per reward head: name, num_frames, reward_mean, reward_std, ...) and `prompts`
-        (one `PromptInfo` per learned prompt: name, path, goal, context_vectors, references,
-        sha256)."""
+    def info(self) -> ServerInfo:
+        """What the server runs, as a ServerInfo (the proto's InfoResponse fields, by the same
+        names): model path, embedding size, image size, tower limits (`vision`, `text`:
+        TowerInfo), version, device, request limits, model fingerprint, `heads` (one HeadInfo per
+        reward head: name, num_frames, reward_mean, reward_std, ...) and `prompts` (one
+        PromptInfo per learned prompt: name, path, goal, context_vectors, references, sha256)."""
         return self._run(messages.info_call())
 
     def wait_ready(self, timeout: float = 30.0) -> None:
-        """Blocks until the channel connects to a server, or raises Unavailable after `timeout`
-        (TlsError as soon as a TLS channel's handshake fails)."""
-        deadline = time.monotonic() + timeout
-        ready = grpc.channel_ready_future(self._channel)
+        """Blocks until the server's grpc.health.v1 check answers SERVING, checking every
+        READY_POLL s, or raises Unavailable after `timeout` s, naming what it saw last (nothing
+        listening, NOT_SERVING). Raises at once what waiting cannot mend: TlsError when a TLS
+        handshake fails, Unimplemented for a server without grpc.health.v1 (not a reward-server).
+        """
+        wait = ReadyWait(self, timeout, time.monotonic())
+        check = self._health_check()
         while True:
-            remaining = deadline - time.monotonic()
+            attempt = wait.attempt_timeout(time.monotonic())
             try:
-                ready.result(timeout=max(min(remaining, READY_POLL if self.tls else remaining), 0))
-                return
-            except grpc.FutureTimeoutError:
-                pass
-            if self.tls:
-                try:
-                    self._probe()(b"", timeout=max(min(remaining, 5.0), 0.1))
+                if wait.answered(check(b"", timeout=attempt, metadata=self._metadata)):
                     return
-                except grpc.RpcError as failure:
-                    self._raise_tls_failure(failure)
-            if time.monotonic() >= deadline:
-                raise Unavailable(f"no server at {self.target} within {timeout} s")
+            except grpc.RpcError as failure:
+                wait.failed(failure)
+            time.sleep(wait.pause(time.monotonic()))
 
     def close(self) -> None:
         """Closes the channel; calls in flight are cancelled."""

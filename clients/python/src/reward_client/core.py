@@ -2,8 +2,10 @@
 
 The two clients differ only in how they wait (a blocking call and `time.sleep`, or `await` and
 `asyncio.sleep`). Everything else is here, once: checking the arguments and making the channel
-(`channel.Connection`), the API key metadata, the stub, and, for a failed attempt, the typed
-error and whether to retry it. Requests and responses are `messages.Call`s.
+(`channel.Connection`), the API key metadata, the stub, the request size check against
+`max_message_bytes` (MessageTooLarge before sending), what each grpc.health.v1 answer means to
+`wait_ready` (`ReadyWait`), and, for a failed attempt, the typed error and whether to retry it.
+Requests and responses are `messages.Call`s.
 """
 
 from __future__ import annotations
@@ -16,16 +18,141 @@ import grpc
 
 from ._proto import reward_pb2_grpc as pb_grpc
 from .channel import DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_RETRY, Connection, Pem, Retry, Target
-from .errors import NotSupportedByServer, TlsError, Unavailable, Unimplemented, from_rpc_error
+from .errors import (
+    DeadlineExceeded,
+    NotSupportedByServer,
+    Unavailable,
+    Unimplemented,
+    from_rpc_error,
+    request_too_large,
+)
 from .messages import Call
 
 Compression = Union[str, grpc.Compression, None]
 """None (no compression), "gzip", "deflate" or a grpc.Compression."""
 
-READY_POLL = 0.5
-"""Seconds `wait_ready` waits for a TLS channel between probes that would reveal a TLS failure."""
+READY_POLL = 0.1
+"""Seconds `wait_ready` waits between grpc.health.v1 checks that found no SERVING server."""
 
-_HEALTH_CHECK = "/grpc.health.v1.Health/Check"
+HEALTH_CHECK = "/grpc.health.v1.Health/Check"
+"""The standard gRPC health check's method path; every reward-server serves it, without a key."""
+
+HEALTH_STATUSES = {0: "UNKNOWN", 1: "SERVING", 2: "NOT_SERVING", 3: "SERVICE_UNKNOWN"}
+"""grpc.health.v1 HealthCheckResponse.ServingStatus, by number."""
+
+SERVING = 1
+"""The HealthCheckResponse status of a server ready for calls."""
+
+
+def health_status(response: bytes) -> int:
+    """The `status` (field 1, a varint) of a serialized grpc.health.v1 HealthCheckResponse;
+    0 (UNKNOWN) when absent, as protobuf reads it. Decoded by hand, so that the client needs
+    neither grpcio-health-checking nor generated health stubs. Raises ValueError for bytes that
+    are no protobuf message."""
+    data, i, status = bytes(response), 0, 0
+
+    def varint() -> int:
+        nonlocal i
+        value, shift = 0, 0
+        while True:
+            if i >= len(data) or shift > 63:
+                raise ValueError("truncated varint in HealthCheckResponse")
+            byte = data[i]
+            i += 1
+            value |= (byte & 0x7F) << shift
+            shift += 7
+            if not byte & 0x80:
+                return value
+
+    while i < len(data):
+        key = varint()
+        number, wire = key >> 3, key & 7
+        if wire == 0:
+            value = varint()
+            if number == 1:
+                status = value
+        elif wire == 1:
+            i += 8
+        elif wire == 2:
+            length = varint()
+            i += length
+        elif wire == 5:
+            i += 4
+        else:
+            raise ValueError(f"unexpected wire type {wire} in HealthCheckResponse")
+        if i > len(data):
+            raise ValueError("truncated HealthCheckResponse")
+    return status
+
+
+class ReadyWait:
+    """One `wait_ready(timeout)`: its deadline, and what each health check's outcome means.
+
+    Both clients loop the same way, each waiting in its own manner: make the check with
+    `attempt_timeout()`, hand the answer to `answered` (True: SERVING, done) or the failure to
+    `failed` (raises what waiting cannot mend), sleep `pause()`, and repeat; `attempt_timeout`
+    raises Unavailable, naming the last thing seen, once the deadline has passed.
+    """
+
+    def __init__(self, core: ClientCore, timeout: float, now: float) -> None:
+        self.core = core
+        self.timeout = timeout
+        self.deadline = now + timeout
+        self.attempts = 0
+        self.last = "nothing answered"
+
+    def attempt_timeout(self, now: float) -> float:
+        """The next check's deadline in seconds; raises Unavailable when the wait is over
+        (after at least one check)."""
+        remaining = self.deadline - now
+        if self.attempts and remaining <= 0:
+            raise Unavailable(
+                f"no server at {self.core.target} reported SERVING (grpc.health.v1) within "
+                f"{self.timeout} s: {self.last}",
+                rpc="wait_ready",
+            )
+        self.attempts += 1
+        return max(remaining, 0.05)
+
+    def answered(self, response: bytes) -> bool:
+        """Whether the health check's answer is SERVING; otherwise notes what the server said."""
+        try:
+            status = health_status(response)
+        except ValueError as e:
+            self.last = f"its health answer is not a HealthCheckResponse ({e})"
+            return False
+        if status == SERVING:
+            return True
+        name = HEALTH_STATUSES.get(status, str(status))
+        self.last = f"the server answers {name} (it is starting, draining or unhealthy)"
+        return False
+
+    def failed(self, failure: grpc.RpcError) -> None:
+        """Notes a failed health check that waiting may mend (UNAVAILABLE: nothing listening
+        yet; DEADLINE_EXCEEDED); raises the typed error of any other failure: TlsError for a
+        TLS handshake that failed, Unimplemented for a server without grpc.health.v1."""
+        tls = self.core._connection.tls
+        error = from_rpc_error(
+            failure,
+            "wait_ready",
+            tls=tls is not None,
+            mutual=bool(tls and tls.mutual),
+            target=self.core.target,
+        )
+        if type(error) in (Unavailable, DeadlineExceeded):
+            self.last = f"{error.code.name}: {error.message}"
+            return
+        if type(error) is Unimplemented:
+            raise Unimplemented(
+                f"the server at {self.core.target} does not serve grpc.health.v1, which every "
+                f"reward-server does: is it one? ({error.message})",
+                rpc="wait_ready",
+            ) from None
+        raise error from None
+
+    def pause(self, now: float) -> float:
+        """The sleep before the next check: READY_POLL, or what is left of the wait."""
+        return max(min(READY_POLL, self.deadline - now), 0.0)
 
 
 class ClientCore:
@@ -39,8 +166,10 @@ class ClientCore:
     roots when None); `client_certificate` and `client_key` add a client certificate for mutual
     TLS. `api_key` (default: the REWARD_API_KEY environment variable) is sent as
     `authorization: Bearer <key>`. `timeout` is each call's deadline in seconds. Only UNAVAILABLE
-    is retried, per `retry`; a failed TLS handshake raises TlsError at once. Bad arguments raise
-    ValueError before anything connects.
+    is retried, per `retry`; a failed TLS handshake raises TlsError at once. `max_message_bytes`
+    is the largest message sent or received (64 MiB, the server's default --max-message-bytes):
+    a larger request raises MessageTooLarge before it is sent, and so does one the server
+    refuses as over its own limit. Bad arguments raise ValueError before anything connects.
     """
 
     _grpc: ClassVar[Any] = grpc
@@ -79,6 +208,9 @@ class ClientCore:
         self._metadata = (("authorization", f"Bearer {api_key}"),) if api_key else None
         self.timeout = timeout
         self.retry = retry
+        self.max_message_bytes = max_message_bytes
+        """The largest message this client sends or receives, in bytes: requests over it raise
+        MessageTooLarge before anything is sent (the server's own limit is --max-message-bytes)."""
         self._channel = self._connection.open(self._grpc)
         self._stub = pb_grpc.RewardServiceStub(self._channel)
 
@@ -96,25 +228,23 @@ class ClientCore:
         return self
 
     def _method(self, call: Call[Any]) -> Callable[..., Any]:
-        """The stub's callable for `call`, or NotSupportedByServer when these stubs lack it."""
+        """The stub's callable for `call`, after checking its request's size: NotSupportedByServer
+        when these stubs lack the RPC, MessageTooLarge (before anything is sent) when the
+        serialized request is over `max_message_bytes`."""
         method: Callable[..., Any] | None = getattr(self._stub, call.rpc, None)
         if method is None:
             raise NotSupportedByServer(f"these stubs have no {call.rpc} RPC", rpc=call.rpc)
+        limit = self.max_message_bytes
+        if limit is not None and limit >= 0:
+            size = call.request.ByteSize()
+            if size > limit:
+                raise request_too_large(call.rpc, size, limit)
         return method
 
-    def _probe(self) -> Callable[..., Any]:
-        """grpc.health.v1 Check as raw bytes (b"" is an empty HealthCheckRequest): a call that
-        needs no key and no stubs, made only to learn why a TLS channel does not connect."""
-        return self._channel.unary_unary(_HEALTH_CHECK)
-
-    def _raise_tls_failure(self, failure: grpc.RpcError) -> None:
-        """Raises the TlsError that `failure` shows, if it shows one."""
-        tls = self._connection.tls
-        error = from_rpc_error(
-            failure, "wait_ready", tls=tls is not None, mutual=bool(tls and tls.mutual), target=self.target
-        )
-        if isinstance(error, TlsError):
-            raise error from None
+    def _health_check(self) -> Callable[..., Any]:
+        """grpc.health.v1 Check over the client's channel, bytes in and out (b"" is a
+        HealthCheckRequest for the whole server): no stubs, no extra dependency."""
+        return self._channel.unary_unary(HEALTH_CHECK)
 
     def _backoff(self, failure: grpc.RpcError, call: Call[Any], delays: Iterator[float]) -> float:
         """The sleep before retrying a failed attempt of `call`; raises its typed error instead
@@ -126,6 +256,7 @@ class ClientCore:
             tls=tls is not None,
             mutual=bool(tls and tls.mutual),
             target=self.target,
+            max_message_bytes=self.max_message_bytes,
         )
         if type(error) is Unavailable:
             delay = next(delays, None)

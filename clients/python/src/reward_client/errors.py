@@ -8,6 +8,8 @@ shape) raises InvalidArgument too, so callers handle one type whichever side not
 
 from __future__ import annotations
 
+import re
+
 import grpc
 
 
@@ -33,6 +35,127 @@ class InvalidArgument(RewardError, ValueError):
     default_code = grpc.StatusCode.INVALID_ARGUMENT
 
 
+class MessageTooLarge(InvalidArgument):
+    """A message over a size limit (code INVALID_ARGUMENT, never retried): a request over the
+    client's `max_message_bytes` (checked before sending), a request the server refused as over
+    its `--max-message-bytes`, or a response over the client's `max_message_bytes`.
+
+    `size` and `limit` are the bytes of the message and of the limit (None where gRPC's or the
+    server's text does not say), `side` is "client" or "server" (whose limit it is) and
+    `direction` "request" or "response". The message says what to change: send fewer or smaller
+    frames per call, or raise `max_message_bytes=` and the server's `--max-message-bytes`.
+    Unlike ResourceExhausted (a full queue) it is no reason to back off and retry: the same
+    call fails the same way again.
+    """
+
+    def __init__(
+        self,
+        message: str,
+        code: grpc.StatusCode | None = None,
+        rpc: str = "",
+        size: int | None = None,
+        limit: int | None = None,
+        side: str = "client",
+        direction: str = "request",
+    ) -> None:
+        super().__init__(message, code=code, rpc=rpc)
+        self.size = size
+        """The message's size in bytes (serialized, uncompressed), if known."""
+        self.limit = limit
+        """The limit it is over, in bytes, if known."""
+        self.side = side
+        """Whose limit: "client" (`max_message_bytes`) or "server" (`--max-message-bytes`)."""
+        self.direction = direction
+        """Which message: "request" or "response"."""
+
+
+FEWER_FRAMES = (
+    "send fewer or smaller frames per call (split the batch, downscale frames towards the "
+    "model's info().image_size, or send PNG/JPEG bytes)"
+)
+"""How to make a request smaller, for MessageTooLarge's messages."""
+
+
+def request_too_large(rpc: str, size: int, limit: int) -> MessageTooLarge:
+    """The MessageTooLarge of a request of `size` bytes over the client's `max_message_bytes`
+    of `limit`, raised before anything is sent."""
+    return MessageTooLarge(
+        f"the {rpc} request is {size} bytes, over this client's max_message_bytes of {limit}: "
+        f"{FEWER_FRAMES}, or raise the limit: max_message_bytes= on the client and "
+        "--max-message-bytes on the server (both default to 64 MiB)",
+        rpc=rpc,
+        size=size,
+        limit=limit,
+    )
+
+
+_SERVER_FOUND = re.compile(r"found (\d+) bytes, the limit is:? (\d+) bytes")
+_SERVER_LIMIT = re.compile(r"size limit, of (\d+) bytes")
+_GRPC_SIZES = re.compile(r"larger than max \((\d+) vs\. (\d+)\)")
+
+
+def _too_large(
+    code: grpc.StatusCode, details: str, rpc: str, client_limit: int | None = None
+) -> MessageTooLarge | None:
+    """The MessageTooLarge that a failed call's code and details show, else None; gRPC's own
+    limit is `client_limit` (the client's max_message_bytes) where its text names none.
+
+    The server answers INVALID_ARGUMENT (RESOURCE_EXHAUSTED before it rewrote tonic's codes)
+    with tonic's "decoded message length too large: found N bytes, the limit is: M bytes", or
+    "Error decompressing: size limit, of M bytes, exceeded" for a compressed request, or a
+    text naming --max-message-bytes; gRPC's own client limits answer RESOURCE_EXHAUSTED "Sent
+    (Received, Decompressed) message larger than max (N vs. M)".
+    """
+    if code not in (grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.RESOURCE_EXHAUSTED):
+        return None
+    found, limit_only = _SERVER_FOUND.search(details), _SERVER_LIMIT.search(details)
+    if (
+        "decoded message length too large" in details
+        or "Error decompressing: size limit" in details
+        or (code == grpc.StatusCode.INVALID_ARGUMENT and "--max-message-bytes" in details)
+    ):
+        size = int(found.group(1)) if found else None
+        limit = int(found.group(2)) if found else int(limit_only.group(1)) if limit_only else None
+        what = f"the {rpc or 'request'} request" + (f" of {size} bytes" if size is not None else "")
+        over = "its --max-message-bytes" + (f" of {limit}" if limit is not None else "")
+        return MessageTooLarge(
+            f"the server refused {what} as over {over} (uncompressed): {FEWER_FRAMES}, or "
+            "start the server with a larger --max-message-bytes (and raise this client's "
+            f"max_message_bytes= to match) (server: {details})",
+            code=grpc.StatusCode.INVALID_ARGUMENT,
+            rpc=rpc,
+            size=size,
+            limit=limit,
+            side="server",
+        )
+    if code == grpc.StatusCode.RESOURCE_EXHAUSTED and "message larger than max" in details:
+        sizes = _GRPC_SIZES.search(details)
+        size, limit = (int(sizes.group(1)), int(sizes.group(2))) if sizes else (None, client_limit)
+        amount = f" of {size} bytes" if size is not None else ""
+        over = f" of {limit}" if limit is not None else ""
+        if "Sent message larger" in details:
+            return MessageTooLarge(
+                f"the {rpc or 'request'} request{amount} is over this client's "
+                f"max_message_bytes{over}: {FEWER_FRAMES}, or raise max_message_bytes= (and "
+                f"the server's --max-message-bytes) (gRPC: {details})",
+                code=grpc.StatusCode.INVALID_ARGUMENT,
+                rpc=rpc,
+                size=size,
+                limit=limit,
+            )
+        return MessageTooLarge(
+            f"the {rpc or 'call'} response{amount} is over this client's max_message_bytes"
+            f"{over}: ask for less per call (fewer images or texts), or raise "
+            f"max_message_bytes= (gRPC: {details})",
+            code=grpc.StatusCode.INVALID_ARGUMENT,
+            rpc=rpc,
+            size=size,
+            limit=limit,
+            direction="response",
+        )
+    return None
+
+
 class NotFound(RewardError, LookupError):
     """Something the request names does not exist on the server (NOT_FOUND), e.g. a reward head."""
 
@@ -40,7 +163,8 @@ class NotFound(RewardError, LookupError):
 
 
 class ResourceExhausted(RewardError):
-    """A tower's queue is full (RESOURCE_EXHAUSTED); back off before sending more."""
+    """A tower's queue is full, or the server runs its limit of requests (RESOURCE_EXHAUSTED);
+    back off before sending more. A message over a size limit is MessageTooLarge instead."""
 
     default_code = grpc.StatusCode.RESOURCE_EXHAUSTED
 
@@ -144,13 +268,20 @@ def _tls_hint(details: str, target: str, mutual: bool) -> str | None:
 
 
 def from_rpc_error(
-    error: grpc.RpcError, rpc: str = "", tls: bool = False, mutual: bool = False, target: str = ""
+    error: grpc.RpcError,
+    rpc: str = "",
+    tls: bool = False,
+    mutual: bool = False,
+    target: str = "",
+    max_message_bytes: int | None = None,
 ) -> RewardError:
     """The typed error for a grpc.RpcError (sync or asyncio); unknown codes give a RewardError.
 
     `tls`, `mutual` (a client certificate is presented) and `target` describe the channel: a
     TLS channel's UNAVAILABLE that gRPC blames on TLS becomes a TlsError saying what to change,
-    and a plaintext channel's closed socket says that the server may want TLS.
+    and a plaintext channel's closed socket says that the server may want TLS. A message over
+    a size limit, the server's or gRPC's, becomes a MessageTooLarge (never ResourceExhausted,
+    which means a full queue); `max_message_bytes` is the client's limit, for its message.
     """
     code = error.code() if callable(getattr(error, "code", None)) else grpc.StatusCode.UNKNOWN
     details = error.details() if callable(getattr(error, "details", None)) else str(error)
@@ -165,5 +296,8 @@ def from_rpc_error(
             details += (
                 f" (if the server at {where} serves TLS, connect with tls=True or an https:// target)"
             )
+    too_large = _too_large(code, details, rpc, max_message_bytes)
+    if too_large is not None:
+        return too_large
     cls = _BY_CODE.get(code, RewardError)
     return cls(details, code=code, rpc=rpc)

@@ -52,6 +52,7 @@ from .client import RewardClient
 from .errors import InvalidArgument
 from .messages import (
     GoalVector,
+    HeadInfo,
     Similarities,
     Templates,
     check_goal_embedding,
@@ -679,7 +680,8 @@ class TrajectoryReward(gymnasium.Wrapper, RecordConstructorArgs):
         frames = check_num_frames(num_frames)  # InvalidArgument (a ValueError) names num_frames
         self.client = client
         self.instruction = instruction
-        self.head_info = find_head(client.info(), head)
+        self.head_info: HeadInfo = find_head(client.info(), head)
+        """The head's HeadInfo, as the server reported it at construction (`info().heads`)."""
         self.head = self.head_info.name
         self.num_frames: int = int(self.head_info.num_frames) if frames is None else frames
         """The frames sent per episode: the head's own N for None; 0 (from the head too) is every

@@ -2,14 +2,16 @@
 
 Both clients differ only in how they wait, so everything about the wire format lives here: the
 proto messages are built from Python arguments, and responses become frozen dataclasses of numpy
-arrays. Each client method is one `Call` (the RPC, its request, how to read its response) made
-by a function below, which the client runs and waits for in its own way.
+arrays (Info's a ServerInfo of plain values). Each client method is one `Call` (the RPC, its
+request, how to read its response) made by a function below, which the client runs and waits
+for in its own way.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from dataclasses import field as dataclass_field
 from typing import Any, Generic, TypeVar, Union
 
 import numpy as np
@@ -60,6 +62,138 @@ class TrajectoryScores:
 
     rewards: np.ndarray
     normalized: np.ndarray
+
+
+@dataclass(frozen=True)
+class TowerInfo:
+    """Limits of one tower's batcher (`ServerInfo.vision`, `ServerInfo.text`)."""
+
+    max_batch: int = 0
+    """Most items in one ONNX run."""
+    max_delay_us: int = 0
+    """Longest a job waits for company, in microseconds."""
+    queue_size: int = 0
+    """Most jobs waiting in the queue."""
+    onnx_file: str = ""
+    """The ONNX file the tower runs."""
+
+
+@dataclass(frozen=True)
+class HeadInfo:
+    """A trajectory reward head the server serves (the RoboReward recipe), `ServerInfo.heads`."""
+
+    name: str = ""
+    """The name `score_trajectory(head=...)` takes."""
+    path: str = ""
+    """The head file it was loaded from; the server reloads it when the file changes."""
+    num_frames: int = 0
+    """Frames sampled from each trajectory (0: every frame)."""
+    pooling: str = ""
+    """How frame embeddings are pooled ("mean")."""
+    reward_mean: float = 0.0
+    """Mean of the training rewards (rewards = normalized * reward_std + reward_mean)."""
+    reward_std: float = 0.0
+    """Standard deviation of the training rewards."""
+    hidden: int = 0
+    """Width of the hidden layer."""
+    sha256: str = ""
+    """SHA-256 of the head file, hex."""
+    clip_fingerprint: str = ""
+    """Fingerprint of the CLIP the head was trained on (the server's `model_fingerprint`)."""
+
+
+@dataclass(frozen=True)
+class PromptInfo:
+    """A learned prompt the server serves (`--prompt NAME=PATH`), `ServerInfo.prompts`."""
+
+    name: str = ""
+    """The name `similarity(frames, prompt=...)` takes."""
+    path: str = ""
+    """The prompt file it was loaded from."""
+    goal: str = ""
+    """The goal text the learned context vectors precede."""
+    context_vectors: int = 0
+    """Number of learned context vectors (M)."""
+    references: int = 0
+    """Reference images it was tuned on (K)."""
+    sha256: str = ""
+    """SHA-256 of the prompt file, hex."""
+
+
+@dataclass(frozen=True)
+class ServerInfo:
+    """What the server runs, from its Info RPC: `client.info()`.
+
+    The attributes are the proto's `InfoResponse` fields, by the same names, so code written
+    against the message (`info().heads[0].name`, `info().embedding_dim`) reads them unchanged;
+    `heads` and `prompts` are tuples, and the nested messages are the frozen dataclasses
+    TowerInfo, HeadInfo and PromptInfo. A field a server does not send (an older one) reads as
+    the proto's default: 0, "", False or empty.
+    """
+
+    model_path: str = ""
+    """The model directory the server loaded."""
+    embedding_dim: int = 0
+    """Size of every embedding (what `goal_embedding=` must have)."""
+    image_size: int = 0
+    """Side of the square image the vision tower takes."""
+    context_length: int = 0
+    """Longest token sequence of the text tower, start and end tokens included."""
+    vision: TowerInfo = dataclass_field(default_factory=TowerInfo)
+    """The vision tower's batcher."""
+    text: TowerInfo = dataclass_field(default_factory=TowerInfo)
+    """The text tower's batcher."""
+    server_version: str = ""
+    """The server's version."""
+    quantized: bool = False
+    """Whether the int8 quantised model files are in use."""
+    max_images_per_request: int = 0
+    """Most images accepted in one request."""
+    max_pixels_per_image: int = 0
+    """Most pixels accepted in one image (width x height)."""
+    model_fingerprint: str = ""
+    """Fingerprint of the loaded model files (SHA-256 over the ONNX files, hex)."""
+    heads: tuple[HeadInfo, ...] = ()
+    """The trajectory reward heads loaded (`--head NAME=PATH`), by name."""
+    prompts: tuple[PromptInfo, ...] = ()
+    """The learned prompts loaded (`--prompt NAME=PATH`), by name."""
+    device: str = ""
+    """The execution provider the towers run on: "cpu", "cuda:0", "tensorrt:0", "openvino:GPU"."""
+    random_weights: bool = False
+    """Whether the model's config.json says its weights are random (a test model such as
+    models/tiny-clip: its rewards mean nothing). False from servers (and stubs) without it."""
+
+    @classmethod
+    def from_proto(cls, response: Any) -> ServerInfo:
+        """The ServerInfo of an `InfoResponse` message."""
+        return cls(
+            **_proto_fields(cls, response),
+            vision=_from_proto(TowerInfo, response.vision),
+            text=_from_proto(TowerInfo, response.text),
+            heads=tuple(_from_proto(HeadInfo, h) for h in response.heads),
+            prompts=tuple(_from_proto(PromptInfo, p) for p in response.prompts),
+        )
+
+
+_NESTED = frozenset({"vision", "text", "heads", "prompts"})
+
+D = TypeVar("D")
+
+
+def _proto_fields(cls: type, message: Any) -> dict[str, Any]:
+    """The scalar fields of dataclass `cls` read from `message` by name; a field the message's
+    type lacks (stubs older than the field) is left at the dataclass's default."""
+    known = message.DESCRIPTOR.fields_by_name
+    return {
+        f.name: getattr(message, f.name)
+        for f in fields(cls)
+        if f.name not in _NESTED and f.name in known
+    }
+
+
+def _from_proto(cls: Callable[..., D], message: Any) -> D:
+    """Dataclass `cls` of scalar fields, read from `message` by name."""
+    return cls(**_proto_fields(cls, message))  # type: ignore[arg-type]
 
 
 def _floats(values: Any) -> np.ndarray:
@@ -336,7 +470,7 @@ def parse_image_goal(response: pb.EmbedResponse) -> np.ndarray:
     return mean_goal(_matrix(response.images))
 
 
-def find_prompt(info: pb.InfoResponse, name: str) -> pb.PromptInfo:
+def find_prompt(info: ServerInfo, name: str) -> PromptInfo:
     """The PromptInfo of the learned prompt `name` in `info`.
 
     Raises NotFound, with the loaded names, when the server does not serve it (or serves none:
@@ -355,7 +489,7 @@ def find_prompt(info: pb.InfoResponse, name: str) -> pb.PromptInfo:
     raise NotFound(f"no learned prompt named {name!r}; loaded prompts: {names}")
 
 
-def find_head(info: pb.InfoResponse, head: str = "") -> pb.HeadInfo:
+def find_head(info: ServerInfo, head: str = "") -> HeadInfo:
     """The HeadInfo `head` names in `info` (an empty name: the only head), as the server picks it.
 
     Raises NotFound for a name the server does not serve (or when it serves no heads) and
@@ -439,6 +573,6 @@ def trajectory_call(
     return Call("ScoreTrajectory", request, parse_trajectory, newer_rpc=True)
 
 
-def info_call() -> Call[pb.InfoResponse]:
-    """The Info call of `client.info` (the response is returned as it is)."""
-    return Call("Info", pb.InfoRequest(), lambda response: response)
+def info_call() -> Call[ServerInfo]:
+    """The Info call of `client.info`: the response as a ServerInfo."""
+    return Call("Info", pb.InfoRequest(), ServerInfo.from_proto)
