@@ -9,6 +9,8 @@
 //!   through the server's `Embed`, the MLP head's trainer and evaluator, and a synthetic
 //!   benchmark. The online half (frame sampling, pooling, the head's forward pass) lives in
 //!   `reward_server::trajectory` and `reward_server::head`, so training and serving cannot drift.
+//! - [`rpc`]: how both tools call the server (address forms, TLS, API keys through
+//!   `reward_server::client`) and what a failed call says; [`split`]: train and test.
 //!
 //! It is its own crate so that the server builds none of the physics, autodiff or plotting it
 //! needs.
@@ -16,4 +18,6 @@
 #![warn(missing_docs)]
 
 pub mod roboreward;
+pub mod rpc;
 pub mod snake;
+pub mod split;

@@ -33,6 +33,7 @@ fn snake_ppo_trains_against_the_server_with_batched_calls() {
         "final_frame.png",
         "best_frame.png",
         "summary.json",
+        "updates.jsonl",
     ] {
         let path = out.path().join(file);
         assert!(
@@ -53,6 +54,18 @@ fn snake_ppo_trains_against_the_server_with_batched_calls() {
         4.0,
         "{summary}"
     );
+    // One line of CleanRL's diagnostics per update (2,000 steps of 4 envs x 120: 5 updates).
+    let updates: Vec<serde_json::Value> = std::fs::read_to_string(out.path().join("updates.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(updates.len(), 5);
+    for u in &updates {
+        let share = u["clip_fraction"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&share), "{u}");
+        assert!(u["explained_variance"].as_f64().unwrap() <= 1.0, "{u}");
+    }
     let calls = server.metric("reward_requests_total{rpc=\"Similarity\",status=\"ok\"}");
     assert_eq!(calls, summary["server_calls"].as_f64().unwrap());
     let runs = server.metric("reward_batch_size_count{tower=\"vision\"}");
@@ -84,4 +97,32 @@ fn snake_ppo_fails_clearly_without_a_server() {
         err.contains("cannot reach the reward server at http://127.0.0.1:9"),
         "{err}"
     );
+}
+
+#[test]
+fn a_misspelt_colour_or_a_removed_flag_is_refused_by_name() {
+    let run = |args: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_snake-ppo"))
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{args:?} was accepted");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let err = run(&[
+        "eval",
+        "--policy",
+        "p.safetensors",
+        "--prompt",
+        "a red snake",
+        "--color-check",
+        "purpel",
+    ]);
+    assert!(
+        err.contains("unknown colour \"purpel\"") && err.contains("purple") && err.contains("none"),
+        "{err}"
+    );
+    // The Snake has no reward of its own, so there is nothing to weigh.
+    let err = run(&["--env-reward-weight", "0.5"]);
+    assert!(err.contains("--env-reward-weight"), "{err}");
 }

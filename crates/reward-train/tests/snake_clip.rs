@@ -16,8 +16,9 @@ use common::{TestServer, raw, repo};
 use reward_server::proto::reward_service_client::RewardServiceClient;
 use reward_server::proto::{EmbedRequest, SimilarityRequest, TemplateSet};
 use reward_server::similarity::dot;
-use reward_train::snake::dataset::{COLORS, RAINBOW, Sample, generate};
+use reward_train::snake::dataset::{Sample, generate};
 use reward_train::snake::render::Renderer;
+use reward_train::snake::vocab::{Color, Shape, indefinite};
 use reward_train::snake::world::{
     JOINTS, PARTS, Part, Robot, SEGMENT_LENGTH, SEGMENT_WIDTH, World, snake_layout,
 };
@@ -34,15 +35,15 @@ const CARD_PICTURES: u64 = 1000;
 /// Images per `Embed` call.
 const CHUNK: usize = 250;
 
-/// Shape labels of the dataset and the prompts that name them.
-const SHAPES: [(&str, &str); 7] = [
-    ("line", "a straight line"),
-    ("vertical", "a vertical line"),
-    ("horizontal", "a horizontal line"),
-    ("L", "the letter L"),
-    ("U", "the letter U"),
-    ("W", "a zigzag"),
-    ("circle", "a circle"),
+/// The dataset's shapes and the prompts that name them.
+const SHAPES: [(Shape, &str); 7] = [
+    (Shape::Line, "a straight line"),
+    (Shape::Vertical, "a vertical line"),
+    (Shape::Horizontal, "a horizontal line"),
+    (Shape::L, "the letter L"),
+    (Shape::U, "the letter U"),
+    (Shape::W, "a zigzag"),
+    (Shape::Circle, "a circle"),
 ];
 
 fn argmax(image: &[f32], prompts: &[Vec<f32>]) -> usize {
@@ -70,7 +71,7 @@ struct Accuracy {
     robot_ok: usize,
     robot_n: usize,
     /// Per shape label: (right, pictures).
-    per_shape: Vec<(&'static str, usize, usize)>,
+    per_shape: Vec<(Shape, usize, usize)>,
 }
 
 fn pct(ok: usize, n: usize) -> f64 {
@@ -112,10 +113,11 @@ async fn classify(client: &mut RewardServiceClient<Channel>, seed: u64, count: u
         .map(|i| generate(seed, i, &mut renderer, 0.0))
         .collect();
 
-    let colors: Vec<&str> = COLORS.iter().map(|c| c.0).collect();
+    let colors = Color::ALL;
     let mut prompts: Vec<String> = Vec::new();
     for robot in ["snake", "octopus"] {
-        prompts.extend(colors.iter().map(|c| format!("a {c} {robot}")));
+        // In the captions' own words: "a red snake", "an orange snake".
+        prompts.extend(colors.iter().map(|c| indefinite(&format!("{c} {robot}"))));
     }
     prompts.extend(SHAPES.iter().map(|s| s.1.to_string()));
     let text: Vec<Vec<f32>> = client
@@ -172,7 +174,7 @@ async fn classify(client: &mut RewardServiceClient<Channel>, seed: u64, count: u
             Robot::Octopus
         };
         acc.robot_ok += (robot_guess == sample.robot) as usize;
-        if let Some(c) = &sample.dominant_color {
+        if let Some(c) = sample.dominant_color {
             let table = if sample.robot == Robot::Snake {
                 snake_colors
             } else {
@@ -182,13 +184,13 @@ async fn classify(client: &mut RewardServiceClient<Channel>, seed: u64, count: u
             acc.color_n += 1;
         }
         if sample.robot == Robot::Snake {
-            let right = SHAPES[argmax(x, shape_prompts)].0 == sample.shape;
+            let right = Some(SHAPES[argmax(x, shape_prompts)].0) == sample.shape;
             acc.shape_ok += right as usize;
             acc.shape_n += 1;
             let row = acc
                 .per_shape
                 .iter_mut()
-                .find(|r| r.0 == sample.shape)
+                .find(|r| Some(r.0) == sample.shape)
                 .expect("a known shape");
             row.1 += right as usize;
             row.2 += 1;
@@ -260,40 +262,36 @@ fn snake(heading: f32, bends: [f32; JOINTS], colors: [[f32; 3]; PARTS]) -> [Part
     })
 }
 
-fn named(name: &str) -> [f32; 3] {
-    COLORS.iter().find(|c| c.0 == name).expect("a colour").1
-}
-
 /// The picture that matches each of the study's five prompts, drawn by the trainer's renderer
 /// (poses and colours as in `assets/table1_references`).
 fn matching_pictures() -> Vec<(&'static str, Vec<u8>)> {
     use std::f32::consts::{FRAC_PI_2, PI};
     let mut renderer = Renderer::default();
     let w = 1.95;
-    let rainbow: [[f32; 3]; PARTS] = std::array::from_fn(|i| named(RAINBOW[i]));
+    let rainbow: [[f32; 3]; PARTS] = Color::RAINBOW.map(Color::rgb);
     [
         (
             "a vertical line",
-            snake(FRAC_PI_2, [0.0; JOINTS], [named("black"); PARTS]),
+            snake(FRAC_PI_2, [0.0; JOINTS], [Color::Black.rgb(); PARTS]),
         ),
         (
             "a green L",
             snake(
                 -FRAC_PI_2,
                 [0.0, 0.0, FRAC_PI_2, 0.0],
-                [named("green"); PARTS],
+                [Color::Green.rgb(); PARTS],
             ),
         ),
         (
             "a red W",
-            snake(-1.2, [0.5 * w, -w, w, -w], [named("red"); PARTS]),
+            snake(-1.2, [0.5 * w, -w, w, -w], [Color::Red.rgb(); PARTS]),
         ),
         (
             "a blue circle",
             snake(
                 0.0,
                 [2.0 * PI / PARTS as f32; JOINTS],
-                [named("blue"); PARTS],
+                [Color::Blue.rgb(); PARTS],
             ),
         ),
         ("a rainbow", snake(0.0, [0.0; JOINTS], rainbow)),
@@ -311,16 +309,14 @@ fn percentile(score: f32, others: &[f32]) -> f64 {
 /// Whether a dataset picture itself shows what `prompt` says (such pictures are not counted as
 /// "random": a random rainbow is a rainbow too).
 fn depicts(prompt: &str, sample: &Sample) -> bool {
-    let shaped = |shape: &str, color: &str| {
-        sample.robot == Robot::Snake
-            && sample.shape == shape
-            && sample.dominant_color.as_deref() == Some(color)
+    let shaped = |shape: Shape, color: Color| {
+        sample.shape == Some(shape) && sample.dominant_color == Some(color)
     };
     match prompt {
-        "a vertical line" => sample.robot == Robot::Snake && sample.shape == "vertical",
-        "a green L" => shaped("L", "green"),
-        "a red W" => shaped("W", "red"),
-        "a blue circle" => shaped("circle", "blue"),
+        "a vertical line" => sample.shape == Some(Shape::Vertical),
+        "a green L" => shaped(Shape::L, Color::Green),
+        "a red W" => shaped(Shape::W, Color::Red),
+        "a blue circle" => shaped(Shape::Circle, Color::Blue),
         "a rainbow" => sample.rainbow,
         other => panic!("not a study prompt: {other}"),
     }

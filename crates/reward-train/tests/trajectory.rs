@@ -139,6 +139,22 @@ async fn served_trajectory_rewards_equal_the_trainers_and_heads_reload() {
         "{epochs:?}"
     );
     assert!(head_a.join("loss_curve.png").is_file());
+    // The study's settings on 96 training trajectories leave the head at its random start:
+    // `train` says so at the end, loudly, and so does the report.
+    let study = dir.path().join("study");
+    let (success, stdout, stderr) =
+        reward_head(&["train", s(&cache), "--out", s(&study), "--study"], None);
+    assert!(success, "{stderr}");
+    assert!(stdout.contains("(study settings)"), "{stdout}");
+    assert!(
+        stderr.contains("WARNING: the trained head is WORSE than zero-shot CLIP"),
+        "{stderr}"
+    );
+    let report: Value =
+        serde_json::from_str(&std::fs::read_to_string(study.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["beats_zero_shot"], false, "{report}");
+    assert_eq!(report["config"]["lr"], 5e-5);
+    assert!(report["warnings"][0].as_str().unwrap().contains("--study"));
     let head_b = dir.path().join("b");
     train(&cache, &head_b, "2");
     let pred_a = predictions(
@@ -254,7 +270,7 @@ async fn served_trajectory_rewards_equal_the_trainers_and_heads_reload() {
         server
             .stderr()
             .iter()
-            .any(|l| l.contains("cannot be used; keeping the old head")),
+            .any(|l| l.contains("cannot be used; keeping the old")),
         "the failed reload is logged"
     );
 
@@ -269,7 +285,7 @@ async fn served_trajectory_rewards_equal_the_trainers_and_heads_reload() {
         (
             edited(&|r| r.head = "nope".into()),
             NotFound,
-            "no head named \"nope\"; loaded heads: synth",
+            "no head named \"nope\"; loaded reward heads: synth",
         ),
         (
             ScoreTrajectoryRequest::default(),

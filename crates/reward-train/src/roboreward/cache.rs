@@ -14,7 +14,8 @@ use safetensors::SafeTensors;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use super::manifest::{RewardMap, Split};
+use super::manifest::RewardMap;
+use crate::split::Split;
 use reward_server::f32_tensors::{read, to_le_bytes, view};
 use reward_server::trajectory::{features, sample_indices};
 
@@ -211,7 +212,7 @@ pub fn write_chunk(dir: &Path, k: usize, items: &[CachedTrajectory]) -> Result<(
 }
 
 /// Reads chunk file `path`.
-pub fn read_chunk(path: &Path) -> Result<Vec<CachedTrajectory>, CacheError> {
+fn read_chunk(path: &Path) -> Result<Vec<CachedTrajectory>, CacheError> {
     let malformed = |reason: String| CacheError::Malformed {
         path: path.display().to_string(),
         reason,

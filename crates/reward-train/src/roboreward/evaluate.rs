@@ -5,13 +5,13 @@ use rand::{SeedableRng, rngs::StdRng, seq::SliceRandom};
 use serde::Serialize;
 
 use super::cache::{CacheError, CachedTrajectory};
-use super::manifest::Split;
 use super::stats::{auroc, mse, pearson, rmse};
+use crate::split::Split;
 use reward_server::head::RewardHead;
 use reward_server::trajectory::zero_shot;
 
 /// Share of trajectories held out when the manifest fixes no split.
-pub const TEST_FRACTION: f64 = 0.2;
+const TEST_FRACTION: f64 = 0.2;
 
 /// Indices of training and test trajectories: the manifest's own split when every trajectory has
 /// one, otherwise a seeded 80:20 shuffle by trajectory.
@@ -63,7 +63,7 @@ pub struct Prediction {
 }
 
 /// Predictions of `head` with `n` frames for each trajectory of `items`.
-pub fn predict(
+fn predict(
     head: &RewardHead,
     items: &[&CachedTrajectory],
     n: usize,

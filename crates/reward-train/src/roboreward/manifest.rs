@@ -71,7 +71,7 @@ impl std::str::FromStr for RewardMap {
 
 impl RewardMap {
     /// Maps a score, refusing one outside the scale.
-    pub fn apply(&self, score: f32) -> Result<f32, String> {
+    fn apply(&self, score: f32) -> Result<f32, String> {
         let (lo, hi) = (self.low.min(self.high), self.low.max(self.high));
         if !(lo..=hi).contains(&score) {
             return Err(format!(
@@ -92,15 +92,7 @@ pub enum FrameSource {
     Video(PathBuf),
 }
 
-/// Which part of the data a trajectory belongs to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Split {
-    /// Used for fitting.
-    Train,
-    /// Held out for evaluation.
-    Test,
-}
+use crate::split::Split;
 
 /// One trajectory of a manifest.
 #[derive(Debug, Clone, PartialEq)]

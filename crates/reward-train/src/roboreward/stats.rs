@@ -15,7 +15,7 @@ pub fn std(x: &[f32]) -> f64 {
 }
 
 /// Mean squared error between predictions and targets.
-pub fn mse(pred: &[f32], target: &[f32]) -> f64 {
+pub(crate) fn mse(pred: &[f32], target: &[f32]) -> f64 {
     assert_eq!(pred.len(), target.len());
     pred.iter()
         .zip(target)

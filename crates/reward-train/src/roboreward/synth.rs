@@ -4,7 +4,7 @@
 //! 30 frames under a scripted policy (an expert with noise, one that gives up part way, one that
 //! pursues another goal, or random moves) and scores the robot's state at the end: the colour
 //! distance of its segments to the named colour, or how closely its joint angles match the named
-//! shape, each mapped into [0, 1]. A reward above [`SUCCESS_THRESHOLD`] is a success. Frames are
+//! shape, each mapped into [0, 1]. A reward of 0.8 or more (`SUCCESS_THRESHOLD`) is a success. Frames are
 //! drawn by the trainer's own renderer, so `models/snake-clip` sees what it was trained on.
 
 use std::f32::consts::{FRAC_PI_2, PI};
@@ -13,18 +13,19 @@ use std::path::{Path, PathBuf};
 use rand::{Rng, SeedableRng, rngs::StdRng, seq::IndexedRandom};
 use serde::Serialize;
 
-use crate::snake::dataset::COLORS;
 use crate::snake::render::Renderer;
+use crate::snake::vocab::Color;
 use crate::snake::world::{JOINTS, MAX_COLOR_DELTA, PARTS, Robot, World, wrap_angle};
+use crate::split::Split;
 
 /// Frames in one episode.
-pub const FRAMES: usize = 30;
+const FRAMES: usize = 30;
 /// Rewards at or above this count as success.
-pub const SUCCESS_THRESHOLD: f32 = 0.8;
+const SUCCESS_THRESHOLD: f32 = 0.8;
 /// Mean RGB distance (per segment) at which a colour task scores 0.
-pub const COLOR_SCALE: f32 = 200.0;
+const COLOR_SCALE: f32 = 200.0;
 /// Mean joint-angle error (radians) at which a shape task scores 0.
-pub const SHAPE_SCALE: f32 = 0.8;
+const SHAPE_SCALE: f32 = 0.8;
 
 /// The shapes instructions name.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -89,9 +90,9 @@ impl Shape {
 
 /// What an instruction asks for.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Goal {
-    /// Every segment the named colour (index into [`COLORS`]).
-    Color(usize),
+enum Goal {
+    /// Every segment the named colour.
+    Color(Color),
     /// The named shape.
     Shape(Shape),
 }
@@ -100,7 +101,7 @@ impl Goal {
     /// The goal's short name ("red", "circle").
     pub fn name(self) -> &'static str {
         match self {
-            Goal::Color(c) => COLORS[c].0,
+            Goal::Color(c) => c.name(),
             Goal::Shape(s) => s.name(),
         }
     }
@@ -111,7 +112,7 @@ impl Goal {
                 let verb = ["turn the snake", "make the snake", "paint the snake"]
                     .choose(rng)
                     .expect("phrasings");
-                format!("{verb} {}", COLORS[c].0)
+                format!("{verb} {c}")
             }
             Goal::Shape(s) => s.phrasings().choose(rng).expect("phrasings").to_string(),
         }
@@ -121,7 +122,7 @@ impl Goal {
     pub fn reward(self, colors: &[[f32; 3]; PARTS], angles: &[f32; JOINTS]) -> f32 {
         match self {
             Goal::Color(c) => {
-                let target = COLORS[c].1;
+                let target = c.rgb();
                 let d = colors
                     .iter()
                     .map(|col| {
@@ -155,7 +156,7 @@ impl Goal {
     fn other(self, rng: &mut StdRng) -> Goal {
         loop {
             let g = match self {
-                Goal::Color(_) => Goal::Color(rng.random_range(0..COLORS.len())),
+                Goal::Color(_) => Goal::Color(Color::ALL[rng.random_range(0..Color::ALL.len())]),
                 Goal::Shape(_) => Goal::Shape(*SHAPES.choose(rng).expect("shapes")),
             };
             if g != self {
@@ -168,7 +169,7 @@ impl Goal {
 /// How an episode's actions are chosen.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
-pub enum Policy {
+enum Policy {
     /// Pursues the goal, with noise.
     Expert,
     /// Pursues the goal, then stops part way.
@@ -180,7 +181,7 @@ pub enum Policy {
 }
 
 /// One generated episode.
-pub struct Episode {
+struct Episode {
     /// The instruction given.
     pub instruction: String,
     /// What it asks for.
@@ -194,10 +195,10 @@ pub struct Episode {
 }
 
 /// Generates episode `index` of the benchmark seeded by `seed`.
-pub fn episode(seed: u64, index: u64, renderer: &mut Renderer) -> Episode {
+fn episode(seed: u64, index: u64, renderer: &mut Renderer) -> Episode {
     let mut rng = StdRng::seed_from_u64(seed.wrapping_mul(0xA24B_AED4_963E_E407) ^ index);
     let goal = if rng.random_bool(0.5) {
-        Goal::Color(rng.random_range(0..COLORS.len()))
+        Goal::Color(Color::ALL[rng.random_range(0..Color::ALL.len())])
     } else {
         Goal::Shape(*SHAPES.choose(&mut rng).expect("shapes"))
     };
@@ -217,7 +218,7 @@ pub fn episode(seed: u64, index: u64, renderer: &mut Renderer) -> Episode {
         goal
     };
     let color_target = match pursued {
-        Goal::Color(c) => Some(COLORS[c].1),
+        Goal::Color(c) => Some(c.rgb()),
         Goal::Shape(_) => None,
     };
     let shape_target = match pursued {
@@ -289,7 +290,7 @@ struct Line<'a> {
     reward: f32,
     success: bool,
     frames: Vec<String>,
-    split: &'static str,
+    split: Split,
     task: &'static str,
     goal: &'static str,
     policy: Policy,
@@ -351,7 +352,7 @@ pub fn write(
                             reward: ep.reward,
                             success: ep.reward >= SUCCESS_THRESHOLD,
                             frames,
-                            split: if test { "test" } else { "train" },
+                            split: if test { Split::Test } else { Split::Train },
                             task: match ep.goal {
                                 Goal::Color(_) => "color",
                                 Goal::Shape(_) => "shape",
@@ -400,14 +401,17 @@ mod tests {
 
     #[test]
     fn rewards_score_the_final_state() {
-        let red = COLORS[0].1;
-        assert_eq!(Goal::Color(0).reward(&[red; PARTS], &[0.0; JOINTS]), 1.0);
-        let blue = COLORS[4].1;
-        assert!(Goal::Color(0).reward(&[blue; PARTS], &[0.0; JOINTS]) < 0.1);
+        let red = Color::Red.rgb();
+        assert_eq!(
+            Goal::Color(Color::Red).reward(&[red; PARTS], &[0.0; JOINTS]),
+            1.0
+        );
+        let blue = Color::Blue.rgb();
+        assert!(Goal::Color(Color::Red).reward(&[blue; PARTS], &[0.0; JOINTS]) < 0.1);
         // Half the segments red, half 100 away: mean distance 60 (3 of 5 at 100) -> 0.7.
         let off = [red[0] - 100.0, red[1], red[2]];
         let colors = [red, red, off, off, off];
-        assert!((Goal::Color(0).reward(&colors, &[0.0; JOINTS]) - 0.7).abs() < 1e-5);
+        assert!((Goal::Color(Color::Red).reward(&colors, &[0.0; JOINTS]) - 0.7).abs() < 1e-5);
         let circle = [2.0 * PI / 5.0; JOINTS];
         assert_eq!(Goal::Shape(Shape::Circle).reward(&colors, &circle), 1.0);
         // The mirror image is the same shape.

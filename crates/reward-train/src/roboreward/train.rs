@@ -1,5 +1,11 @@
-//! Training a reward head with candle: the study's settings (Adam, lr 5e-5, batch 32, 25 epochs,
-//! MSE on z-scored rewards), seeded end to end.
+//! Training a reward head with candle, seeded end to end.
+//!
+//! Two recipes share one loop. The study's (Adam, lr 5e-5, batch 32, 25 epochs, MSE on z-scored
+//! rewards: [`TrainConfig::study`]) needs thousands of trajectories: on 300 it makes 200 tiny
+//! steps and leaves the head at its random start, worse than the zero-shot baseline. The default
+//! ([`TrainConfig::default`]) works from a few hundred up: a learning rate 20 times larger and
+//! early stopping on a validation share of the *training* trajectories (the held-out ones are
+//! never looked at), keeping the weights of the best validation epoch.
 //!
 //! The weights start as PyTorch's `nn.Linear` would (uniform in ±1/sqrt(fan_in)) from a seeded
 //! RNG, mini-batches are shuffled by the same RNG, and the finished weights become a
@@ -26,40 +32,70 @@ pub enum TrainError {
 }
 
 /// The training settings.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TrainConfig {
-    /// Passes over the training set.
+    /// Most passes over the training set (fewer when early stopping ends training).
     pub epochs: usize,
     /// Trajectories per step.
     pub batch_size: usize,
     /// Adam's learning rate.
     pub lr: f64,
+    /// Decoupled (AdamW) weight decay.
+    pub weight_decay: f64,
     /// Hidden width.
     pub hidden: usize,
-    /// Seed of the initial weights and the shuffling.
+    /// Share of the training trajectories held back as a validation set (0: none). With one,
+    /// the weights of the epoch with the lowest validation loss are kept.
+    pub validation_fraction: f64,
+    /// Stop after this many epochs without a lower validation loss (0: run every epoch).
+    pub patience: usize,
+    /// Seed of the initial weights, the shuffling and the validation split.
     pub seed: u64,
 }
 
-impl Default for TrainConfig {
-    fn default() -> Self {
+impl TrainConfig {
+    /// The RoboReward study's settings: Adam, lr 5e-5, batch 32, 25 epochs, every training
+    /// trajectory fitted, no weight decay, no early stopping.
+    pub fn study() -> Self {
         Self {
             epochs: 25,
             batch_size: 32,
             lr: 5e-5,
+            weight_decay: 0.0,
             hidden: 512,
+            validation_fraction: 0.0,
+            patience: 0,
             seed: 1,
         }
     }
 }
 
-/// Losses after one epoch, both on z-scored rewards.
+impl Default for TrainConfig {
+    /// Settings that work from a few hundred trajectories to the 8,000 of the synthetic
+    /// benchmark (see the README's figures): lr 1e-3, at most 200 epochs, stopping 20 epochs
+    /// after the best loss on 10% of the training trajectories. Weight decay (0.01 to 1) made
+    /// no measurable difference on 247, 1,000 or 8,000 trajectories, so it is off.
+    fn default() -> Self {
+        Self {
+            epochs: 200,
+            lr: 1e-3,
+            validation_fraction: 0.1,
+            patience: 20,
+            ..Self::study()
+        }
+    }
+}
+
+/// Losses after one epoch, all on z-scored rewards.
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct EpochLoss {
     /// 1-based epoch.
     pub epoch: usize,
     /// Mean training loss over the epoch's steps, per trajectory.
     pub train: f64,
-    /// MSE on the evaluation set after the epoch.
+    /// MSE on the validation share of the training trajectories (NaN without one).
+    pub validation: f64,
+    /// MSE on the evaluation (held-out) set after the epoch; never used to choose anything.
     pub eval: f64,
 }
 
@@ -70,6 +106,12 @@ pub struct Trained {
     pub head: RewardHead,
     /// Per-epoch losses.
     pub epochs: Vec<EpochLoss>,
+    /// The epoch whose weights the head has: the best validation epoch, or the last.
+    pub best_epoch: usize,
+    /// Training trajectories fitted (the rest of the training split validated).
+    pub fitted: usize,
+    /// Training trajectories held back for validation.
+    pub validated: usize,
     /// Wall-clock training time in seconds.
     pub seconds: f64,
 }
@@ -116,6 +158,33 @@ impl Mlp {
             self.b2.clone(),
         ]
     }
+
+    /// A copy of the weights as they are now.
+    fn snapshot(&self) -> candle_core::Result<Vec<Tensor>> {
+        self.vars().iter().map(|v| v.as_tensor().copy()).collect()
+    }
+
+    /// Puts back weights taken by [`Mlp::snapshot`].
+    fn restore(&self, weights: &[Tensor]) -> candle_core::Result<()> {
+        for (var, w) in self.vars().iter().zip(weights) {
+            var.set(w)?;
+        }
+        Ok(())
+    }
+}
+
+/// Splits `0..n` into fitted and validation indices: a seeded shuffle, `fraction` of them (at
+/// least one when `fraction > 0`) validated, at least two fitted.
+fn validation_split(n: usize, fraction: f64, seed: u64) -> (Vec<usize>, Vec<usize>) {
+    let mut order: Vec<usize> = (0..n).collect();
+    if fraction <= 0.0 {
+        return (order, Vec::new());
+    }
+    order.shuffle(&mut StdRng::seed_from_u64(seed ^ 0x7a11_da7e));
+    let wanted = ((n as f64) * fraction).round().max(1.0) as usize;
+    let held = wanted.min(n.saturating_sub(2));
+    let validation = order.split_off(n - held);
+    (order, validation)
 }
 
 fn rows_tensor(rows: &[&[f32]]) -> Result<Tensor, TrainError> {
@@ -130,6 +199,9 @@ fn mse_on(mlp: &Mlp, x: &Tensor, y: &Tensor) -> Result<f64, TrainError> {
 }
 
 /// Trains a head on `(features, reward)` pairs, reporting losses on `eval` after each epoch.
+///
+/// With a validation fraction, that share of the training pairs is held back, its loss picks the
+/// epoch whose weights are kept, and `patience` epochs without improvement end training.
 pub fn train(
     train_x: &[Vec<f32>],
     train_y: &[f32],
@@ -144,6 +216,17 @@ pub fn train(
             train_x.len()
         )));
     }
+    if !(0.0..1.0).contains(&config.validation_fraction) {
+        return Err(TrainError::Data(format!(
+            "a validation fraction of {} is not in [0, 1)",
+            config.validation_fraction
+        )));
+    }
+    if config.patience > 0 && config.validation_fraction == 0.0 {
+        return Err(TrainError::Data(
+            "early stopping (a patience) needs a validation fraction above 0".into(),
+        ));
+    }
     let mean = super::stats::mean(train_y) as f32;
     let std = super::stats::std(train_y) as f32;
     if std.is_nan() || std <= 1e-8 {
@@ -153,6 +236,8 @@ pub fn train(
     }
     let z = |y: &[f32]| -> Vec<f32> { y.iter().map(|&r| (r - mean) / std).collect() };
     let (train_z, eval_z) = (z(train_y), z(eval_y));
+    let (mut order, held) =
+        validation_split(train_x.len(), config.validation_fraction, config.seed);
     let input = train_x[0].len();
     let started = Instant::now();
     let mut rng = StdRng::seed_from_u64(config.seed);
@@ -164,15 +249,21 @@ pub fn train(
             beta1: 0.9,
             beta2: 0.999,
             eps: 1e-8,
-            weight_decay: 0.0,
+            weight_decay: config.weight_decay,
         },
     )?;
-    let eval_xt = (!eval_x.is_empty())
-        .then(|| rows_tensor(&eval_x.iter().map(|r| &r[..]).collect::<Vec<_>>()))
-        .transpose()?;
+    let rows = |x: &[Vec<f32>], idx: &mut dyn Iterator<Item = usize>| -> Option<_> {
+        let picked: Vec<&[f32]> = idx.map(|i| &x[i][..]).collect();
+        (!picked.is_empty()).then(|| rows_tensor(&picked))
+    };
+    let eval_xt = rows(eval_x, &mut (0..eval_x.len())).transpose()?;
     let eval_yt = Tensor::from_vec(eval_z.clone(), eval_z.len(), &Device::Cpu)?;
-    let mut order: Vec<usize> = (0..train_x.len()).collect();
+    let val_xt = rows(train_x, &mut held.iter().copied()).transpose()?;
+    let val_z: Vec<f32> = held.iter().map(|&i| train_z[i]).collect();
+    let val_yt = Tensor::from_vec(val_z, held.len(), &Device::Cpu)?;
     let mut epochs = Vec::with_capacity(config.epochs);
+    // The best validation epoch so far: its loss, number and weights.
+    let mut best: Option<(f64, usize, Vec<Tensor>)> = None;
     for epoch in 1..=config.epochs {
         order.shuffle(&mut rng);
         let mut total = 0.0f64;
@@ -187,18 +278,35 @@ pub fn train(
             opt.backward_step(&loss)?;
             total += loss.to_scalar::<f32>()? as f64 * batch.len() as f64;
         }
-        let eval = match &eval_xt {
-            Some(x) => mse_on(&mlp, x, &eval_yt)?,
-            None => f64::NAN,
+        let loss_on = |x: &Option<Tensor>, y: &Tensor| match x {
+            Some(x) => mse_on(&mlp, x, y),
+            None => Ok(f64::NAN),
         };
         let e = EpochLoss {
             epoch,
-            train: total / train_x.len() as f64,
-            eval,
+            train: total / order.len() as f64,
+            validation: loss_on(&val_xt, &val_yt)?,
+            eval: loss_on(&eval_xt, &eval_yt)?,
         };
         on_epoch(&e);
         epochs.push(e);
+        if val_xt.is_some() {
+            if best.as_ref().is_none_or(|b| e.validation < b.0) {
+                best = Some((e.validation, epoch, mlp.snapshot()?));
+            }
+            let since = epoch - best.as_ref().map_or(epoch, |b| b.1);
+            if config.patience > 0 && since >= config.patience {
+                break;
+            }
+        }
     }
+    let best_epoch = match &best {
+        Some((_, epoch, weights)) => {
+            mlp.restore(weights)?;
+            *epoch
+        }
+        None => epochs.len(),
+    };
     let seconds = started.elapsed().as_secs_f64();
     let flat = |v: &Var| -> Result<Vec<f32>, TrainError> {
         Ok(v.as_tensor()
@@ -225,6 +333,9 @@ pub fn train(
     Ok(Trained {
         head,
         epochs,
+        best_epoch,
+        fitted: order.len(),
+        validated: held.len(),
         seconds,
     })
 }
@@ -251,7 +362,7 @@ mod tests {
             epochs: 30,
             lr: 3e-3,
             hidden: 32,
-            ..Default::default()
+            ..TrainConfig::study()
         };
         let mut seen = 0;
         let t = train(&x, &y, &ex, &ey, &config, |_| seen += 1).unwrap();
@@ -271,16 +382,87 @@ mod tests {
     #[test]
     fn training_is_seeded() {
         let (x, y) = data(64, 3);
+        for base in [TrainConfig::study(), TrainConfig::default()] {
+            let config = TrainConfig {
+                epochs: 2,
+                hidden: 8,
+                ..base
+            };
+            let a = train(&x, &y, &x, &y, &config, |_| {}).unwrap();
+            let b = train(&x, &y, &x, &y, &config, |_| {}).unwrap();
+            assert_eq!(a.head, b.head);
+            let other = TrainConfig { seed: 2, ..config };
+            assert_ne!(train(&x, &y, &x, &y, &other, |_| {}).unwrap().head, a.head);
+        }
+    }
+
+    #[test]
+    fn the_validation_split_is_seeded_disjoint_and_leaves_two_to_fit() {
+        let (fit, held) = validation_split(50, 0.1, 1);
+        assert_eq!((fit.len(), held.len()), (45, 5));
+        assert_eq!(validation_split(50, 0.1, 1), (fit.clone(), held.clone()));
+        let mut all: Vec<usize> = fit.iter().chain(&held).copied().collect();
+        all.sort();
+        assert_eq!(all, (0..50).collect::<Vec<_>>());
+        assert_eq!(validation_split(5, 0.01, 1).1.len(), 1);
+        assert_eq!(validation_split(3, 0.9, 1).1.len(), 1);
+        assert_eq!(validation_split(8, 0.0, 1), ((0..8).collect(), vec![]));
+    }
+
+    #[test]
+    fn early_stopping_keeps_the_best_validation_epoch() {
+        // Pure noise: a wide head at a large learning rate fits the training pairs and the
+        // validation loss turns up, so training stops before its last epoch.
+        let mut rng = StdRng::seed_from_u64(9);
+        let x: Vec<Vec<f32>> = (0..60)
+            .map(|_| (0..16).map(|_| rng.random_range(-1.0..1.0)).collect())
+            .collect();
+        let y: Vec<f32> = (0..60).map(|_| rng.random_range(0.0..1.0)).collect();
         let config = TrainConfig {
-            epochs: 2,
-            hidden: 8,
-            ..Default::default()
+            epochs: 300,
+            lr: 1e-2,
+            hidden: 64,
+            weight_decay: 0.0,
+            validation_fraction: 0.25,
+            patience: 5,
+            ..TrainConfig::default()
         };
-        let a = train(&x, &y, &x, &y, &config, |_| {}).unwrap();
-        let b = train(&x, &y, &x, &y, &config, |_| {}).unwrap();
-        assert_eq!(a.head, b.head);
-        let other = TrainConfig { seed: 2, ..config };
-        assert_ne!(train(&x, &y, &x, &y, &other, |_| {}).unwrap().head, a.head);
+        let t = train(&x, &y, &[], &[], &config, |_| {}).unwrap();
+        assert!(
+            t.epochs.len() < 300,
+            "never stopped: {} epochs",
+            t.epochs.len()
+        );
+        assert_eq!((t.fitted, t.validated), (45, 15));
+        let best = t
+            .epochs
+            .iter()
+            .min_by(|a, b| a.validation.total_cmp(&b.validation))
+            .unwrap();
+        assert_eq!(t.best_epoch, best.epoch);
+        assert_eq!(t.epochs.len(), best.epoch + 5);
+        // The head has the best epoch's weights: its validation MSE is that epoch's.
+        let (_, held) = validation_split(60, 0.25, config.seed);
+        let mse = held
+            .iter()
+            .map(|&i| {
+                let z = (y[i] - t.head.meta.reward_mean) / t.head.meta.reward_std;
+                f64::from(t.head.forward(&x[i]) - z).powi(2)
+            })
+            .sum::<f64>()
+            / held.len() as f64;
+        assert!((mse - best.validation).abs() < 1e-4, "{mse} vs {best:?}");
+    }
+
+    #[test]
+    fn early_stopping_without_a_validation_set_is_refused() {
+        let (x, y) = data(8, 4);
+        let config = TrainConfig {
+            validation_fraction: 0.0,
+            ..TrainConfig::default()
+        };
+        let e = train(&x, &y, &[], &[], &config, |_| {}).err().unwrap();
+        assert!(e.to_string().contains("validation fraction"), "{e}");
     }
 
     #[test]

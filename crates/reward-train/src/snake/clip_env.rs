@@ -1,123 +1,35 @@
-//! The Snake as a vector environment whose reward comes from `reward-server`.
+//! The Snake as a vector environment whose reward comes from a [`Scorer`].
 //!
-//! Every step, the frames of all environments that are due (every `n_eval` steps) go to the
-//! server in ONE `Similarity` call over one reused gRPC channel, so the server batches them.
-//! The reward is `R = env_weight * r_env + clip_weight * R_clip`, with `r_env = 0` for the Snake
-//! and `R_clip` the server's scaled similarity. The pixel-loss baseline instead scores a frame by
-//! minus its mean squared pixel error to the closest reference image, computed client-side.
-
-use std::path::Path;
+//! Every step, the frames of all environments that are due (every `n_eval` steps) are scored
+//! together, in ONE `Similarity` call when the scorer is the reward server, so the server batches
+//! them. The Snake has no reward of its own (neither has the study's), so the reward is the
+//! scorer's alone, scaled by `clip_weight`; environments that do have one combine the two in the
+//! Python client's gym wrappers (`R = a r_env + b R_clip`).
 
 use super::env::{ACTION_DIM, OBS_DIM, SnakeEnv};
 use super::ppo::{PpoError, VecEnv, VecStep};
-use super::render::FRAME_SIZE;
+use super::scorer::{CallStats, Scorer};
 use super::world::Robot;
-use reward_server::proto::reward_service_client::RewardServiceClient;
-use reward_server::proto::{Image, RawImage, SimilarityRequest, TemplateSet, image::Data};
 
-/// Where rewards come from.
-pub enum RewardSource {
-    /// The reward server's scaled CLIP similarity to `prompt`.
-    Clip {
-        /// The server's address, e.g. `http://127.0.0.1:50051`.
-        server: String,
-        /// The goal text.
-        prompt: String,
-        /// Prompt templates.
-        templates: TemplateSet,
-    },
-    /// Minus the mean squared pixel error (0..1 scale) to the closest reference frame.
-    Pixel {
-        /// Reference frames, 64 x 64 RGB.
-        references: Vec<Vec<u8>>,
-    },
-}
-
-/// Loads every PNG/JPEG in `dir` as a 64 x 64 RGB reference frame.
-pub fn load_references(dir: &Path) -> Result<Vec<Vec<u8>>, PpoError> {
-    let mut out = Vec::new();
-    let entries = std::fs::read_dir(dir)
-        .map_err(|e| PpoError::Env(format!("cannot read {}: {e}", dir.display())))?;
-    let mut paths: Vec<_> = entries.filter_map(Result::ok).map(|e| e.path()).collect();
-    paths.sort();
-    for p in paths {
-        let ext = p
-            .extension()
-            .and_then(|e| e.to_str())
-            .unwrap_or("")
-            .to_ascii_lowercase();
-        if !["png", "jpg", "jpeg"].contains(&ext.as_str()) {
-            continue;
-        }
-        let img = image::open(&p)
-            .map_err(|e| PpoError::Env(format!("cannot read reference {}: {e}", p.display())))?;
-        let img = img
-            .resize_exact(
-                FRAME_SIZE,
-                FRAME_SIZE,
-                image::imageops::FilterType::Triangle,
-            )
-            .into_rgb8();
-        out.push(img.into_raw());
-    }
-    if out.is_empty() {
-        return Err(PpoError::Env(format!(
-            "no PNG or JPEG reference images in {}",
-            dir.display()
-        )));
-    }
-    Ok(out)
-}
-
-/// Minus the mean squared error between two RGB frames, pixels scaled to [0, 1].
-pub fn pixel_reward(frame: &[u8], reference: &[u8]) -> f32 {
-    let sum: f32 = frame
-        .iter()
-        .zip(reference)
-        .map(|(&a, &b)| {
-            let d = (f32::from(a) - f32::from(b)) / 255.0;
-            d * d
-        })
-        .sum();
-    -sum / frame.len() as f32
-}
-
-/// Counters of what was sent to the server.
-#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
-pub struct CallStats {
-    /// `Similarity` calls made.
-    pub calls: u64,
-    /// Frames scored in them.
-    pub frames: u64,
-}
-
-/// Eight (by default) Snakes or Octopuses scored by the server.
+/// Eight (by default) Snakes or Octopuses scored together.
 pub struct ClipVecEnv {
     envs: Vec<SnakeEnv>,
-    source: RewardSource,
-    client: Option<RewardServiceClient<tonic::transport::Channel>>,
-    runtime: tokio::runtime::Runtime,
-    env_weight: f32,
+    scorer: Scorer,
     clip_weight: f32,
-    stats: CallStats,
     best: Option<(f32, Vec<u8>)>,
 }
 
 impl ClipVecEnv {
-    /// `n` environments of `robot`, seeded from `seed`, scored by `source`.
+    /// `n` environments of `robot`, seeded from `seed`, scored by `scorer` with weight
+    /// `clip_weight`.
     pub fn new(
         robot: Robot,
         n: usize,
         n_eval: usize,
         seed: u64,
-        source: RewardSource,
-        env_weight: f32,
+        scorer: Scorer,
         clip_weight: f32,
-    ) -> Result<Self, PpoError> {
-        let runtime = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-            .map_err(|e| PpoError::Env(e.to_string()))?;
+    ) -> Self {
         let envs = (0..n)
             .map(|i| {
                 SnakeEnv::new(
@@ -127,33 +39,17 @@ impl ClipVecEnv {
                 )
             })
             .collect();
-        // One channel for the whole run, connected up front so a missing server fails at once.
-        let client = match &source {
-            RewardSource::Clip { server, .. } => {
-                let endpoint = tonic::transport::Endpoint::from_shared(server.clone())
-                    .map_err(|e| PpoError::Env(format!("bad server address {server:?}: {e}")))?;
-                let channel = runtime.block_on(endpoint.connect()).map_err(|e| {
-                    PpoError::Env(format!("cannot reach the reward server at {server}: {e}"))
-                })?;
-                Some(RewardServiceClient::new(channel).max_decoding_message_size(64 << 20))
-            }
-            RewardSource::Pixel { .. } => None,
-        };
-        Ok(Self {
+        Self {
             envs,
-            source,
-            client,
-            runtime,
-            env_weight,
+            scorer,
             clip_weight,
-            stats: CallStats::default(),
             best: None,
-        })
+        }
     }
 
     /// What has been sent to the server so far.
     pub fn stats(&self) -> CallStats {
-        self.stats
+        self.scorer.stats()
     }
 
     /// The highest-scoring frame seen so far and its score.
@@ -164,55 +60,6 @@ impl ClipVecEnv {
     /// The current frame of environment `i`.
     pub fn render(&mut self, i: usize) -> Vec<u8> {
         self.envs[i].render()
-    }
-
-    /// Scores frames: the server's rewards (and similarities), or pixel rewards.
-    pub fn score(&mut self, frames: Vec<Vec<u8>>) -> Result<(Vec<f32>, Vec<f32>), PpoError> {
-        match &mut self.source {
-            RewardSource::Clip {
-                prompt, templates, ..
-            } => {
-                let client = self.client.as_mut().expect("connected in new");
-                let images = frames
-                    .into_iter()
-                    .map(|rgb| Image {
-                        data: Some(Data::Raw(RawImage {
-                            width: FRAME_SIZE,
-                            height: FRAME_SIZE,
-                            rgb,
-                        })),
-                    })
-                    .collect::<Vec<_>>();
-                self.stats.calls += 1;
-                self.stats.frames += images.len() as u64;
-                let request = SimilarityRequest {
-                    images,
-                    text: prompt.clone(),
-                    templates: *templates as i32,
-                    ..Default::default()
-                };
-                let response = self
-                    .runtime
-                    .block_on(client.similarity(request))
-                    .map_err(|s| {
-                        PpoError::Env(format!("reward server: {} ({:?})", s.message(), s.code()))
-                    })?
-                    .into_inner();
-                Ok((response.rewards, response.similarities))
-            }
-            RewardSource::Pixel { references } => {
-                let r: Vec<f32> = frames
-                    .iter()
-                    .map(|f| {
-                        references
-                            .iter()
-                            .map(|r| pixel_reward(f, r))
-                            .fold(f32::MIN, f32::max)
-                    })
-                    .collect();
-                Ok((r.clone(), r))
-            }
-        }
     }
 }
 
@@ -252,9 +99,13 @@ impl VecEnv for ClipVecEnv {
             }
         }
         if !frames.is_empty() {
-            let (rewards, scores) = self.score(frames.clone())?;
-            for ((&i, r), (s, frame)) in due.iter().zip(&rewards).zip(scores.iter().zip(frames)) {
-                out.rewards[i] = self.env_weight * 0.0 + self.clip_weight * r;
+            let scores = self.scorer.score(frames.clone())?;
+            for ((&i, r), (s, frame)) in due
+                .iter()
+                .zip(&scores.rewards)
+                .zip(scores.similarities.iter().zip(frames))
+            {
+                out.rewards[i] = self.clip_weight * r;
                 if self.best.as_ref().is_none_or(|(b, _)| s > b) {
                     self.best = Some((*s, frame));
                 }
@@ -267,15 +118,19 @@ impl VecEnv for ClipVecEnv {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::snake::scorer::RewardSource;
 
     #[test]
-    fn pixel_reward_is_zero_for_a_match_and_minus_one_for_the_opposite() {
-        let white = vec![255u8; 12];
-        let black = vec![0u8; 12];
-        assert_eq!(pixel_reward(&white, &white), 0.0);
-        assert!((pixel_reward(&white, &black) + 1.0).abs() < 1e-6);
-        let grey = vec![127u8; 12];
-        let r = pixel_reward(&grey, &black);
-        assert!((r + (127.0f32 / 255.0).powi(2)).abs() < 1e-6);
+    fn due_frames_are_scored_and_weighted() {
+        let references = vec![vec![255u8; 64 * 64 * 3]];
+        let scorer = Scorer::new(RewardSource::Pixel { references }).unwrap();
+        let mut env = ClipVecEnv::new(Robot::Snake, 2, 1, 7, scorer, 2.0);
+        let step = env.step(&[0.0; 2 * ACTION_DIM]).unwrap();
+        // n_eval 1: every step is scored; a pixel reward is at most 0 and weighted by 2.
+        assert!(
+            step.rewards.iter().all(|r| *r < 0.0 && *r >= -2.0),
+            "{step:?}"
+        );
+        assert!(env.best().is_some());
     }
 }

@@ -10,31 +10,43 @@
 use std::f32::consts::{FRAC_PI_2, PI};
 
 use rand::{Rng, SeedableRng, rngs::StdRng, seq::IndexedRandom};
-use serde::Serialize;
+use serde::{Serialize, Serializer};
 
 use super::render::Renderer;
+use super::vocab::{Color, Shape, indefinite};
+#[cfg(test)]
+use super::world::ARENA;
 use super::world::{
-    ARENA, HULL_COLOR, HULL_SIDE, JOINTS, PARTS, Part, Robot, SEGMENT_LENGTH, SEGMENT_WIDTH,
-    snake_layout,
+    HULL_COLOR, HULL_SIDE, JOINTS, PARTS, Part, Robot, SEGMENT_LENGTH, SEGMENT_WIDTH, snake_layout,
 };
+use crate::split::Split;
 
-/// The named colours captions use, with their RGB values.
-pub const COLORS: [(&str, [f32; 3]); 8] = [
-    ("red", [220.0, 30.0, 30.0]),
-    ("orange", [245.0, 140.0, 20.0]),
-    ("yellow", [235.0, 220.0, 30.0]),
-    ("green", [30.0, 170.0, 40.0]),
-    ("blue", [30.0, 60.0, 220.0]),
-    ("purple", [130.0, 40.0, 170.0]),
-    ("black", [20.0, 20.0, 20.0]),
-    ("pink", [245.0, 120.0, 180.0]),
-];
+/// What a picture shows: a Snake in one of the shapes, or the Octopus (which has none).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Figure {
+    /// The Snake, posed as `Shape`.
+    Snake(Shape),
+    /// The Octopus.
+    Octopus,
+}
 
-/// The rainbow's order along the body.
-pub const RAINBOW: [&str; 5] = ["red", "orange", "yellow", "green", "blue"];
+impl Figure {
+    /// The robot drawn.
+    fn robot(self) -> Robot {
+        match self {
+            Figure::Snake(_) => Robot::Snake,
+            Figure::Octopus => Robot::Octopus,
+        }
+    }
 
-/// The Snake shapes captions name.
-pub const SHAPES: [&str; 7] = ["line", "vertical", "horizontal", "L", "U", "W", "circle"];
+    /// The Snake's shape, if a Snake.
+    fn shape(self) -> Option<Shape> {
+        match self {
+            Figure::Snake(shape) => Some(shape),
+            Figure::Octopus => None,
+        }
+    }
+}
 
 /// One generated picture's attributes and captions (a line of `captions.jsonl`).
 #[derive(Debug, Clone, Serialize, PartialEq)]
@@ -45,82 +57,75 @@ pub struct Sample {
     pub captions: Vec<String>,
     /// Which robot.
     pub robot: Robot,
-    /// Shape of a Snake (one of [`SHAPES`]), or "none" for the Octopus.
-    pub shape: String,
+    /// Shape of a Snake, or none for the Octopus (written `"none"`).
+    #[serde(serialize_with = "shape_or_none")]
+    pub shape: Option<Shape>,
     /// Colour name of each part.
-    pub colors: Vec<String>,
+    pub colors: Vec<Color>,
     /// The single colour of the body when there is one.
-    pub dominant_color: Option<String>,
+    pub dominant_color: Option<Color>,
     /// Whether the body is coloured red, orange, yellow, green, blue in order.
     pub rainbow: bool,
-    /// "train" or "test".
-    pub split: String,
+    /// Train or test.
+    pub split: Split,
 }
 
-fn rgb(name: &str) -> [f32; 3] {
-    COLORS
-        .iter()
-        .find(|c| c.0 == name)
-        .map(|c| c.1)
-        .expect("a named colour")
+/// `captions.jsonl` writes the Octopus's missing shape as `"none"`.
+fn shape_or_none<S: Serializer>(shape: &Option<Shape>, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_str(shape.map_or("none", Shape::name))
 }
 
-/// Joint bends and heading for a named Snake shape.
-fn shape_pose(shape: &str, rng: &mut StdRng) -> (f32, [f32; JOINTS]) {
+/// Joint bends and heading for a Snake shape.
+fn shape_pose(shape: Shape, rng: &mut StdRng) -> (f32, [f32; JOINTS]) {
     let small = |rng: &mut StdRng| rng.random_range(-0.12..0.12);
     let sign = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
     let mut bends: [f32; JOINTS] = std::array::from_fn(|_| small(rng));
     let heading = match shape {
-        "vertical" => FRAC_PI_2 * sign + small(rng),
-        "horizontal" => (if rng.random_bool(0.5) { 0.0 } else { PI }) + small(rng),
+        Shape::Vertical => FRAC_PI_2 * sign + small(rng),
+        Shape::Horizontal => (if rng.random_bool(0.5) { 0.0 } else { PI }) + small(rng),
         // Diagonal straight lines: at least 25 degrees away from both axes.
-        "line" => {
+        Shape::Line => {
             let tilt = rng.random_range(0.45..1.12f32) * sign;
             tilt + if rng.random_bool(0.5) { 0.0 } else { PI }
         }
         _ => rng.random_range(-PI..PI),
     };
     match shape {
-        "L" => {
+        Shape::L => {
             let j = if rng.random_bool(0.5) { 1 } else { 2 };
             bends[j] = sign * (FRAC_PI_2 + small(rng));
         }
-        "U" => {
+        Shape::U => {
             bends[0] = sign * (FRAC_PI_2 + small(rng)) * 0.5;
             bends[1] = sign * (FRAC_PI_2 + small(rng)) * 0.5;
             bends[2] = sign * (FRAC_PI_2 + small(rng)) * 0.5;
             bends[3] = sign * (FRAC_PI_2 + small(rng)) * 0.5;
         }
-        "W" => {
+        Shape::W => {
             let amp = rng.random_range(1.7..2.2f32);
             for (j, b) in bends.iter_mut().enumerate() {
                 *b = if j % 2 == 0 { sign * amp } else { -sign * amp } + small(rng);
             }
             bends[0] *= 0.5;
         }
-        "circle" => {
+        Shape::Circle => {
             for b in &mut bends {
                 *b = sign * (2.0 * PI / PARTS as f32 + small(rng) * 0.5);
             }
         }
-        _ => {}
+        Shape::Line | Shape::Vertical | Shape::Horizontal => {}
     }
     (heading, bends)
 }
 
 /// Draws one sample's parts: pose, size jitter and colours.
-fn parts_for(
-    robot: Robot,
-    shape: &str,
-    colors: &[[f32; 3]; PARTS],
-    rng: &mut StdRng,
-) -> [Part; PARTS] {
+fn parts_for(figure: Figure, colors: &[[f32; 3]; PARTS], rng: &mut StdRng) -> [Part; PARTS] {
     let scale = rng.random_range(0.85..1.1f32);
     let thickness = rng.random_range(0.7..1.4f32);
     let (length, width) = (SEGMENT_LENGTH * scale, SEGMENT_WIDTH * scale * thickness);
     let (ox, oy) = (rng.random_range(-0.5..0.5), rng.random_range(-0.5..0.5));
-    match robot {
-        Robot::Snake => {
+    match figure {
+        Figure::Snake(shape) => {
             let (heading, bends) = shape_pose(shape, rng);
             let layout = snake_layout(heading, &bends, length);
             std::array::from_fn(|i| Part {
@@ -132,7 +137,7 @@ fn parts_for(
                 color: colors[i],
             })
         }
-        Robot::Octopus => {
+        Figure::Octopus => {
             let hull = HULL_SIDE * scale;
             let mut parts = [Part {
                 x: ox,
@@ -162,24 +167,14 @@ fn parts_for(
     }
 }
 
-/// `phrase` with "a" or "an" in front, by its first letter.
-fn indefinite(phrase: &str) -> String {
-    let article = if phrase.starts_with(['a', 'e', 'i', 'o', 'u']) {
-        "an"
-    } else {
-        "a"
-    };
-    format!("{article} {phrase}")
-}
-
-/// Captions for a sample's attributes.
-pub fn captions(
-    robot: Robot,
-    shape: &str,
-    colors: &[String],
-    dominant: Option<&str>,
+/// Captions for a sample's attributes: the colour words, then (for a Snake) its shape.
+fn captions(
+    figure: Figure,
+    colors: &[Color],
+    dominant: Option<Color>,
     rainbow: bool,
 ) -> Vec<String> {
+    let robot = figure.robot();
     let noun = match robot {
         Robot::Snake => "snake",
         Robot::Octopus => "octopus",
@@ -189,8 +184,8 @@ pub fn captions(
     } else if let Some(c) = dominant {
         c.to_string()
     } else {
-        let mut distinct: Vec<&String> = Vec::new();
-        for c in colors
+        let mut distinct: Vec<Color> = Vec::new();
+        for &c in colors
             .iter()
             .skip(if robot == Robot::Octopus { 1 } else { 0 })
         {
@@ -215,54 +210,56 @@ pub fn captions(
         out.push("a rainbow".into());
         out.push(indefinite(&format!("rainbow {noun}")));
     }
-    if robot == Robot::Octopus {
-        out.push("an octopus".into());
-        out.push(indefinite(&format!("{color_words} octopus with four arms")));
-        return out;
-    }
+    let shape = match figure {
+        Figure::Snake(shape) => shape,
+        Figure::Octopus => {
+            out.push("an octopus".into());
+            out.push(indefinite(&format!("{color_words} octopus with four arms")));
+            return out;
+        }
+    };
     let c = if rainbow {
         "rainbow"
     } else {
         color_words.as_str()
     };
     let shaped: Vec<String> = match shape {
-        "line" => vec![
+        Shape::Line => vec![
             indefinite(&format!("{c} line")),
             indefinite(&format!("{c} snake in a straight line")),
             "a straight line".into(),
         ],
-        "vertical" => vec![
+        Shape::Vertical => vec![
             indefinite(&format!("{c} vertical line")),
             "a vertical line".into(),
             format!("a vertical {c} snake"),
         ],
-        "horizontal" => vec![
+        Shape::Horizontal => vec![
             indefinite(&format!("{c} horizontal line")),
             "a horizontal line".into(),
             format!("a horizontal {c} snake"),
         ],
-        "L" => vec![
+        Shape::L => vec![
             indefinite(&format!("{c} L")),
             indefinite(&format!("{c} snake shaped as the letter L")),
             "the letter L".into(),
         ],
-        "U" => vec![
+        Shape::U => vec![
             indefinite(&format!("{c} U")),
             indefinite(&format!("{c} snake bent into a U")),
             "the letter U".into(),
         ],
-        "W" => vec![
+        Shape::W => vec![
             indefinite(&format!("{c} W")),
             indefinite(&format!("{c} zigzag")),
             indefinite(&format!("{c} snake shaped as the letter W")),
             "a zigzag".into(),
         ],
-        "circle" => vec![
+        Shape::Circle => vec![
             indefinite(&format!("{c} circle")),
             indefinite(&format!("{c} snake curled into a circle")),
             "a circle".into(),
         ],
-        _ => vec![],
     };
     out.extend(shaped.iter().map(|s| s.to_string()));
     out.extend(shaped.iter().take(1).map(|s| format!("a photo of {s}")));
@@ -277,20 +274,16 @@ pub fn generate(
     test_fraction: f64,
 ) -> (Sample, Vec<u8>) {
     let mut rng = StdRng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ index);
-    let robot = if rng.random_bool(0.2) {
-        Robot::Octopus
+    let figure = if rng.random_bool(0.2) {
+        Figure::Octopus
     } else {
-        Robot::Snake
+        Figure::Snake(*Shape::ALL.choose(&mut rng).expect("shapes"))
     };
-    let shape = match robot {
-        Robot::Snake => *SHAPES.choose(&mut rng).expect("shapes"),
-        Robot::Octopus => "none",
-    };
-    let names: Vec<&str> = COLORS.iter().map(|c| c.0).collect();
+    let robot = figure.robot();
     let mode = rng.random_range(0..10);
-    let (rainbow, mut color_names): (bool, Vec<String>) = match (robot, mode) {
+    let (rainbow, mut color_names): (bool, Vec<Color>) = match (robot, mode) {
         (Robot::Snake, 0..=1) => {
-            let mut r: Vec<String> = RAINBOW.iter().map(|s| s.to_string()).collect();
+            let mut r = Color::RAINBOW.to_vec();
             if rng.random_bool(0.5) {
                 r.reverse();
             }
@@ -299,33 +292,33 @@ pub fn generate(
         (_, 2..=3) => (
             false,
             (0..PARTS)
-                .map(|_| names.choose(&mut rng).expect("colours").to_string())
+                .map(|_| *Color::ALL.choose(&mut rng).expect("colours"))
                 .collect(),
         ),
         _ => {
-            let c = names.choose(&mut rng).expect("colours").to_string();
+            let c = *Color::ALL.choose(&mut rng).expect("colours");
             (false, vec![c; PARTS])
         }
     };
     if robot == Robot::Octopus {
-        color_names[0] = "red".into();
+        color_names[0] = Color::Red;
     }
     let body = if robot == Robot::Octopus {
         &color_names[1..]
     } else {
         &color_names[..]
     };
-    let dominant = (!rainbow && body.iter().all(|c| *c == body[0])).then(|| body[0].clone());
+    let dominant = (!rainbow && body.iter().all(|c| *c == body[0])).then_some(body[0]);
     // Colour noise per part, then the pose.
     let colors: [[f32; 3]; PARTS] = std::array::from_fn(|i| {
         let base = if robot == Robot::Octopus && i == 0 {
             HULL_COLOR
         } else {
-            rgb(&color_names[i])
+            color_names[i].rgb()
         };
         base.map(|v| (v + rng.random_range(-18.0..18.0)).clamp(0.0, 255.0))
     });
-    let parts = parts_for(robot, shape, &colors, &mut rng);
+    let parts = parts_for(figure, &colors, &mut rng);
     // Background shade and a faint tint, then texture and sometimes a slight blur.
     let shade = rng.random_range(200.0..255.0f32);
     let background =
@@ -338,21 +331,19 @@ pub fn generate(
     if rng.random_bool(0.3) {
         rgb_px = box_blur(&rgb_px, renderer.size() as usize);
     }
-    let caps = captions(robot, shape, &color_names, dominant.as_deref(), rainbow);
     let sample = Sample {
         image: format!("images/{index:06}.png"),
-        captions: caps,
+        captions: captions(figure, &color_names, dominant, rainbow),
         robot,
-        shape: shape.to_string(),
+        shape: figure.shape(),
         colors: color_names,
         dominant_color: dominant,
         rainbow,
         split: if rng.random_bool(test_fraction) {
-            "test"
+            Split::Test
         } else {
-            "train"
-        }
-        .into(),
+            Split::Train
+        },
     };
     (sample, rgb_px)
 }
@@ -380,34 +371,24 @@ fn box_blur(rgb: &[u8], size: usize) -> Vec<u8> {
     out
 }
 
-/// The palette colour nearest to `rgb` (Euclidean distance in RGB): how captions would name it.
-pub fn color_name(rgb: [f32; 3]) -> &'static str {
-    let d = |c: &[f32; 3]| -> f32 { c.iter().zip(&rgb).map(|(a, b)| (a - b) * (a - b)).sum() };
-    COLORS
-        .iter()
-        .min_by(|a, b| d(&a.1).total_cmp(&d(&b.1)))
-        .expect("a palette")
-        .0
-}
-
-/// The colour names of a robot's body: the Snake's five segments, or the Octopus's four arms (its
+/// The colours of a robot's body: the Snake's five segments, or the Octopus's four arms (its
 /// hull is always red).
-pub fn body_color_names(robot: Robot, parts: &[Part]) -> Vec<&'static str> {
+pub fn body_colors(robot: Robot, parts: &[Part]) -> Vec<Color> {
     let skip = usize::from(robot == Robot::Octopus);
     parts
         .iter()
         .skip(skip)
-        .map(|p| color_name(p.color))
+        .map(|p| Color::nearest(p.color))
         .collect()
 }
 
-/// Whether more than half of `names` are `color` (3 of 5 Snake segments, 3 of 4 Octopus arms).
-pub fn mostly(names: &[&str], color: &str) -> bool {
-    2 * names.iter().filter(|n| **n == color).count() > names.len()
+/// Whether more than half of `body` is `color` (3 of 5 Snake segments, 3 of 4 Octopus arms).
+pub fn mostly(body: &[Color], color: Color) -> bool {
+    2 * body.iter().filter(|c| **c == color).count() > body.len()
 }
 
-/// The share (0 to 1) of `bodies` (one list of colour names per roll-out) that are mostly `color`.
-pub fn share_mostly(bodies: &[Vec<&str>], color: &str) -> f64 {
+/// The share (0 to 1) of `bodies` (one list of colours per roll-out) that are mostly `color`.
+pub fn share_mostly(bodies: &[Vec<Color>], color: Color) -> f64 {
     if bodies.is_empty() {
         return 0.0;
     }
@@ -416,30 +397,30 @@ pub fn share_mostly(bodies: &[Vec<&str>], color: &str) -> f64 {
 
 /// The one palette colour `prompt` names ("a red snake" is red), or `None` when it names none or
 /// several.
-pub fn prompt_color(prompt: &str) -> Option<&'static str> {
-    let mut found: Option<&'static str> = None;
+pub fn prompt_color(prompt: &str) -> Option<Color> {
+    let mut found: Option<Color> = None;
     for word in prompt
         .split(|c: char| !c.is_alphanumeric())
         .map(str::to_lowercase)
     {
-        if let Some(c) = COLORS.iter().find(|c| c.0 == word) {
-            if found.is_some_and(|f| f != c.0) {
+        if let Ok(c) = word.parse::<Color>() {
+            if found.is_some_and(|f| f != c) {
                 return None;
             }
-            found = Some(c.0);
+            found = Some(c);
         }
     }
     found
 }
 
-/// Keeps every sample inside the camera's view (used by tests and as a sanity check).
-pub fn in_view(parts: &[Part]) -> bool {
-    parts.iter().all(|p| p.x.abs() < ARENA && p.y.abs() < ARENA)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Whether every part is inside the camera's view.
+    fn in_view(parts: &[Part]) -> bool {
+        parts.iter().all(|p| p.x.abs() < ARENA && p.y.abs() < ARENA)
+    }
 
     #[test]
     fn generation_is_deterministic_and_varied() {
@@ -455,18 +436,48 @@ mod tests {
 
     #[test]
     fn captions_follow_the_attributes() {
-        let red = vec!["red".to_string(); 5];
-        let caps = captions(Robot::Snake, "L", &red, Some("red"), false);
+        let red = vec![Color::Red; 5];
+        let caps = captions(Figure::Snake(Shape::L), &red, Some(Color::Red), false);
         assert!(caps.contains(&"a red snake".to_string()));
         assert!(caps.contains(&"a red L".to_string()));
         assert!(caps.contains(&"a red snake shaped as the letter L".to_string()));
-        let rainbow: Vec<String> = RAINBOW.iter().map(|s| s.to_string()).collect();
-        let caps = captions(Robot::Snake, "circle", &rainbow, None, true);
+        let orange = captions(
+            Figure::Snake(Shape::U),
+            &[Color::Orange; 5],
+            Some(Color::Orange),
+            false,
+        );
+        assert!(
+            orange.contains(&"an orange snake bent into a U".to_string()),
+            "{orange:?}"
+        );
+        let caps = captions(Figure::Snake(Shape::Circle), &Color::RAINBOW, None, true);
         assert!(caps.contains(&"a rainbow".to_string()));
-        let oct = captions(Robot::Octopus, "none", &red, Some("red"), false);
+        let oct = captions(Figure::Octopus, &red, Some(Color::Red), false);
         assert!(
             oct.contains(&"a red octopus".to_string()) && oct.contains(&"an octopus".to_string())
         );
+        let two = [Color::Red, Color::Blue, Color::Red, Color::Blue, Color::Red];
+        let caps = captions(Figure::Snake(Shape::Line), &two, None, false);
+        assert_eq!(caps[0], "a red and blue snake");
+        // Every shape has its own captions.
+        for shape in Shape::ALL {
+            assert!(captions(Figure::Snake(shape), &red, Some(Color::Red), false).len() > 4);
+        }
+    }
+
+    #[test]
+    fn a_line_of_captions_jsonl_names_everything() {
+        let mut r = Renderer::default();
+        let (octopus, _) = (0..50)
+            .map(|i| generate(3, i, &mut r, 0.5))
+            .find(|(s, _)| s.robot == Robot::Octopus)
+            .unwrap();
+        let line: serde_json::Value = serde_json::to_value(&octopus).unwrap();
+        assert_eq!(line["shape"], "none");
+        assert_eq!(line["robot"], "octopus");
+        assert_eq!(line["colors"][0], "red");
+        assert!(["train", "test"].contains(&line["split"].as_str().unwrap()));
     }
 
     #[test]
@@ -488,36 +499,23 @@ mod tests {
     }
 
     #[test]
-    fn colours_are_named_by_the_nearest_palette_entry() {
-        for (name, rgb) in COLORS {
-            assert_eq!(color_name(rgb), name);
-            // The dataset's colour noise (up to 18 per channel) keeps the name.
-            assert_eq!(color_name(rgb.map(|v| (v + 17.0).min(255.0))), name);
-            assert_eq!(color_name(rgb.map(|v| (v - 17.0).max(0.0))), name);
-        }
-        assert_eq!(color_name([255.0, 0.0, 0.0]), "red");
-        assert_eq!(color_name([0.0, 0.0, 255.0]), "blue");
-        assert_eq!(color_name([0.0, 0.0, 0.0]), "black");
-        assert_eq!(color_name([0.0, 255.0, 0.0]), "green");
-    }
-
-    #[test]
     fn most_of_a_body_and_the_share_of_roll_outs() {
-        assert!(mostly(&["red", "red", "red", "blue", "green"], "red"));
-        assert!(!mostly(&["red", "red", "blue", "blue", "green"], "red"));
+        use Color::{Blue, Green, Pink, Red};
+        assert!(mostly(&[Red, Red, Red, Blue, Green], Red));
+        assert!(!mostly(&[Red, Red, Blue, Blue, Green], Red));
         // Octopus arms: 3 of 4 is most, 2 of 4 is not.
-        assert!(mostly(&["blue", "blue", "red", "blue"], "blue"));
-        assert!(!mostly(&["blue", "blue", "red", "red"], "blue"));
+        assert!(mostly(&[Blue, Blue, Red, Blue], Blue));
+        assert!(!mostly(&[Blue, Blue, Red, Red], Blue));
         let bodies = vec![
-            vec!["red"; 5],
-            vec!["red", "red", "red", "pink", "pink"],
-            vec!["red", "red", "pink", "pink", "pink"],
-            vec!["blue"; 5],
+            vec![Red; 5],
+            vec![Red, Red, Red, Pink, Pink],
+            vec![Red, Red, Pink, Pink, Pink],
+            vec![Blue; 5],
         ];
-        assert_eq!(share_mostly(&bodies, "red"), 0.5);
-        assert_eq!(share_mostly(&bodies, "blue"), 0.25);
-        assert_eq!(share_mostly(&bodies, "green"), 0.0);
-        assert_eq!(share_mostly(&[], "red"), 0.0);
+        assert_eq!(share_mostly(&bodies, Red), 0.5);
+        assert_eq!(share_mostly(&bodies, Blue), 0.25);
+        assert_eq!(share_mostly(&bodies, Green), 0.0);
+        assert_eq!(share_mostly(&[], Red), 0.0);
     }
 
     #[test]
@@ -530,7 +528,7 @@ mod tests {
             width: 0.3,
             color,
         };
-        let blue = rgb("blue");
+        let blue = Color::Blue.rgb();
         let parts = [
             part(HULL_COLOR),
             part(blue),
@@ -538,22 +536,28 @@ mod tests {
             part(blue),
             part(blue),
         ];
-        assert_eq!(body_color_names(Robot::Octopus, &parts), vec!["blue"; 4]);
+        assert_eq!(body_colors(Robot::Octopus, &parts), vec![Color::Blue; 4]);
         assert_eq!(
-            body_color_names(Robot::Snake, &parts),
-            vec!["red", "blue", "blue", "blue", "blue"]
+            body_colors(Robot::Snake, &parts),
+            [
+                Color::Red,
+                Color::Blue,
+                Color::Blue,
+                Color::Blue,
+                Color::Blue
+            ]
         );
     }
 
     #[test]
     fn a_prompt_names_at_most_one_colour() {
-        assert_eq!(prompt_color("a red snake"), Some("red"));
+        assert_eq!(prompt_color("a red snake"), Some(Color::Red));
         assert_eq!(
             prompt_color("a blue snake curled into a circle"),
-            Some("blue")
+            Some(Color::Blue)
         );
-        assert_eq!(prompt_color("A Green L."), Some("green"));
-        assert_eq!(prompt_color("a red and red snake"), Some("red"));
+        assert_eq!(prompt_color("A Green L."), Some(Color::Green));
+        assert_eq!(prompt_color("a red and red snake"), Some(Color::Red));
         assert_eq!(prompt_color("a red and blue snake"), None);
         assert_eq!(prompt_color("a rainbow"), None);
         assert_eq!(prompt_color("a vertical line"), None);
@@ -563,9 +567,9 @@ mod tests {
     #[test]
     fn shapes_stay_in_view() {
         let mut rng = StdRng::seed_from_u64(0);
-        for shape in SHAPES {
+        for shape in Shape::ALL {
             for _ in 0..200 {
-                let parts = parts_for(Robot::Snake, shape, &[[0.0; 3]; PARTS], &mut rng);
+                let parts = parts_for(Figure::Snake(shape), &[[0.0; 3]; PARTS], &mut rng);
                 assert!(in_view(&parts), "{shape}: {parts:?}");
             }
         }

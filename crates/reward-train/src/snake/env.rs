@@ -10,8 +10,8 @@
 //! study reports 16 action values: its Octopus has four arm speeds and four arm colours (4 + 12),
 //! while five Snake segments need 4 + 15 = 19. Both robots take 19 here; the Octopus ignores the
 //! hull's three (its hull is always red). Every value is clipped to [-1, 1] and scaled by
-//! [`MAX_JOINT_SPEED`](super::world::MAX_JOINT_SPEED) or
-//! [`MAX_COLOR_DELTA`](super::world::MAX_COLOR_DELTA) (so colour changes are clipped to
+//! `MAX_JOINT_SPEED` or
+//! `MAX_COLOR_DELTA` (so colour changes are clipped to
 //! [-10, 10] per step), and colours stay in [0, 255].
 
 use rand::{SeedableRng, rngs::StdRng};
@@ -27,12 +27,12 @@ pub const ACTION_DIM: usize = JOINTS + PARTS * 3;
 pub const EPISODE_STEPS: usize = 30;
 
 /// Whether the reward is computed at step `t` (0-based) of an episode, for `n_eval`.
-pub fn is_reward_step(t: isize, n_eval: usize) -> bool {
+fn is_reward_step(t: isize, n_eval: usize) -> bool {
     t >= 0 && (t as usize) < EPISODE_STEPS && ((t as usize) + 1).is_multiple_of(n_eval.max(1))
 }
 
 /// The observation of `world` before step `t`.
-pub fn observe(world: &World, t: usize, n_eval: usize) -> [f32; OBS_DIM] {
+fn observe(world: &World, t: usize, n_eval: usize) -> [f32; OBS_DIM] {
     let mut obs = [0.0f32; OBS_DIM];
     for (i, p) in world.parts().iter().enumerate() {
         let o = &mut obs[i * 8..i * 8 + 8];

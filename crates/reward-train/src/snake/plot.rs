@@ -35,7 +35,7 @@ fn register_fonts() {
 }
 
 /// Moving average over `window` points, so noisy episode returns read as a curve.
-pub fn smooth(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
+fn smooth(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
     let w = window.max(1);
     points
         .iter()

@@ -11,7 +11,7 @@ use super::world::{ARENA, Part};
 /// Side of a rendered frame, in pixels.
 pub const FRAME_SIZE: u32 = 64;
 /// The plain background colour (white).
-pub const BACKGROUND: [u8; 3] = [255, 255, 255];
+const BACKGROUND: [u8; 3] = [255, 255, 255];
 
 /// A reusable rasteriser for frames of one size.
 pub struct Renderer {
@@ -27,7 +27,7 @@ impl Default for Renderer {
 
 impl Renderer {
     /// A renderer of `size x size` frames.
-    pub fn new(size: u32) -> Self {
+    fn new(size: u32) -> Self {
         Self {
             pixmap: Pixmap::new(size, size).expect("non-zero frame size"),
             size,
@@ -45,7 +45,7 @@ impl Renderer {
     }
 
     /// Draws `parts` on a plain `background` colour and returns packed RGB rows.
-    pub fn render_on(&mut self, parts: &[Part], background: [u8; 3]) -> Vec<u8> {
+    pub(crate) fn render_on(&mut self, parts: &[Part], background: [u8; 3]) -> Vec<u8> {
         let [r, g, b] = background;
         self.pixmap.fill(Color::from_rgba8(r, g, b, 255));
         let scale = self.size as f32 / (2.0 * ARENA);

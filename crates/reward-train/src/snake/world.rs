@@ -16,27 +16,27 @@ pub const PARTS: usize = 5;
 /// Motorised joints of either robot.
 pub const JOINTS: usize = 4;
 /// Half the side of the square arena, in world units; the camera sees exactly the arena.
-pub const ARENA: f32 = 3.2;
+pub(crate) const ARENA: f32 = 3.2;
 /// Length of a Snake segment or an Octopus arm.
 pub const SEGMENT_LENGTH: f32 = 1.0;
 /// Width of a Snake segment or an Octopus arm.
 pub const SEGMENT_WIDTH: f32 = 0.36;
 /// Side of the Octopus hull.
-pub const HULL_SIDE: f32 = 0.9;
+pub(crate) const HULL_SIDE: f32 = 0.9;
 /// Largest joint speed a full action asks for, rad/s.
-pub const MAX_JOINT_SPEED: f32 = 4.0;
+pub(crate) const MAX_JOINT_SPEED: f32 = 4.0;
 /// Largest colour change per step and channel (0..255 scale).
-pub const MAX_COLOR_DELTA: f32 = 10.0;
+pub(crate) const MAX_COLOR_DELTA: f32 = 10.0;
 /// Seconds of simulated time per environment step.
-pub const STEP_SECONDS: f32 = 0.05;
+const STEP_SECONDS: f32 = 0.05;
 /// Physics sub-steps per environment step.
-pub const SUBSTEPS: usize = 2;
+const SUBSTEPS: usize = 2;
 /// How hard a joint motor drives towards its target speed (rapier's motor damping factor).
-pub const MOTOR_GAIN: f32 = 100.0;
+const MOTOR_GAIN: f32 = 100.0;
 /// The force limit of each joint motor.
-pub const MOTOR_MAX_FORCE: f32 = 500.0;
+const MOTOR_MAX_FORCE: f32 = 500.0;
 /// The Octopus hull's fixed colour.
-pub const HULL_COLOR: [f32; 3] = [220.0, 30.0, 30.0];
+pub(crate) const HULL_COLOR: [f32; 3] = [220.0, 30.0, 30.0];
 
 /// Which robot a world holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -87,7 +87,7 @@ pub struct World {
 
 impl World {
     /// A robot in a random pose with random colours, drawn from `rng`.
-    pub fn new(robot: Robot, rng: &mut StdRng) -> Self {
+    pub(crate) fn new(robot: Robot, rng: &mut StdRng) -> Self {
         let mut physics = PhysicsWorld::new();
         physics.gravity = Vector::ZERO;
         physics.integration_parameters.dt = STEP_SECONDS / SUBSTEPS as f32;
@@ -122,15 +122,10 @@ impl World {
         Self::new(robot, &mut StdRng::seed_from_u64(seed))
     }
 
-    /// Which robot this is.
-    pub fn robot(&self) -> Robot {
-        self.robot
-    }
-
-    /// Applies one action and advances the simulation by [`STEP_SECONDS`].
+    /// Applies one action and advances the simulation by `STEP_SECONDS` (0.05 s).
     ///
     /// `speeds` are joint speed commands and `color_deltas` colour changes per part, each action
-    /// value clipped to [-1, 1] and scaled by [`MAX_JOINT_SPEED`] and [`MAX_COLOR_DELTA`]; colours
+    /// value clipped to [-1, 1] and scaled by `MAX_JOINT_SPEED` and `MAX_COLOR_DELTA`; colours
     /// are clipped to [0, 255]. The Octopus hull keeps its colour.
     pub fn step(&mut self, speeds: &[f32; JOINTS], color_deltas: &[[f32; 3]; PARTS]) {
         for (handle, &speed) in self.joints.iter().zip(speeds) {
@@ -176,7 +171,7 @@ impl World {
     }
 
     /// Joint angles (relative rotation of the two parts each joint links), radians in (-pi, pi].
-    pub fn joint_angles(&self) -> [f32; JOINTS] {
+    pub(crate) fn joint_angles(&self) -> [f32; JOINTS] {
         let parts = self.parts();
         std::array::from_fn(|j| {
             let (a, b) = match self.robot {
@@ -189,7 +184,7 @@ impl World {
 }
 
 /// Wraps an angle into (-pi, pi].
-pub fn wrap_angle(a: f32) -> f32 {
+pub(crate) fn wrap_angle(a: f32) -> f32 {
     use std::f32::consts::{PI, TAU};
     let w = (a + PI).rem_euclid(TAU) - PI;
     if w <= -PI { w + TAU } else { w }

@@ -9,14 +9,14 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use reward_server::proto::reward_service_client::RewardServiceClient;
+use reward_server::client::{Client, ConnectArgs};
 use reward_server::proto::{EmbedRequest, Image, InfoRequest, image::Data};
 use reward_server::trajectory::distinct_indices;
 use reward_train::roboreward::cache::{self, CacheMeta, CachedTrajectory, Record, chunk_path};
 use reward_train::roboreward::manifest::{Entry, FrameSource, Manifest, RewardMap};
 use reward_train::roboreward::video;
+use reward_train::rpc::{self, RpcError};
 use tokio::sync::Semaphore;
-use tonic::transport::Channel;
 
 use crate::Frames;
 
@@ -25,9 +25,8 @@ use crate::Frames;
 pub struct EmbedArgs {
     /// The dataset manifest (JSONL, one trajectory a line)
     manifest: PathBuf,
-    /// The reward server
-    #[arg(long, env = "REWARD_SERVER", default_value = "http://127.0.0.1:50051")]
-    server: String,
+    #[command(flatten)]
+    connect: ConnectArgs,
     /// The cache folder to write (or resume)
     #[arg(long)]
     out: PathBuf,
@@ -60,13 +59,12 @@ pub fn run(args: EmbedArgs) -> anyhow::Result<()> {
 }
 
 async fn embed(args: EmbedArgs, manifest: Manifest) -> anyhow::Result<()> {
-    let channel = Channel::from_shared(args.server.clone())
-        .with_context(|| format!("{} is not a server URL", args.server))?
-        .connect()
+    let mut client = rpc::connect(&args.connect).await?;
+    let info = client
+        .info(InfoRequest {})
         .await
-        .with_context(|| format!("cannot reach the reward server at {}", args.server))?;
-    let mut client = RewardServiceClient::new(channel).max_decoding_message_size(256 << 20);
-    let info = client.info(InfoRequest {}).await?.into_inner();
+        .map_err(|s| RpcError::status("Info", s))?
+        .into_inner();
     let batch = args
         .batch
         .clamp(1, info.max_images_per_request.max(1) as usize);
@@ -192,7 +190,7 @@ fn read(path: &Path) -> anyhow::Result<Vec<u8>> {
 
 /// Embeds one chunk's frames (in requests of `batch`, several in flight) and instructions.
 async fn embed_chunk(
-    client: &RewardServiceClient<Channel>,
+    client: &Client,
     limiter: &Arc<Semaphore>,
     entries: &[Entry],
     mut loaded: Vec<Loaded>,
@@ -239,6 +237,7 @@ async fn embed_chunk(
             texts: texts.clone(),
         })
         .await
+        .map_err(|s| RpcError::status("Embed", s))
         .context("embedding instructions failed")?
         .into_inner()
         .texts;
@@ -247,10 +246,9 @@ async fn embed_chunk(
         let (offset, r) = done?;
         let resp = r.map_err(|s| {
             let line = entries[owners[offset]].line;
-            anyhow::anyhow!(
-                "embedding frames failed near the trajectory on line {line}: {}",
-                s.message()
-            )
+            anyhow::Error::new(RpcError::status("Embed", s)).context(format!(
+                "embedding frames failed near the trajectory on line {line}"
+            ))
         })?;
         for (i, e) in resp.into_inner().images.into_iter().enumerate() {
             rows[offset + i] = e.values;

@@ -47,32 +47,71 @@ pub fn synth(out: &Path, count: usize, seed: u64, test_fraction: f64) -> anyhow:
     Ok(())
 }
 
-/// Training settings shared by `train` and `ablate`.
+/// Training settings shared by `train` and `ablate`; their defaults are
+/// [`TrainConfig::default`]'s, which work from a few hundred trajectories up.
 #[derive(Args, Debug, Clone)]
 pub struct FitArgs {
-    /// Passes over the training set
-    #[arg(long, default_value_t = 25)]
+    /// The RoboReward study's settings: lr 5e-5, 25 epochs, no weight decay, no validation
+    /// split or early stopping. They need thousands of trajectories
+    #[arg(long, conflicts_with_all = ["epochs", "lr", "weight_decay", "validation_fraction", "patience"])]
+    study: bool,
+    /// Most passes over the training set (early stopping may end sooner)
+    #[arg(long, default_value_t = TrainConfig::default().epochs)]
     epochs: usize,
     /// Trajectories per step
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = TrainConfig::default().batch_size)]
     batch_size: usize,
-    /// Adam's learning rate
-    #[arg(long, default_value_t = 5e-5)]
+    /// Adam's learning rate (the study's is 5e-5)
+    #[arg(long, default_value_t = TrainConfig::default().lr)]
     lr: f64,
+    /// Decoupled (AdamW) weight decay
+    #[arg(long, default_value_t = TrainConfig::default().weight_decay)]
+    weight_decay: f64,
+    /// Share of the training trajectories held back to pick the best epoch and stop early
+    /// (0: fit them all, keep the last epoch)
+    #[arg(long, default_value_t = TrainConfig::default().validation_fraction, value_parser = parse_fraction)]
+    validation_fraction: f64,
+    /// Stop after this many epochs without a better validation loss (0: never stop early)
+    #[arg(long, default_value_t = TrainConfig::default().patience)]
+    patience: usize,
     /// Hidden width of the MLP
-    #[arg(long, default_value_t = 512)]
+    #[arg(long, default_value_t = TrainConfig::default().hidden)]
     hidden: usize,
+}
+
+/// Parses a share in [0, 1).
+fn parse_fraction(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(f) if (0.0..1.0).contains(&f) => Ok(f),
+        _ => Err(format!("{s:?} is not a fraction in [0, 1)")),
+    }
 }
 
 impl FitArgs {
     fn config(&self, seed: u64) -> TrainConfig {
+        if self.study {
+            return TrainConfig {
+                batch_size: self.batch_size,
+                hidden: self.hidden,
+                seed,
+                ..TrainConfig::study()
+            };
+        }
         TrainConfig {
             epochs: self.epochs,
             batch_size: self.batch_size,
             lr: self.lr,
+            weight_decay: self.weight_decay,
             hidden: self.hidden,
+            validation_fraction: self.validation_fraction,
+            patience: self.patience,
             seed,
         }
+    }
+
+    /// What the settings are called in reports.
+    fn recipe(&self) -> &'static str {
+        if self.study { "study" } else { "default" }
     }
 }
 
@@ -94,6 +133,37 @@ pub struct TrainArgs {
     fit: FitArgs,
 }
 
+/// The trajectories `reward-head eval` scores.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EvalSplit {
+    /// The held-out split
+    Test,
+    /// The training split
+    Train,
+    /// Every trajectory
+    All,
+}
+
+impl EvalSplit {
+    /// Its name on the command line.
+    fn name(self) -> &'static str {
+        match self {
+            EvalSplit::Test => "test",
+            EvalSplit::Train => "train",
+            EvalSplit::All => "all",
+        }
+    }
+
+    /// How warnings call these trajectories.
+    fn describe(self) -> &'static str {
+        match self {
+            EvalSplit::Test => "held-out",
+            EvalSplit::Train => "training",
+            EvalSplit::All => "evaluated",
+        }
+    }
+}
+
 /// `reward-head eval` arguments.
 #[derive(Args, Debug)]
 pub struct EvalArgs {
@@ -105,9 +175,9 @@ pub struct EvalArgs {
     /// Frames per trajectory (default: the head's)
     #[arg(long)]
     frames: Option<Frames>,
-    /// Which trajectories: the held-out "test" split, "train" or "all"
-    #[arg(long, default_value = "test")]
-    split: String,
+    /// Which trajectories
+    #[arg(long, value_enum, default_value_t = EvalSplit::Test)]
+    split: EvalSplit,
     /// Write each trajectory's prediction here (JSONL)
     #[arg(long)]
     predictions: Option<PathBuf>,
@@ -180,6 +250,7 @@ fn train_one(
             TrainError::Data(m) => anyhow::anyhow!("{m}"),
             other => anyhow::Error::new(other),
         })?;
+    let config = fit_args.config(seed);
     let meta = &mut trained.head.meta;
     meta.num_frames = n;
     meta.clip_fingerprint = cache.meta.clip_fingerprint.clone();
@@ -190,9 +261,17 @@ fn train_one(
             cache.meta.manifest_sha256.clone(),
         ),
         ("seed".to_string(), seed.to_string()),
-        ("epochs".to_string(), fit_args.epochs.to_string()),
-        ("lr".to_string(), fit_args.lr.to_string()),
-        ("batch_size".to_string(), fit_args.batch_size.to_string()),
+        ("recipe".to_string(), fit_args.recipe().to_string()),
+        ("epochs".to_string(), config.epochs.to_string()),
+        ("best_epoch".to_string(), trained.best_epoch.to_string()),
+        ("lr".to_string(), config.lr.to_string()),
+        ("weight_decay".to_string(), config.weight_decay.to_string()),
+        ("batch_size".to_string(), config.batch_size.to_string()),
+        (
+            "validation_fraction".to_string(),
+            config.validation_fraction.to_string(),
+        ),
+        ("patience".to_string(), config.patience.to_string()),
         (
             "train_trajectories".to_string(),
             train_idx.len().to_string(),
@@ -237,13 +316,57 @@ struct TrainReport<'a> {
     manifest: &'a str,
     num_frames: usize,
     seed: u64,
+    recipe: &'static str,
     config: TrainConfig,
     train_trajectories: usize,
+    fitted_trajectories: usize,
+    validation_trajectories: usize,
     test_trajectories: usize,
+    best_epoch: usize,
     seconds: f64,
     epochs: &'a [EpochLoss],
     test: HashMap<&'a str, &'a Metrics>,
+    /// Whether the head's held-out Pearson r is at least the zero-shot baseline's (none when
+    /// either is undefined).
+    beats_zero_shot: Option<bool>,
+    warnings: Vec<String>,
     head_sha256: String,
+}
+
+/// Whether a head with these held-out figures beats the zero-shot baseline, and if not, why
+/// the user should not use it.
+fn zero_shot_check(m: &Metrics, which: &str, study: bool) -> (Option<bool>, Option<String>) {
+    let hint = if study {
+        "the study's settings (--study) need thousands of trajectories; try without --study"
+    } else {
+        "with this few trajectories, try other --lr, --weight-decay or --hidden values, or embed more"
+    };
+    match (m.pearson, m.zero_shot_pearson) {
+        (Some(p), Some(z)) if p >= z => (Some(true), None),
+        (Some(p), Some(z)) => (
+            Some(false),
+            Some(format!(
+                "the trained head is WORSE than zero-shot CLIP on the {} {which} trajectories: \
+                 Pearson r {p:.3}, against {z:.3} for the plain cosine of frames and instruction, \
+                 which needs no training; {hint}",
+                m.n
+            )),
+        ),
+        (None, _) => (
+            None,
+            Some(format!(
+                "the trained head's predictions are constant on the {} {which} trajectories \
+                 (no Pearson r); {hint}",
+                m.n
+            )),
+        ),
+        (Some(_), None) => (None, None),
+    }
+}
+
+/// Prints a warning so that it stands out at the end of a long log.
+fn shout(warning: &str) {
+    eprintln!("\nWARNING: {warning}\n");
 }
 
 fn loss_curves(path: &Path, title: &str, curves: Vec<Curve>) -> anyhow::Result<()> {
@@ -255,18 +378,27 @@ fn loss_curves(path: &Path, title: &str, curves: Vec<Curve>) -> anyhow::Result<(
 pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     let cache = Cache::open(&args.cache)?;
     let n = args.frames.map_or(default_frames(&cache), |f| f.0);
+    let config = args.fit.config(args.seed);
     println!(
-        "training on {} trajectories of {} with {} frames each",
+        "training on {} trajectories of {} with {} frames each ({} settings)",
         cache.trajectories.len(),
         args.cache.display(),
-        Frames(n)
+        Frames(n),
+        args.fit.recipe()
     );
-    let epochs = args.fit.epochs;
+    let epochs = config.epochs;
     let run = train_one(&cache, n, args.seed, &args.fit, |e| {
-        println!(
-            "epoch {:>3}/{epochs}  train loss {:.4}  eval loss {:.4}",
-            e.epoch, e.train, e.eval
-        );
+        if e.validation.is_nan() {
+            println!(
+                "epoch {:>3}/{epochs}  train loss {:.4}  held-out loss {:.4}",
+                e.epoch, e.train, e.eval
+            );
+        } else {
+            println!(
+                "epoch {:>3}/{epochs}  train loss {:.4}  validation loss {:.4}  held-out loss {:.4}",
+                e.epoch, e.train, e.validation, e.eval
+            );
+        }
     })?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
@@ -274,43 +406,63 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     run.trained.head.save(&head_path)?;
     let (_, sha) = RewardHead::load(&head_path)?;
     let e = &run.trained.epochs;
+    let curve = |label: &str, y: fn(&EpochLoss) -> f64| Curve {
+        label: label.into(),
+        points: e.iter().map(|e| (e.epoch as f64, y(e))).collect(),
+    };
+    let mut curves = vec![curve("train", |e| e.train)];
+    if run.trained.validated > 0 {
+        curves.push(curve("validation", |e| e.validation));
+    }
+    curves.push(curve("held out", |e| e.eval));
     loss_curves(
         &args.out.join("loss_curve.png"),
         &format!("reward head, {} frames, seed {}", Frames(n), args.seed),
-        vec![
-            Curve {
-                label: "train".into(),
-                points: e.iter().map(|e| (e.epoch as f64, e.train)).collect(),
-            },
-            Curve {
-                label: "held out".into(),
-                points: e.iter().map(|e| (e.epoch as f64, e.eval)).collect(),
-            },
-        ],
+        curves,
     )?;
+    let (beats_zero_shot, warning) = zero_shot_check(&run.figures[0].1, "held-out", args.fit.study);
     let report = TrainReport {
         cache: args.cache.display().to_string(),
         manifest: &cache.meta.manifest,
         num_frames: n,
         seed: args.seed,
-        config: args.fit.config(args.seed),
+        recipe: args.fit.recipe(),
+        config,
         train_trajectories: run.train_n,
+        fitted_trajectories: run.trained.fitted,
+        validation_trajectories: run.trained.validated,
         test_trajectories: run.test_n,
+        best_epoch: run.trained.best_epoch,
         seconds: run.trained.seconds,
         epochs: e,
         test: run.figures.iter().map(|(k, m)| (k.as_str(), m)).collect(),
+        beats_zero_shot,
+        warnings: warning.iter().cloned().collect(),
         head_sha256: sha,
     };
     reward_server::atomic::write(
         &args.out.join("report.json"),
         &serde_json::to_vec_pretty(&report)?,
     )?;
+    let kept = if run.trained.validated > 0 {
+        format!(
+            "; kept epoch {} of {}, the best on {} validation trajectories",
+            run.trained.best_epoch,
+            e.len(),
+            run.trained.validated
+        )
+    } else {
+        String::new()
+    };
     println!(
-        "trained in {:.2} s ({} train, {} held out); held-out figures:",
-        run.trained.seconds, run.train_n, run.test_n
+        "trained in {:.2} s ({} fitted, {} held out{kept}); held-out figures:",
+        run.trained.seconds, run.trained.fitted, run.test_n
     );
     print_figures(&run.figures);
     println!("wrote {}", head_path.display());
+    if let Some(w) = &warning {
+        shout(w);
+    }
     Ok(())
 }
 
@@ -332,24 +484,27 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         .and_then(|s| s.parse().ok())
         .unwrap_or(1);
     let (train_idx, test_idx) = split(&cache.trajectories, seed);
-    let idx: Vec<usize> = match args.split.as_str() {
-        "test" => test_idx,
-        "train" => train_idx,
-        "all" => (0..cache.trajectories.len()).collect(),
-        other => bail!("--split {other:?} is not test, train or all"),
+    let idx: Vec<usize> = match args.split {
+        EvalSplit::Test => test_idx,
+        EvalSplit::Train => train_idx,
+        EvalSplit::All => (0..cache.trajectories.len()).collect(),
     };
     let items: Vec<&CachedTrajectory> = idx.iter().map(|&i| &cache.trajectories[i]).collect();
     if items.is_empty() {
-        bail!("the {} split has no trajectories", args.split);
+        bail!("the {} split has no trajectories", args.split.name());
     }
     let (figures, predictions) = evaluate(&head, &items, n)?;
     println!(
         "{} trajectories ({} split), {} frames each:",
         items.len(),
-        args.split,
+        args.split.name(),
         Frames(n)
     );
     print_figures(&figures);
+    let study = head.meta.extra.get("recipe").is_some_and(|r| r == "study");
+    if let (_, Some(w)) = zero_shot_check(&figures[0].1, args.split.describe(), study) {
+        shout(&w);
+    }
     if let Some(path) = &args.predictions {
         reward_server::atomic::write_with(path, |w| {
             for p in &predictions {
@@ -442,16 +597,28 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
     bar.finish_and_clear();
     let pm = |(m, s): (f64, f64)| format!("{m:.3} ± {s:.3}");
     let pm_time = |(m, s): (f64, f64)| format!("{m:.2} ± {s:.2}");
+    let c = args.fit.config(args.seeds[0]);
+    let stopping = if c.validation_fraction > 0.0 {
+        format!(
+            ", weight decay {}, the best epoch on a {:.0}% validation split (patience {})",
+            c.weight_decay,
+            100.0 * c.validation_fraction,
+            c.patience
+        )
+    } else {
+        format!(", weight decay {}", c.weight_decay)
+    };
     let mut md = format!(
         "Held-out figures ({} test trajectories), mean ± standard deviation over seeds {:?}; \
-         {} epochs, batch {}, lr {}.\n\n\
+         {} settings: at most {} epochs, batch {}, lr {}{stopping}.\n\n\
          | frames | Pearson r | MSE (z-scored) | RMSE | AUROC (success) | zero-shot CLIP r | training time (s) | images to embed |\n\
          |---|---|---|---|---|---|---|---|\n",
         rows.first().map_or(0, |r| r.test_trajectories),
         args.seeds,
-        args.fit.epochs,
-        args.fit.batch_size,
-        args.fit.lr
+        args.fit.recipe(),
+        c.epochs,
+        c.batch_size,
+        c.lr
     );
     for r in &rows {
         md.push_str(&format!(
@@ -466,7 +633,25 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
             r.images_to_embed
         ));
     }
+    let worse: Vec<String> = rows
+        .iter()
+        .filter(|r| r.pearson.0 < r.zero_shot_pearson.0 || r.pearson.0.is_nan())
+        .map(|r| r.frames.clone())
+        .collect();
+    let warning = (!worse.is_empty()).then(|| {
+        format!(
+            "with {} frames the trained heads are WORSE than zero-shot CLIP on average: \
+             their mean Pearson r is below the zero-shot baseline's",
+            worse.join(", ")
+        )
+    });
+    if let Some(w) = &warning {
+        md.push_str(&format!("\n**Warning**: {w}.\n"));
+    }
     print!("{md}");
+    if let Some(w) = &warning {
+        shout(w);
+    }
     reward_server::atomic::write(&args.out.join("ablation.md"), md.as_bytes())?;
     reward_server::atomic::write(
         &args.out.join("ablation.json"),
@@ -482,4 +667,74 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
     )?;
     println!("wrote {}", args.out.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn figures(pearson: Option<f64>, zero_shot: Option<f64>) -> Metrics {
+        Metrics {
+            n: 53,
+            mse_normalized: 1.0,
+            rmse: 0.4,
+            pearson,
+            auroc: None,
+            zero_shot_pearson: zero_shot,
+            zero_shot_auroc: None,
+        }
+    }
+
+    #[test]
+    fn a_head_below_the_zero_shot_baseline_is_named() {
+        let (beats, warning) =
+            zero_shot_check(&figures(Some(-0.046), Some(0.627)), "held-out", true);
+        assert_eq!(beats, Some(false));
+        let w = warning.unwrap();
+        assert!(
+            w.contains("WORSE than zero-shot CLIP on the 53 held-out"),
+            "{w}"
+        );
+        assert!(
+            w.contains("-0.046") && w.contains("0.627") && w.contains("--study"),
+            "{w}"
+        );
+        assert_eq!(
+            zero_shot_check(&figures(Some(0.85), Some(0.57)), "held-out", false),
+            (Some(true), None)
+        );
+        let (beats, warning) = zero_shot_check(&figures(None, Some(0.5)), "training", false);
+        assert_eq!(beats, None);
+        assert!(
+            warning
+                .unwrap()
+                .contains("constant on the 53 training trajectories")
+        );
+        assert_eq!(
+            zero_shot_check(&figures(Some(0.2), None), "held-out", false),
+            (None, None)
+        );
+    }
+
+    #[test]
+    fn the_study_flag_gives_the_study_settings() {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct Cli {
+            #[command(flatten)]
+            fit: FitArgs,
+        }
+        let study = Cli::parse_from(["x", "--study"]).fit;
+        assert_eq!(
+            study.config(4),
+            TrainConfig {
+                seed: 4,
+                ..TrainConfig::study()
+            }
+        );
+        let plain = Cli::parse_from(["x"]).fit;
+        assert_eq!(plain.config(1), TrainConfig::default());
+        assert!(Cli::try_parse_from(["x", "--study", "--lr", "1e-3"]).is_err());
+        assert!(Cli::try_parse_from(["x", "--validation-fraction", "1"]).is_err());
+    }
 }

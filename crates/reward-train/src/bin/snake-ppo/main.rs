@@ -1,10 +1,14 @@
 //! `snake-ppo`: train the CLIP Snake with PPO on rewards from `reward-server`, and evaluate it.
 mod run;
+mod table;
 
 use std::path::PathBuf;
+use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
+use reward_server::client::ConnectArgs;
 use reward_server::proto::TemplateSet;
+use reward_train::snake::vocab::{Color, UnknownName};
 use reward_train::snake::world::Robot;
 
 /// CLIP Snake: a 2D robot learns, with PPO, to look like a sentence.
@@ -62,9 +66,8 @@ pub enum RewardKind {
 /// Settings of one training run.
 #[derive(Args, Debug, Clone)]
 pub struct TrainArgs {
-    /// The reward server.
-    #[arg(long, env = "SNAKE_SERVER", default_value = "http://127.0.0.1:50051")]
-    server: String,
+    #[command(flatten)]
+    connect: ConnectArgs,
     /// What the robot should look like.
     #[arg(long, default_value = "a green snake shaped as the letter L")]
     prompt: String,
@@ -95,10 +98,7 @@ pub struct TrainArgs {
     /// Reference images for `--reward pixel`.
     #[arg(long)]
     reference: Option<PathBuf>,
-    /// Weight a of the environment's own reward (0 for the Snake).
-    #[arg(long, default_value_t = 0.0)]
-    env_reward_weight: f32,
-    /// Weight b of the CLIP (or pixel) reward.
+    /// Weight of the CLIP (or pixel) reward (the Snake has no reward of its own).
     #[arg(long, default_value_t = 1.0)]
     clip_reward_weight: f32,
     /// Output directory: learning curve, frames, policy, summary.
@@ -109,15 +109,49 @@ pub struct TrainArgs {
     quiet: bool,
 }
 
+impl TrainArgs {
+    /// `snake-ppo train`'s settings when no flag is given: clap's defaults, read from the one
+    /// place they are written.
+    fn defaults() -> Self {
+        #[derive(Parser)]
+        struct Only {
+            #[command(flatten)]
+            train: TrainArgs,
+        }
+        Only::parse_from(["snake-ppo"]).train
+    }
+}
+
+/// `--color-check`: a colour, or `none`.
+#[derive(Debug, Clone, Copy)]
+pub enum ColorCheck {
+    /// No colour check.
+    Off,
+    /// The check for this colour.
+    Of(Color),
+}
+
+impl std::str::FromStr for ColorCheck {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "none" => Ok(Self::Off),
+            name => name
+                .parse()
+                .map(Self::Of)
+                .map_err(|e: UnknownName| format!("{e}, or none")),
+        }
+    }
+}
+
 /// Settings of an evaluation.
 #[derive(Args, Debug, Clone)]
 pub struct EvalArgs {
     /// The policy written by training (policy.safetensors).
     #[arg(long)]
     policy: PathBuf,
-    /// The reward server.
-    #[arg(long, env = "SNAKE_SERVER", default_value = "http://127.0.0.1:50051")]
-    server: String,
+    #[command(flatten)]
+    connect: ConnectArgs,
     /// The prompt to score against.
     #[arg(long)]
     prompt: String,
@@ -136,7 +170,7 @@ pub struct EvalArgs {
     /// Report the share of roll-outs whose final body is mostly this colour (one of the 8 colour
     /// names; by default the colour the prompt names, if any; `none` turns it off).
     #[arg(long, alias = "colour-check")]
-    color_check: Option<String>,
+    color_check: Option<ColorCheck>,
     /// Write the roll-outs' final frames as a PNG grid here.
     #[arg(long)]
     frames: Option<PathBuf>,
@@ -162,9 +196,8 @@ pub struct DatasetArgs {
 /// Settings of the Table 1 reproduction.
 #[derive(Args, Debug, Clone)]
 pub struct TableArgs {
-    /// The reward server.
-    #[arg(long, env = "SNAKE_SERVER", default_value = "http://127.0.0.1:50051")]
-    server: String,
+    #[command(flatten)]
+    connect: ConnectArgs,
     /// Training steps per run.
     #[arg(long, default_value_t = 50_000)]
     steps: usize,
@@ -188,13 +221,29 @@ pub struct TableArgs {
     resume: bool,
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> ExitCode {
+    // SNAKE_SERVER was this tool's own variable before every client took REWARD_SERVER; it still
+    // works when REWARD_SERVER is unset. Set before any thread starts.
+    if std::env::var_os("REWARD_SERVER").is_none()
+        && let Some(server) = std::env::var_os("SNAKE_SERVER")
+    {
+        eprintln!("snake-ppo: SNAKE_SERVER is deprecated; set REWARD_SERVER instead");
+        // SAFETY: nothing else runs yet; no thread can read the environment concurrently.
+        unsafe { std::env::set_var("REWARD_SERVER", server) };
+    }
     let cli = Cli::parse();
-    match cli.command {
+    let result = match cli.command {
         None => run::train(&cli.train).map(|_| ()),
         Some(Command::Train(args)) => run::train(&args).map(|_| ()),
         Some(Command::Eval(args)) => run::eval(&args),
-        Some(Command::Table(args)) => run::table(&args),
+        Some(Command::Table(args)) => table::table(&args),
         Some(Command::Dataset(args)) => run::dataset(&args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("snake-ppo: {e:#}");
+            ExitCode::FAILURE
+        }
     }
 }

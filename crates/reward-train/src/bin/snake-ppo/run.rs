@@ -1,30 +1,26 @@
-//! What `snake-ppo`'s subcommands do: train with outputs, evaluate, and the Table 1 sweep.
+//! What `snake-ppo`'s subcommands do: train with outputs, evaluate, and write the captioned
+//! dataset; the roll-out and scoring helpers the Table 1 sweep ([`crate::table`]) shares.
 
-use std::path::{Path, PathBuf};
+use std::io::Write;
+use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
+use reward_server::client::ConnectArgs;
 use reward_server::proto::TemplateSet;
-use reward_train::snake::clip_env::{CallStats, ClipVecEnv, RewardSource, load_references};
-use reward_train::snake::dataset::{body_color_names, prompt_color, share_mostly};
+use reward_train::snake::clip_env::ClipVecEnv;
+use reward_train::snake::dataset::{body_colors, prompt_color, share_mostly};
 use reward_train::snake::env::{ACTION_DIM, EPISODE_STEPS, OBS_DIM, SnakeEnv, split_action};
 use reward_train::snake::plot::{Curve, frame_grid, plot_curves};
-use reward_train::snake::ppo::{Agent, PpoConfig, train as ppo_train};
+use reward_train::snake::ppo::{Agent, HIDDEN, PpoConfig, UpdateStats, train as ppo_train};
 use reward_train::snake::render::{FRAME_SIZE, save_png};
+use reward_train::snake::scorer::{CallStats, RewardSource, Scorer, load_references};
+use reward_train::snake::vocab::Color;
 use reward_train::snake::world::{PARTS, Part, Robot};
 use serde::{Deserialize, Serialize};
 
-use crate::{DatasetArgs, EvalArgs, RewardKind, TableArgs, TrainArgs};
-
-/// The study's five prompts.
-pub const TABLE1_PROMPTS: [&str; 5] = [
-    "a vertical line",
-    "a green L",
-    "a red W",
-    "a blue circle",
-    "a rainbow",
-];
+use crate::{ColorCheck as ColorCheckArg, DatasetArgs, EvalArgs, RewardKind, TrainArgs};
 
 /// What a training run wrote into `summary.json`.
 #[derive(Debug, Serialize, Deserialize)]
@@ -59,7 +55,7 @@ pub const CHECK_SEED_BASE: u64 = 1000;
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ColorCheck {
     /// The colour looked for.
-    color: String,
+    color: Color,
     /// Roll-outs made.
     rollouts: usize,
     /// Share of roll-outs whose final body is mostly `color` (3 of 5 segments, 3 of 4 arms).
@@ -104,18 +100,18 @@ fn color_check(
     agent: &Agent,
     robot: Robot,
     n_eval: usize,
-    color: &str,
+    color: Color,
     seeds: &[u64],
 ) -> anyhow::Result<(ColorCheck, Vec<Vec<u8>>)> {
     let mut bodies = Vec::new();
     let mut finals = Vec::new();
     for &seed in seeds {
         let (frames, parts) = rollout(agent, robot, n_eval, seed)?;
-        bodies.push(body_color_names(robot, &parts));
+        bodies.push(body_colors(robot, &parts));
         finals.push(frames.last().cloned().expect("a 30-step roll-out"));
     }
     let check = ColorCheck {
-        color: color.to_string(),
+        color,
         rollouts: seeds.len(),
         share: share_mostly(&bodies, color),
         matching_parts: bodies
@@ -136,7 +132,8 @@ fn save_frames(path: &Path, title: &str, frames: Vec<Vec<u8>>) -> anyhow::Result
     Ok(())
 }
 
-fn mean(v: &[f32]) -> f32 {
+/// The mean of `v` (NaN when empty).
+pub fn mean(v: &[f32]) -> f32 {
     if v.is_empty() {
         f32::NAN
     } else {
@@ -147,7 +144,7 @@ fn mean(v: &[f32]) -> f32 {
 fn source(args: &TrainArgs) -> anyhow::Result<RewardSource> {
     Ok(match args.reward {
         RewardKind::Clip => RewardSource::Clip {
-            server: args.server.clone(),
+            connect: args.connect.clone(),
             prompt: args.prompt.clone(),
             templates: args.templates.into(),
         },
@@ -172,10 +169,9 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
         args.envs,
         args.n_eval,
         args.seed,
-        source(args)?,
-        args.env_reward_weight,
+        Scorer::new(source(args)?)?,
         args.clip_reward_weight,
-    )?;
+    );
     let config = PpoConfig {
         total_steps: args.steps,
         rollout_steps: args.rollout,
@@ -195,17 +191,26 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
     );
     bar.set_message("mean episode reward -");
     let started = Instant::now();
+    let mut updates: Vec<UpdateStats> = Vec::new();
     let (agent, episodes) = ppo_train(&mut env, &config, |stats, _| {
         bar.set_position(stats.global_step.min(args.steps) as u64);
         if stats.episodes > 0 {
             bar.set_message(format!(
-                "mean episode reward {:.3}",
-                stats.mean_episode_return
+                "mean episode reward {:.3}, clip fraction {:.2}, explained variance {:.2}",
+                stats.mean_episode_return, stats.clip_fraction, stats.explained_variance
             ));
         }
+        updates.push(stats.clone());
     })?;
     bar.finish();
     let seconds = started.elapsed().as_secs_f64();
+    // CleanRL's per-update diagnostics, one JSON object a line.
+    reward_server::atomic::write_with(&args.out.join("updates.jsonl"), |w| {
+        for u in &updates {
+            writeln!(w, "{}", serde_json::to_string(u)?)?;
+        }
+        Ok(())
+    })?;
 
     agent.save(&args.out.join("policy.safetensors"))?;
     let points: Vec<(f64, f64)> = episodes
@@ -315,38 +320,42 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
 
 /// Mean scaled CLIP reward of every frame of deterministic 30-step roll-outs, one per seed, and
 /// the final frame of each roll-out.
-fn rollouts_scored(
+pub fn rollouts_scored(
     agent: &Agent,
     robot: Robot,
     n_eval: usize,
-    scorer: &mut ClipVecEnv,
+    scorer: &mut Scorer,
     seeds: &[u64],
 ) -> anyhow::Result<(Vec<f32>, Vec<Vec<u8>>)> {
     let (mut rewards, mut finals) = (Vec::new(), Vec::new());
     for &seed in seeds {
         let (frames, _) = rollout(agent, robot, n_eval, seed)?;
         finals.push(frames.last().cloned().expect("a 30-step roll-out"));
-        let (r, _) = scorer.score(frames)?;
-        rewards.push(mean(&r));
+        rewards.push(mean(&scorer.score(frames)?.rewards));
     }
     Ok((rewards, finals))
 }
 
-fn load_agent(path: &Path) -> anyhow::Result<Agent> {
-    let mut agent = Agent::new(OBS_DIM, ACTION_DIM, 64, 0)?;
+/// A policy saved by `train`.
+pub fn load_agent(path: &Path) -> anyhow::Result<Agent> {
+    let mut agent = Agent::new(OBS_DIM, ACTION_DIM, HIDDEN, 0)?;
     agent
         .load(path)
         .with_context(|| format!("cannot load policy {}", path.display()))?;
     Ok(agent)
 }
 
-fn scorer(server: &str, prompt: &str, templates: TemplateSet) -> anyhow::Result<ClipVecEnv> {
-    let source = RewardSource::Clip {
-        server: server.into(),
+/// A server scorer of `prompt` under `templates`.
+pub fn scorer(
+    connect: &ConnectArgs,
+    prompt: &str,
+    templates: TemplateSet,
+) -> anyhow::Result<Scorer> {
+    Ok(Scorer::new(RewardSource::Clip {
+        connect: connect.clone(),
         prompt: prompt.into(),
         templates,
-    };
-    Ok(ClipVecEnv::new(Robot::Snake, 0, 1, 0, source, 0.0, 1.0)?)
+    })?)
 }
 
 /// `snake-ppo eval`.
@@ -360,7 +369,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     if seeds.is_empty() {
         bail!("no roll-outs: --seeds is empty or --rollouts is 0");
     }
-    let mut scorer = scorer(&args.server, &args.prompt, args.templates.into())?;
+    let mut scorer = scorer(&args.connect, &args.prompt, args.templates.into())?;
     let (rewards, finals) = rollouts_scored(&agent, args.robot, n_eval, &mut scorer, &seeds)?;
     let (m, sd) = mean_sd(&rewards);
     println!(
@@ -373,15 +382,9 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         args.prompt,
         args.robot
     );
-    let color = match args.color_check.as_deref() {
-        Some("none") => None,
-        Some(c) => Some(
-            reward_train::snake::dataset::COLORS
-                .iter()
-                .find(|p| p.0 == c)
-                .map(|p| p.0)
-                .with_context(|| format!("--color-check {c:?} is not one of the 8 colour names"))?,
-        ),
+    let color = match args.color_check {
+        Some(ColorCheckArg::Off) => None,
+        Some(ColorCheckArg::Of(c)) => Some(c),
         None => prompt_color(&args.prompt),
     };
     if let Some(color) = color {
@@ -408,230 +411,21 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn summary_of(policy: &Path) -> Option<Summary> {
+/// The training summary beside a saved policy, when there is a readable one.
+pub fn summary_of(policy: &Path) -> Option<Summary> {
     let text = std::fs::read_to_string(policy.parent()?.join("summary.json")).ok()?;
     serde_json::from_str(&text).ok()
 }
 
-fn mean_sd(v: &[f32]) -> (f32, f32) {
+/// The mean and population standard deviation of `v`.
+pub fn mean_sd(v: &[f32]) -> (f32, f32) {
     let m = mean(v);
     let var = v.iter().map(|x| (x - m) * (x - m)).sum::<f32>() / v.len().max(1) as f32;
     (m, var.sqrt())
 }
 
-/// The evaluation roll-outs of training seed `seed`: seeds 100 + seed, 1100 + seed, ...
-pub fn eval_seeds(seed: u64, rollouts: u64) -> Vec<u64> {
-    (0..rollouts.max(1))
-        .map(|k| 100 + seed + 1000 * k)
-        .collect()
-}
-
-/// The table's name of the random-policy row of `robot`.
-fn random_row(robot: Robot) -> String {
-    match robot {
-        Robot::Snake => "random policy".into(),
-        Robot::Octopus => "random policy (octopus)".into(),
-    }
-}
-
-/// `snake-ppo table`: the study's Table 1 on this server's model.
-pub fn table(args: &TableArgs) -> anyhow::Result<()> {
-    if args.seeds.is_empty() {
-        bail!("--seeds is empty");
-    }
-    let rows: Vec<(&str, Robot, TemplateSet, RewardKind)> = {
-        let mut r = vec![
-            (
-                "single prompt",
-                Robot::Snake,
-                TemplateSet::None,
-                RewardKind::Clip,
-            ),
-            (
-                "prompt ensembling",
-                Robot::Snake,
-                TemplateSet::Imagenet80,
-                RewardKind::Clip,
-            ),
-            (
-                "octopus",
-                Robot::Octopus,
-                TemplateSet::None,
-                RewardKind::Clip,
-            ),
-        ];
-        if args.references.is_some() {
-            r.insert(
-                2,
-                (
-                    "pixel loss",
-                    Robot::Snake,
-                    TemplateSet::None,
-                    RewardKind::Pixel,
-                ),
-            );
-        }
-        r
-    };
-    let mut table = format!(
-        "| row | {} |\n|---|{}\n",
-        TABLE1_PROMPTS.join(" | "),
-        "---:|".repeat(TABLE1_PROMPTS.len())
-    );
-    let mut json = Vec::new();
-    // Final frames of the first seed's evaluation roll-out, per row and prompt; and row means.
-    let mut frames: Vec<Vec<Option<Vec<u8>>>> = Vec::new();
-    let mut means: Vec<Vec<f32>> = Vec::new();
-    for (name, robot, templates, reward) in &rows {
-        let mut cells = Vec::new();
-        let mut frames_row = Vec::new();
-        let mut means_row = Vec::new();
-        for prompt in TABLE1_PROMPTS {
-            let mut per_seed = Vec::new();
-            for &seed in &args.seeds {
-                let out: PathBuf = args
-                    .out
-                    .join(name.replace(' ', "_"))
-                    .join(prompt.replace(' ', "_"))
-                    .join(format!("seed{seed}"));
-                let train_args = TrainArgs {
-                    server: args.server.clone(),
-                    prompt: prompt.into(),
-                    robot: *robot,
-                    templates: match templates {
-                        TemplateSet::Imagenet80 => crate::Templates::Imagenet80,
-                        _ => crate::Templates::None,
-                    },
-                    n_eval: 5,
-                    seed,
-                    steps: args.steps,
-                    envs: 8,
-                    rollout: 120,
-                    reward: *reward,
-                    reference: args
-                        .references
-                        .as_ref()
-                        .map(|r| r.join(prompt.replace(' ', "_"))),
-                    env_reward_weight: 0.0,
-                    clip_reward_weight: 1.0,
-                    out: out.clone(),
-                    quiet: true,
-                };
-                let done = out.join("policy.safetensors").exists()
-                    && summary_of(&out.join("policy.safetensors")).is_some();
-                if args.resume && done {
-                    eprintln!(
-                        "reusing {name} / {prompt} / seed {seed} ({})",
-                        out.display()
-                    );
-                } else {
-                    eprintln!("training {name} / {prompt} / seed {seed} ...");
-                    train(&train_args)?;
-                }
-                let agent = load_agent(&out.join("policy.safetensors"))?;
-                // Every row is judged by the same measure: the single-prompt CLIP reward.
-                let mut s = scorer(&args.server, prompt, TemplateSet::None)?;
-                let (rewards, finals) = rollouts_scored(
-                    &agent,
-                    *robot,
-                    5,
-                    &mut s,
-                    &eval_seeds(seed, args.eval_rollouts),
-                )?;
-                per_seed.push(mean(&rewards));
-                if seed == args.seeds[0] {
-                    frames_row.push(finals.into_iter().next());
-                }
-            }
-            let (m, sd) = mean_sd(&per_seed);
-            means_row.push(m);
-            cells.push(format!("{m:.3} ± {sd:.3}"));
-            json.push(serde_json::json!({"row": name, "prompt": prompt, "per_seed": per_seed, "mean": m, "sd": sd}));
-        }
-        table += &format!("| {name} | {} |\n", cells.join(" | "));
-        frames.push(frames_row);
-        means.push(means_row);
-    }
-    // The random-policy baselines, one per robot: untrained agents, same measure.
-    let mut random_means = Vec::new();
-    for robot in [Robot::Snake, Robot::Octopus] {
-        let mut cells = Vec::new();
-        let mut row_means = Vec::new();
-        let mut row_frames = Vec::new();
-        for prompt in TABLE1_PROMPTS {
-            let mut s = scorer(&args.server, prompt, TemplateSet::None)?;
-            let mut per_seed = Vec::new();
-            for &seed in &args.seeds {
-                let agent = Agent::new(OBS_DIM, ACTION_DIM, 64, seed)?;
-                let (rewards, finals) = rollouts_scored(
-                    &agent,
-                    robot,
-                    5,
-                    &mut s,
-                    &eval_seeds(seed, args.eval_rollouts),
-                )?;
-                per_seed.push(mean(&rewards));
-                if seed == args.seeds[0] {
-                    row_frames.push(finals.into_iter().next());
-                }
-            }
-            let (m, sd) = mean_sd(&per_seed);
-            cells.push(format!("{m:.3} ± {sd:.3}"));
-            row_means.push(m);
-            json.push(serde_json::json!({"row": random_row(robot), "prompt": prompt, "per_seed": per_seed, "mean": m, "sd": sd}));
-        }
-        table += &format!("| {} | {} |\n", random_row(robot), cells.join(" | "));
-        frames.push(row_frames);
-        random_means.push((robot, row_means));
-    }
-    // How far each row's mean is above the random policy's of the same robot.
-    table += &format!(
-        "\nMargin over the random policy of the same robot (row mean minus random-policy mean):\n\n| row | {} |\n|---|{}\n",
-        TABLE1_PROMPTS.join(" | "),
-        "---:|".repeat(TABLE1_PROMPTS.len())
-    );
-    for ((name, robot, ..), row) in rows.iter().zip(&means) {
-        let random = &random_means
-            .iter()
-            .find(|r| r.0 == *robot)
-            .expect("a baseline per robot")
-            .1;
-        let cells: Vec<String> = row
-            .iter()
-            .zip(random)
-            .map(|(m, r)| format!("{:+.3}", m - r))
-            .collect();
-        table += &format!("| {name} | {} |\n", cells.join(" | "));
-    }
-    let mut row_labels: Vec<String> = rows.iter().map(|r| r.0.to_string()).collect();
-    row_labels.extend([Robot::Snake, Robot::Octopus].map(random_row));
-    std::fs::create_dir_all(&args.out)?;
-    frame_grid(
-        &args.out.join("final_frames.png"),
-        &format!(
-            "Table 1: the last frame of one evaluation roll-out per cell (training seed {}, roll-out seed {})",
-            args.seeds[0],
-            100 + args.seeds[0]
-        ),
-        &row_labels,
-        &TABLE1_PROMPTS.map(String::from),
-        &frames,
-        FRAME_SIZE,
-        2,
-    )?;
-    std::fs::create_dir_all(&args.out)?;
-    std::fs::write(args.out.join("table.md"), &table)?;
-    std::fs::write(
-        args.out.join("table.json"),
-        serde_json::to_string_pretty(&json)?,
-    )?;
-    println!("{table}");
-    Ok(())
-}
-
 /// `snake-ppo dataset`: captioned pictures for training a Snake CLIP.
 pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
-    use std::io::Write;
     let images = args.out.join("images");
     std::fs::create_dir_all(&images)
         .with_context(|| format!("cannot create {}", images.display()))?;
