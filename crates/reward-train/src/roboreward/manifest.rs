@@ -124,7 +124,10 @@ pub struct Manifest {
     pub sha256: String,
 }
 
+/// The keys a manifest line may have; anything dataset-specific goes under `meta`, so a typo
+/// ("rewrad") is an error, not a silently missing field.
 #[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
 struct RawLine {
     instruction: Option<String>,
     #[serde(alias = "score")]
@@ -134,10 +137,14 @@ struct RawLine {
     video: Option<String>,
     dataset: Option<String>,
     split: Option<Split>,
+    /// Free-form annotations (the synthetic benchmark's task, goal and policy), kept unread.
+    #[allow(dead_code)]
+    meta: Option<serde_json::Value>,
 }
 
 impl Manifest {
-    /// Reads and checks `path`: every line parses, every frame file or video exists.
+    /// Reads and checks `path`: every line parses with known keys, every reward is in [0, 1] (after
+    /// the reward map), every frame file is a PNG or JPEG whose header reads, every video exists.
     pub fn read(path: &Path, map: Option<RewardMap>) -> Result<Self, ManifestError> {
         let bytes = std::fs::read(path).map_err(|source| ManifestError::Io {
             path: path.display().to_string(),
@@ -175,7 +182,14 @@ fn parse_line(
     root: &Path,
     map: Option<RewardMap>,
 ) -> Result<Entry, String> {
-    let raw: RawLine = serde_json::from_str(line).map_err(|e| format!("not valid JSON: {e}"))?;
+    let raw: RawLine = serde_json::from_str(line).map_err(|e| {
+        let e = e.to_string();
+        if e.starts_with("unknown field") {
+            format!("{e}; put dataset-specific keys under \"meta\"")
+        } else {
+            format!("not valid JSON: {e}")
+        }
+    })?;
     let instruction = raw
         .instruction
         .filter(|s| !s.trim().is_empty())
@@ -186,7 +200,12 @@ fn parse_line(
     }
     let reward = match map {
         Some(m) => m.apply(score)?,
-        None => score,
+        None if (0.0..=1.0).contains(&score) => score,
+        None => {
+            return Err(format!(
+                "reward {score} is outside [0, 1]: pass --reward-map LOW:HIGH with the dataset's scale (e.g. 1:5)"
+            ));
+        }
     };
     let exists = |p: &str| {
         let full = root.join(p);
@@ -206,8 +225,12 @@ fn parse_line(
             FrameSource::Frames(
                 frames
                     .iter()
-                    .map(|f| exists(f).map_err(|e| format!("frame {e}")))
-                    .collect::<Result<_, _>>()?,
+                    .map(|f| {
+                        let path = exists(f).map_err(|e| format!("frame {e}"))?;
+                        readable_image(&path)?;
+                        Ok(path)
+                    })
+                    .collect::<Result<_, String>>()?,
             )
         }
         (None, Some(video)) => {
@@ -225,12 +248,28 @@ fn parse_line(
     })
 }
 
+/// Checks that a frame file is a PNG or JPEG whose header reads (size only, nothing decoded).
+fn readable_image(path: &Path) -> Result<(), String> {
+    image::ImageReader::open(path)
+        .and_then(|r| r.with_guessed_format())
+        .map_err(|e| format!("frame {}: {e}", path.display()))?
+        .into_dimensions()
+        .map(|_| ())
+        .map_err(|e| {
+            format!(
+                "frame {} is not a readable PNG or JPEG: {e}",
+                path.display()
+            )
+        })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn write(dir: &Path, lines: &[&str]) -> PathBuf {
-        std::fs::write(dir.join("a.png"), b"x").unwrap();
+        image::RgbImage::new(2, 2).save(dir.join("a.png")).unwrap();
+        std::fs::write(dir.join("broken.png"), b"x").unwrap();
         std::fs::write(dir.join("v.mp4"), b"x").unwrap();
         let p = dir.join("m.jsonl");
         std::fs::write(&p, lines.join("\n")).unwrap();
@@ -243,12 +282,12 @@ mod tests {
         let p = write(
             dir.path(),
             &[
-                r#"{"instruction": "turn red", "reward": 0.5, "frames": ["a.png", "a.png"], "extra": 1}"#,
+                r#"{"instruction": "turn red", "reward": 0.5, "frames": ["a.png", "a.png"], "meta": {"task": "color"}}"#,
                 "",
                 r#"{"instruction": "curl", "score": 4, "success": true, "video": "v.mp4", "dataset": "d", "split": "test"}"#,
             ],
         );
-        let m = Manifest::read(&p, None).unwrap();
+        let m = Manifest::read(&p, Some("0:8".parse().unwrap())).unwrap();
         assert_eq!(m.entries.len(), 2);
         assert_eq!(m.entries[0].line, 1);
         assert_eq!(m.entries[1].line, 3);
@@ -290,6 +329,18 @@ mod tests {
             (
                 r#"{"instruction": "x", "reward": 1, "frames": ["a.png"], "split": "dev"}"#,
                 "not valid JSON",
+            ),
+            (
+                r#"{"instruction": "x", "rewrad": 1, "frames": ["a.png"]}"#,
+                "unknown field `rewrad`",
+            ),
+            (
+                r#"{"instruction": "x", "reward": 4, "frames": ["a.png"]}"#,
+                "outside [0, 1]: pass --reward-map",
+            ),
+            (
+                r#"{"instruction": "x", "reward": 1, "frames": ["broken.png"]}"#,
+                "broken.png is not a readable PNG or JPEG",
             ),
         ];
         for (bad, expect) in cases {

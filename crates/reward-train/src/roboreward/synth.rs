@@ -291,6 +291,12 @@ struct Line<'a> {
     success: bool,
     frames: Vec<String>,
     split: Split,
+    meta: Meta,
+}
+
+/// The benchmark's own annotations of a line, under the manifest's free-form `meta` key.
+#[derive(Debug, Serialize)]
+struct Meta {
     task: &'static str,
     goal: &'static str,
     policy: Policy,
@@ -353,12 +359,14 @@ pub fn write(
                             success: ep.reward >= SUCCESS_THRESHOLD,
                             frames,
                             split: if test { Split::Test } else { Split::Train },
-                            task: match ep.goal {
-                                Goal::Color(_) => "color",
-                                Goal::Shape(_) => "shape",
+                            meta: Meta {
+                                task: match ep.goal {
+                                    Goal::Color(_) => "color",
+                                    Goal::Shape(_) => "shape",
+                                },
+                                goal: ep.goal.name(),
+                                policy: ep.policy,
                             },
-                            goal: ep.goal.name(),
-                            policy: ep.policy,
                         };
                         let json = serde_json::to_string(&line).expect("a line serialises");
                         lines.push((i, json, ep.reward, test));
