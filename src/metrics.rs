@@ -129,6 +129,33 @@ fn describe() {
         "reward_auth_refused_total",
         "RPCs refused UNAUTHENTICATED by reason (missing or invalid key)"
     );
+    describe_gauge!(
+        "process_cpu_seconds_total",
+        Unit::Seconds,
+        "user and system CPU time of the process"
+    );
+    describe_gauge!("process_open_fds", "open file descriptors");
+    describe_gauge!(
+        "process_max_fds",
+        "the process's limit of open file descriptors"
+    );
+    describe_gauge!(
+        "process_virtual_memory_bytes",
+        Unit::Bytes,
+        "virtual memory size"
+    );
+    describe_gauge!(
+        "process_resident_memory_bytes",
+        Unit::Bytes,
+        "resident memory size"
+    );
+    describe_gauge!(
+        "process_start_time_seconds",
+        Unit::Seconds,
+        "start time since the Unix epoch"
+    );
+    describe_gauge!("process_threads", "OS threads of the process");
+    record_process();
     // Exported from the start, so dashboards see 0 rather than no data.
     metrics::gauge!("reward_text_cache_bytes").set(0.0);
     metrics::counter!("reward_accept_errors_total").increment(0);
@@ -155,7 +182,38 @@ pub async fn upkeep(handle: PrometheusHandle) {
     let mut tick = tokio::time::interval(Duration::from_secs(5));
     loop {
         tick.tick().await;
+        record_process();
         handle.run_upkeep();
+    }
+}
+
+/// The standard Prometheus process series (`process_resident_memory_bytes`, ...), from the
+/// `metrics-process` crate's snapshot of this process, recorded through this server's recorder
+/// (the crate's own recorder integration is built on another `metrics` version).
+pub fn record_process() {
+    let m = metrics_process::collector::collect();
+    let gauges = [
+        ("process_cpu_seconds_total", m.cpu_seconds_total),
+        ("process_open_fds", m.open_fds.map(|v| v as f64)),
+        ("process_max_fds", m.max_fds.map(|v| v as f64)),
+        (
+            "process_virtual_memory_bytes",
+            m.virtual_memory_bytes.map(|v| v as f64),
+        ),
+        (
+            "process_resident_memory_bytes",
+            m.resident_memory_bytes.map(|v| v as f64),
+        ),
+        (
+            "process_start_time_seconds",
+            m.start_time_seconds.map(|v| v as f64),
+        ),
+        ("process_threads", m.threads.map(|v| v as f64)),
+    ];
+    for (name, value) in gauges {
+        if let Some(v) = value {
+            metrics::gauge!(name).set(v);
+        }
     }
 }
 

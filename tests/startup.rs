@@ -276,4 +276,10 @@ async fn json_logs_parse_and_build_info_names_version_and_model() {
         "{build}"
     );
     assert!(build.contains("model_fingerprint=\""), "{build}");
+    // The standard process series, from the metrics-process crate's snapshot.
+    assert!(
+        server.metric("process_resident_memory_bytes") > 1e6,
+        "{metrics}"
+    );
+    assert!(server.metric("process_open_fds") >= 3.0, "{metrics}");
 }
