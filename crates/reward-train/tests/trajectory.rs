@@ -444,7 +444,9 @@ async fn the_shipped_head_serves_out_of_the_box_and_a_server_without_heads_says_
 #[test]
 fn a_malformed_manifest_line_is_named_and_nothing_is_written() {
     let dir = tempfile::tempdir().unwrap();
-    image::RgbImage::new(2, 2).save(dir.path().join("f.png")).unwrap();
+    image::RgbImage::new(2, 2)
+        .save(dir.path().join("f.png"))
+        .unwrap();
     let manifest = dir.path().join("m.jsonl");
     std::fs::write(
         &manifest,
