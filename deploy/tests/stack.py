@@ -96,12 +96,14 @@ class Query:
 
 
 def dashboard_queries(path: Path = DASHBOARD) -> list[Query]:
-    """Every target expression of the dashboard, with $__rate_interval filled in."""
+    """Every target expression of the dashboard, with $__rate_interval filled in and the
+    instance and pod variables at "All" (`.*`, which also matches a series without the label)."""
     dashboard = json.loads(path.read_text())
     queries = []
     for panel in dashboard["panels"]:
         for target in panel.get("targets", []):
             expr = target["expr"].replace("$__rate_interval", RATE_INTERVAL)
+            expr = expr.replace("$instance", ".*").replace("$pod", ".*")
             queries.append(Query(f"{panel['title']} [{target['refId']}]", expr))
     return queries
 

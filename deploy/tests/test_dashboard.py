@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 from stack import DASHBOARD, REPO, dashboard_queries
 
@@ -67,6 +68,23 @@ def test_every_panel_uses_the_datasource_variable_and_has_a_place() -> None:
         assert len(ref_ids) == len(set(ref_ids)), panel["title"]
         if panel["type"] == "heatmap":
             assert all(t.get("format") == "heatmap" for t in panel["targets"]), panel["title"]
+
+
+def test_every_query_is_scoped_by_the_instance_and_pod_variables() -> None:
+    dashboard = load()
+    variables = {v["name"]: v for v in dashboard["templating"]["list"]}
+    for name in ("instance", "pod"):
+        assert variables[name]["type"] == "query" and variables[name]["includeAll"], name
+        assert variables[name]["allValue"] == ".*", name
+    for panel in dashboard["panels"]:
+        for target in panel.get("targets", []):
+            selectors = re.findall(r"\b(?:reward|process)_\w+(\{[^}]*\})?", target["expr"])
+            assert selectors, (panel["title"], target["expr"])
+            for labels in selectors:
+                assert 'instance=~"$instance"' in labels and 'pod=~"$pod"' in labels, (
+                    panel["title"],
+                    target["expr"],
+                )
 
 
 def test_every_metric_the_server_documents_is_on_the_dashboard() -> None:
