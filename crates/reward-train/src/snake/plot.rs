@@ -25,6 +25,8 @@ pub struct Curve {
 
 const WIDTH: u32 = 900;
 const HEIGHT: u32 = 540;
+/// Width of the legend column right of the plot, pixels.
+const LEGEND_WIDTH: u32 = 200;
 
 fn register_fonts() {
     static ONCE: Once = Once::new();
@@ -88,17 +90,23 @@ pub fn plot_curves_smoothed(
         let root = BitMapBackend::with_buffer(&mut buffer, (WIDTH, HEIGHT)).into_drawing_area();
         let e = |e: &dyn std::fmt::Display| PlotError(e.to_string());
         root.fill(&WHITE).map_err(|x| e(&x))?;
-        let mut chart = ChartBuilder::on(&root)
+        // The legend gets its own column right of the plot, so it never covers the data.
+        let (plot_area, legend_area) = root.split_horizontally(WIDTH - LEGEND_WIDTH);
+        let mut chart = ChartBuilder::on(&plot_area)
             .caption(title, ("sans-serif", 22))
             .margin(12)
             .x_label_area_size(40)
             .y_label_area_size(60)
+            // The x axis ends at the last step (or epoch) there is.
             .build_cartesian_2d(x0..x1.max(x0 + 1.0), (y0 - pad)..(y1 + pad))
             .map_err(|x| e(&x))?;
+        // Steps and epochs are whole numbers: integer ticks, no "12500.0".
+        let integer = |x: &f64| format!("{}", x.round() as i64);
         chart
             .configure_mesh()
             .x_desc(x_label)
             .y_desc(y_label)
+            .x_label_formatter(&integer)
             .label_style(("sans-serif", 14))
             .draw()
             .map_err(|x| e(&x))?;
@@ -109,19 +117,22 @@ pub fn plot_curves_smoothed(
                     smooth(&curve.points, window),
                     color.stroke_width(2),
                 ))
-                .map_err(|x| e(&x))?
-                .label(curve.label.clone())
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
-                });
+                .map_err(|x| e(&x))?;
+            let y = 60 + 24 * i as i32;
+            legend_area
+                .draw(&PathElement::new(
+                    vec![(8, y), (30, y)],
+                    color.stroke_width(3),
+                ))
+                .map_err(|x| e(&x))?;
+            legend_area
+                .draw(&Text::new(
+                    curve.label.clone(),
+                    (36, y - 8),
+                    ("sans-serif", 14).into_font(),
+                ))
+                .map_err(|x| e(&x))?;
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()
-            .map_err(|x| e(&x))?;
         root.present().map_err(|x| e(&x))?;
     }
     image::save_buffer(path, &buffer, WIDTH, HEIGHT, image::ExtendedColorType::Rgb8)
