@@ -180,13 +180,16 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         .send_compressed(CompressionEncoding::Deflate);
 
     let scheme = if tls.is_some() { "https" } else { "http" };
+    // The SIGTERM handler is installed before the address is announced: a supervisor that
+    // stops the server the moment it listens must get a drain, not the default kill.
+    let stop = StopSignal::install();
     println!("reward-server listening on {local}");
     tracing::info!(%local, scheme, "serving");
 
     let in_flight = Arc::new(InFlight::default());
     let (draining_tx, mut draining_rx) = watch::channel(false);
     let shutdown = async move {
-        shutdown_signal().await;
+        stop.wait().await;
         tracing::info!("shutdown requested; draining in-flight requests");
         let _ = draining_tx.send(true);
         health
@@ -316,6 +319,44 @@ async fn watch_heads(engine: Arc<Engine>, every: Duration, stop: impl Future<Out
         engine.prompts().reload_changed();
     })
     .await
+}
+
+/// SIGTERM, listened for from the moment it is installed (tokio keeps the process's handler
+/// from then on, so later waits, like the second-signal one, have no default-kill window).
+struct StopSignal {
+    #[cfg(unix)]
+    term: Option<tokio::signal::unix::Signal>,
+}
+
+impl StopSignal {
+    fn install() -> Self {
+        Self {
+            #[cfg(unix)]
+            term: tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok(),
+        }
+    }
+
+    /// Completes on Ctrl-C or SIGTERM.
+    async fn wait(mut self) {
+        let ctrl_c = async {
+            let _ = tokio::signal::ctrl_c().await;
+        };
+        #[cfg(unix)]
+        let term = async {
+            match self.term.as_mut() {
+                Some(term) => {
+                    term.recv().await;
+                }
+                None => std::future::pending().await,
+            }
+        };
+        #[cfg(not(unix))]
+        let term = std::future::pending::<()>();
+        tokio::select! {
+            _ = ctrl_c => {},
+            _ = term => {},
+        }
+    }
 }
 
 /// Completes on Ctrl-C or SIGTERM.

@@ -205,6 +205,9 @@ def test_per_frame_texts_equal_one_call_per_goal(client: RewardClient, templates
         alone = client.similarity(batch[rows], goal, templates=templates, low=0.1, high=0.3)
         np.testing.assert_allclose(got.similarities[rows], alone.similarities, atol=TOL)
         np.testing.assert_allclose(got.rewards[rows], alone.rewards, atol=1e-4)
+    # A list in the text position is the same per-frame goals.
+    positional = client.similarity(batch, texts, templates=templates, low=0.1, high=0.3)
+    np.testing.assert_allclose(positional.similarities, got.similarities, atol=TOL)
     # The goals matter: one shared goal scores the same frames differently.
     shared = client.similarity(batch, GOALS[0], templates=templates, low=0.1, high=0.3)
     assert not np.allclose(got.similarities, shared.similarities, atol=1e-4)
@@ -236,9 +239,11 @@ def test_per_frame_texts_with_a_baseline_give_each_goals_vlm_rm_reward(
         ({"texts": ["a pole", "a cart", "a pole"]}, "texts has 3 items but frames has 2 images"),
         ({"texts": "ab"}, "texts must be a sequence of strings, one per frame, got a str"),
         ({"texts": ["a pole", 3]}, r"texts\[1\] must be a str, got int"),
-        ({"text": ["a pole", "a cart"]}, "text must be a str, got list"),
+        # A list in the text position is per-frame goals, checked as texts.
+        ({"text": ["a pole", "a cart", "a pole"]}, "texts has 3 items but frames has 2 images"),
+        ({"text": ["a pole"], "texts": ["a cart"]}, "text and texts are both given"),
     ],
-    ids=["both", "neither", "too-few", "too-many", "str", "not-a-str", "text-list"],
+    ids=["both", "neither", "too-few", "too-many", "str", "not-a-str", "text-list", "list-and-texts"],
 )
 def test_goal_arguments_are_checked_before_sending(goals: dict, message: str) -> None:
     # Nothing listens on the port: an error other than InvalidArgument would mean it was sent.

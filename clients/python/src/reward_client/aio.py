@@ -54,7 +54,7 @@ class AsyncRewardClient(ClientCore):
     async def similarity(
         self,
         frames: Frames,
-        text: str | None = None,
+        text: str | Sequence[str] | None = None,
         templates: Templates = None,
         baseline: str | None = None,
         alpha: float = 0.0,

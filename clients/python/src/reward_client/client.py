@@ -54,7 +54,7 @@ class RewardClient(ClientCore):
     def similarity(
         self,
         frames: Frames,
-        text: str | None = None,
+        text: str | Sequence[str] | None = None,
         templates: Templates = None,
         baseline: str | None = None,
         alpha: float = 0.0,

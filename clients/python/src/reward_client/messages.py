@@ -302,7 +302,7 @@ def check_prompt_name(prompt: Any, field: str = "prompt") -> str:
 
 
 def _goals(
-    text: str | None,
+    text: str | Sequence[str] | None,
     texts: Sequence[str] | None,
     images: int,
     prompt: str | None = None,
@@ -310,7 +310,14 @@ def _goals(
 ) -> dict[str, Any]:
     """The goal fields of a SimilarityRequest, checked before anything is sent: exactly one of
     `text` (one goal for every image), `texts` (one per image, in image order), `prompt` (a
-    learned prompt's name) and `goal_embedding` (a goal vector)."""
+    learned prompt's name) and `goal_embedding` (a goal vector). A list or tuple passed as
+    `text` (`similarity(frames, ["a", "b"])`) is taken as `texts`."""
+    if isinstance(text, (list, tuple)) and texts is None:
+        text, texts = None, text
+    elif isinstance(text, (list, tuple)):
+        raise InvalidArgument(
+            f"text and texts are both given: pass exactly one goal: {_GOAL_KINDS}"
+        )
     given = [
         name
         for name, value in (
@@ -364,7 +371,7 @@ def _goals(
 
 def similarity_request(
     frames: Frames,
-    text: str | None = None,
+    text: str | Sequence[str] | None = None,
     templates: Templates = None,
     baseline: str | None = None,
     alpha: float = 0.0,
@@ -539,7 +546,7 @@ def embed_call(images: Frames | None, texts: Sequence[str] | str | None) -> Call
 
 def similarity_call(
     frames: Frames,
-    text: str | None = None,
+    text: str | Sequence[str] | None = None,
     templates: Templates = None,
     baseline: str | None = None,
     alpha: float = 0.0,
