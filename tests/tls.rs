@@ -51,18 +51,21 @@ impl Files {
     fn path(&self, name: &str) -> String {
         self.dir.path().join(name).to_str().unwrap().to_string()
     }
+
+    /// A server on these files' certificate and key, with `extra` flags.
+    fn serve(&self, extra: &[&str]) -> TestServer {
+        let (cert, key) = (self.path("tls.crt"), self.path("tls.key"));
+        let mut args = vec!["--tls-cert", &cert, "--tls-key", &key];
+        args.extend_from_slice(extra);
+        TestServer::start(&args)
+    }
 }
 
 #[tokio::test]
 async fn tls_serves_and_plaintext_does_not() {
     let ca = Ca::new("test CA");
     let files = Files::new(&ca.issue(false));
-    let server = TestServer::start(&[
-        "--tls-cert",
-        &files.path("tls.crt"),
-        "--tls-key",
-        &files.path("tls.key"),
-    ]);
+    let server = files.serve(&[]);
     // The security series exist from the start, at 0.
     let metrics = server.metrics();
     for series in [
@@ -119,14 +122,7 @@ async fn mutual_tls_requires_a_client_certificate_from_the_ca() {
     let client_ca = Ca::new("client CA");
     let files = Files::new(&server_ca.issue(false));
     write_atomically(&files.dir.path().join("clients.pem"), &client_ca.pem());
-    let server = TestServer::start(&[
-        "--tls-cert",
-        &files.path("tls.crt"),
-        "--tls-key",
-        &files.path("tls.key"),
-        "--tls-client-ca",
-        &files.path("clients.pem"),
-    ]);
+    let server = files.serve(&["--tls-client-ca", &files.path("clients.pem")]);
     let refused = |r: Result<RewardServiceClient<Channel>, _>| async move {
         match r {
             Err(_) => true,
@@ -147,12 +143,7 @@ async fn mutual_tls_requires_a_client_certificate_from_the_ca() {
 async fn certificates_rotate_without_dropping_connections() {
     let first = Ca::new("first CA");
     let files = Files::new(&first.issue(false));
-    let server = TestServer::start(&[
-        "--tls-cert",
-        &files.path("tls.crt"),
-        "--tls-key",
-        &files.path("tls.key"),
-    ]);
+    let server = files.serve(&[]);
     let mut before = tls_client(&server.addr, &first, None).await.unwrap();
     assert!(info_ok(&mut before).await);
 
@@ -218,14 +209,7 @@ async fn a_tls_handshake_flood_is_closed_and_costs_callers_nothing() {
     use std::io::Write;
     let ca = Ca::new("test CA");
     let files = Files::new(&ca.issue(false));
-    let server = TestServer::start(&[
-        "--tls-cert",
-        &files.path("tls.crt"),
-        "--tls-key",
-        &files.path("tls.key"),
-        "--handshake-timeout",
-        "1s",
-    ]);
+    let server = files.serve(&["--handshake-timeout", "1s"]);
     let mut hostile: Vec<std::net::TcpStream> = (0..300)
         .map(|i| {
             let mut s = std::net::TcpStream::connect(&server.addr).unwrap();
