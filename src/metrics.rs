@@ -56,6 +56,10 @@ fn describe() {
         "reward_queue_depth",
         "jobs waiting in a tower's batcher queue"
     );
+    describe_gauge!(
+        "reward_requests_in_flight",
+        "gRPC requests (all services, health streams included) whose response is not yet fully sent"
+    );
     describe_histogram!("reward_batch_size", "items per ONNX run by tower");
     describe_histogram!(
         "reward_queue_time_seconds",
@@ -158,6 +162,7 @@ fn describe() {
     record_process();
     // Exported from the start, so dashboards see 0 rather than no data.
     metrics::gauge!("reward_text_cache_bytes").set(0.0);
+    metrics::gauge!("reward_requests_in_flight").set(0.0);
     metrics::counter!("reward_accept_errors_total").increment(0);
     for reason in ["handshake", "idle"] {
         metrics::counter!("reward_connections_closed_total", "reason" => reason).increment(0);

@@ -67,6 +67,7 @@ impl InFlight {
 
     fn enter(self: &Arc<Self>) -> InFlightGuard {
         self.count.fetch_add(1, Ordering::SeqCst);
+        metrics::gauge!("reward_requests_in_flight").increment(1.0);
         InFlightGuard(self.clone())
     }
 }
@@ -75,6 +76,7 @@ struct InFlightGuard(Arc<InFlight>);
 
 impl Drop for InFlightGuard {
     fn drop(&mut self) {
+        metrics::gauge!("reward_requests_in_flight").decrement(1.0);
         if self.0.count.fetch_sub(1, Ordering::SeqCst) == 1 {
             self.0.idle.notify_waiters();
         }

@@ -306,12 +306,25 @@ async fn deadlines_and_cancellations_are_answered_and_counted() {
     )
     .await;
     assert_eq!(code, Code::DeadlineExceeded);
-    // A caller that gives up is counted as cancelled.
+    // A caller that gives up is counted as cancelled. The first request's decodes may still
+    // be finishing after its answer, so "the server has it" is read from the in-flight gauge:
+    // wait for the first request to leave it, then for the second to enter it.
+    let in_flight = || server.metric("reward_requests_in_flight");
+    let started = Instant::now();
+    while in_flight() != 0.0 {
+        assert!(
+            started.elapsed() < Duration::from_secs(10),
+            "the expired request stayed in flight"
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
     let mut client = server.client().await;
-    let seen = server.metric("reward_preprocess_duration_seconds_count");
     let gone = tokio::spawn(async move { client.embed(slow()).await });
-    // Give up once the server is working on it.
-    while server.metric("reward_preprocess_duration_seconds_count") <= seen {
+    while in_flight() < 1.0 {
+        assert!(
+            started.elapsed() < Duration::from_secs(20),
+            "the second request never arrived"
+        );
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
     gone.abort();

@@ -25,6 +25,7 @@ REQUIRED_PANELS = {
         "reward_queue_time_seconds",
         "reward_inference_duration_seconds",
     ],
+    "Requests in flight": ["reward_requests_in_flight"],
     "Text-cache hit rate": ["reward_text_cache_hits_total", "reward_text_cache_misses_total"],
     "Reward-head and learned-prompt reloads": [
         "reward_head_reloads_total",
