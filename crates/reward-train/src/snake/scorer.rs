@@ -7,26 +7,71 @@
 //! sends every batch of frames in ONE `Similarity` call so the server batches them. The
 //! pixel-loss baseline scores a frame by minus its mean squared pixel error to the closest
 //! reference image, computed here, without a server.
+//!
+//! A server goal is a text (optionally under prompt templates) or a learned prompt the server
+//! holds by name (`reward-server --prompt NAME=PATH`, tuned by `tools/tune_prompt.py`): the
+//! study's three ways to write a goal, single prompt, prompt ensembling and prompt tuning.
 
 use std::path::Path;
 
 use reward_server::client::{Client, ConnectArgs};
-use reward_server::proto::{Image, RawImage, SimilarityRequest, TemplateSet, image::Data};
+use reward_server::proto::{
+    EmbedRequest, Image, InfoRequest, RawImage, SimilarityRequest, TemplateSet, image::Data,
+};
 
 use super::ppo::PpoError;
 use super::render::FRAME_SIZE;
 use crate::rpc::{self, RpcError};
 
+/// What the server scores frames against.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Goal {
+    /// A goal text, under prompt templates.
+    Text {
+        /// The goal text.
+        text: String,
+        /// Prompt templates.
+        templates: TemplateSet,
+    },
+    /// A learned prompt the server serves under this name (`SimilarityRequest.prompt`).
+    Learned(String),
+}
+
+impl Goal {
+    /// The goal text verbatim, no templates.
+    pub fn text(text: &str) -> Self {
+        Self::Text {
+            text: text.into(),
+            templates: TemplateSet::None,
+        }
+    }
+
+    /// The request that scores `images` against this goal.
+    fn request(&self, images: Vec<Image>) -> SimilarityRequest {
+        match self {
+            Self::Text { text, templates } => SimilarityRequest {
+                images,
+                text: text.clone(),
+                templates: *templates as i32,
+                ..Default::default()
+            },
+            Self::Learned(name) => SimilarityRequest {
+                images,
+                prompt: name.clone(),
+                ..Default::default()
+            },
+        }
+    }
+}
+
 /// Where rewards come from.
 pub enum RewardSource {
-    /// The reward server's scaled CLIP similarity to `prompt`.
+    /// The reward server's scaled CLIP similarity to `goal`.
     Clip {
         /// How to reach the server.
         connect: ConnectArgs,
-        /// The goal text.
-        prompt: String,
-        /// Prompt templates.
-        templates: TemplateSet,
+        /// What frames are scored against.
+        goal: Goal,
     },
     /// Minus the mean squared pixel error (0..1 scale) to the closest reference frame.
     Pixel {
@@ -102,12 +147,11 @@ pub struct Scores {
     pub similarities: Vec<f32>,
 }
 
-/// A connection to the server and the prompt it scores against.
+/// A connection to the server and the goal it scores against.
 struct Remote {
     client: Client,
     runtime: tokio::runtime::Runtime,
-    prompt: String,
-    templates: TemplateSet,
+    goal: Goal,
 }
 
 enum Backend {
@@ -125,11 +169,7 @@ impl Scorer {
     /// A scorer for `source`; a server source is connected now.
     pub fn new(source: RewardSource) -> Result<Self, PpoError> {
         let backend = match source {
-            RewardSource::Clip {
-                connect,
-                prompt,
-                templates,
-            } => {
+            RewardSource::Clip { connect, goal } => {
                 let runtime = tokio::runtime::Builder::new_current_thread()
                     .enable_all()
                     .build()
@@ -140,8 +180,7 @@ impl Scorer {
                 Backend::Remote(Box::new(Remote {
                     client,
                     runtime,
-                    prompt,
-                    templates,
+                    goal,
                 }))
             }
             RewardSource::Pixel { references } => Backend::Pixel(references),
@@ -161,24 +200,10 @@ impl Scorer {
     pub fn score(&mut self, frames: Vec<Vec<u8>>) -> Result<Scores, PpoError> {
         match &mut self.backend {
             Backend::Remote(remote) => {
-                let images = frames
-                    .into_iter()
-                    .map(|rgb| Image {
-                        data: Some(Data::Raw(RawImage {
-                            width: FRAME_SIZE,
-                            height: FRAME_SIZE,
-                            rgb,
-                        })),
-                    })
-                    .collect::<Vec<_>>();
+                let images = raw_images(frames);
                 self.stats.calls += 1;
                 self.stats.frames += images.len() as u64;
-                let request = SimilarityRequest {
-                    images,
-                    text: remote.prompt.clone(),
-                    templates: remote.templates as i32,
-                    ..Default::default()
-                };
+                let request = remote.goal.request(images);
                 let response = remote
                     .runtime
                     .block_on(remote.client.similarity(request))
@@ -208,6 +233,77 @@ impl Scorer {
     }
 }
 
+/// 64 x 64 RGB frames as the server's raw images.
+fn raw_images(frames: Vec<Vec<u8>>) -> Vec<Image> {
+    frames
+        .into_iter()
+        .map(|rgb| Image {
+            data: Some(Data::Raw(RawImage {
+                width: FRAME_SIZE,
+                height: FRAME_SIZE,
+                rgb,
+            })),
+        })
+        .collect()
+}
+
+impl Scorer {
+    /// The server's unit-length image embeddings of 64 x 64 RGB frames, in one `Embed` call.
+    pub fn embed(&mut self, frames: Vec<Vec<u8>>) -> Result<Vec<Vec<f32>>, PpoError> {
+        let Backend::Remote(remote) = &mut self.backend else {
+            return Err(PpoError::Env(
+                "embedding frames needs the reward server, not the pixel-loss scorer".into(),
+            ));
+        };
+        let request = EmbedRequest {
+            images: raw_images(frames),
+            texts: vec![],
+        };
+        let response = remote
+            .runtime
+            .block_on(remote.client.embed(request))
+            .map_err(|s| RpcError::status("Embed", s))?
+            .into_inner();
+        Ok(response
+            .images
+            .into_iter()
+            .map(|e| normalized(e.values))
+            .collect())
+    }
+
+    /// The names of the learned prompts the server serves (empty for the pixel scorer).
+    pub fn learned_prompts(&mut self) -> Result<Vec<String>, PpoError> {
+        let Backend::Remote(remote) = &mut self.backend else {
+            return Ok(Vec::new());
+        };
+        let info = remote
+            .runtime
+            .block_on(remote.client.info(InfoRequest {}))
+            .map_err(|s| RpcError::status("Info", s))?
+            .into_inner();
+        Ok(info.prompts.into_iter().map(|p| p.name).collect())
+    }
+}
+
+/// `v` scaled to unit length (as it is when its length is 0).
+fn normalized(mut v: Vec<f32>) -> Vec<f32> {
+    let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+    if norm > 0.0 {
+        v.iter_mut().for_each(|x| *x /= norm);
+    }
+    v
+}
+
+/// Cosine distance `1 - cos(a, b)` of two unit-length vectors.
+pub fn cosine_distance(a: &[f32], b: &[f32]) -> f32 {
+    1.0 - a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>()
+}
+
+/// Mean squared pixel error (0..1 scale) between two RGB frames: minus [`pixel_reward`].
+pub fn pixel_distance(frame: &[u8], reference: &[u8]) -> f32 {
+    -pixel_reward(frame, reference)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -221,6 +317,33 @@ mod tests {
         let grey = vec![127u8; 12];
         let r = pixel_reward(&grey, &black);
         assert!((r + (127.0f32 / 255.0).powi(2)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn goals_fill_the_request_field_the_server_reads() {
+        let text = Goal::Text {
+            text: "a red W".into(),
+            templates: TemplateSet::Imagenet80,
+        }
+        .request(vec![]);
+        assert_eq!(text.text, "a red W");
+        assert_eq!(text.templates, TemplateSet::Imagenet80 as i32);
+        assert!(text.prompt.is_empty());
+        let learned = Goal::Learned("a_red_W".into()).request(vec![]);
+        assert_eq!(learned.prompt, "a_red_W");
+        assert!(learned.text.is_empty() && learned.texts.is_empty());
+    }
+
+    #[test]
+    fn distances_are_zero_for_a_match() {
+        let e = normalized(vec![3.0, 4.0]);
+        assert_eq!(e, vec![0.6, 0.8]);
+        assert!(cosine_distance(&e, &e).abs() < 1e-6);
+        assert!((cosine_distance(&[1.0, 0.0], &[0.0, 1.0]) - 1.0).abs() < 1e-6);
+        assert!((cosine_distance(&[1.0, 0.0], &[-1.0, 0.0]) - 2.0).abs() < 1e-6);
+        let white = vec![255u8; 12];
+        assert_eq!(pixel_distance(&white, &white), 0.0);
+        assert!((pixel_distance(&white, &[0u8; 12]) - 1.0).abs() < 1e-6);
     }
 
     #[test]

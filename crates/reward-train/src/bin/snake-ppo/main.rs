@@ -1,4 +1,5 @@
 //! `snake-ppo`: train the CLIP Snake with PPO on rewards from `reward-server`, and evaluate it.
+mod density;
 mod run;
 mod table;
 
@@ -31,10 +32,12 @@ enum Command {
     Dataset(DatasetArgs),
     /// Train and evaluate the study's Table 1: five prompts; single prompt, ensembling, pixel loss, octopus.
     Table(TableArgs),
+    /// The study's reward-density sweep: train one goal at several n_eval, plot and tabulate.
+    Density(DensityArgs),
 }
 
 /// Prompt templates, as the server's `TemplateSet`.
-#[derive(Debug, Clone, Copy, ValueEnum)]
+#[derive(Debug, Clone, Copy, ValueEnum, PartialEq)]
 pub enum Templates {
     /// The prompt verbatim.
     None,
@@ -77,6 +80,11 @@ pub struct TrainArgs {
     /// Prompt templates.
     #[arg(long, value_enum, default_value = "none")]
     templates: Templates,
+    /// Score against the learned prompt the server serves under this name (`reward-server
+    /// --prompt NAME=PATH`) instead of the text of --prompt, which still names the goal (the
+    /// colour check, the plots).
+    #[arg(long, value_name = "NAME", conflicts_with = "templates")]
+    learned_prompt: Option<String>,
     /// Score the frame every this many steps (1, 5, 10, 20, 30).
     #[arg(long, default_value_t = 5)]
     n_eval: usize,
@@ -161,6 +169,9 @@ pub struct EvalArgs {
     /// Prompt templates.
     #[arg(long, value_enum, default_value = "none")]
     templates: Templates,
+    /// Score against the server's learned prompt of this name instead of the text of --prompt.
+    #[arg(long, value_name = "NAME", conflicts_with = "templates")]
+    learned_prompt: Option<String>,
     /// Seeds of the roll-outs.
     #[arg(long, value_delimiter = ',', default_value = "101,102,103")]
     seeds: Vec<u64>,
@@ -219,6 +230,50 @@ pub struct TableArgs {
     /// training them again; they are still evaluated.
     #[arg(long)]
     resume: bool,
+    /// Add the prompt-tuning row: train on the server's learned prompt of each goal, served
+    /// under the goal's folder name (`--prompt a_green_L=models/snake-clip/prompts/a_green_L.safetensors`).
+    #[arg(long)]
+    learned_prompts: bool,
+    /// Training runs at once (each waits on the server part of the time, so 2 keep 2 cores
+    /// busier than 1; results do not depend on it).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
+    jobs: u64,
+    /// Add Table 2: the final frames' distances to K references per goal,
+    /// DIR/<prompt with spaces as _>/*.png (the shipped `assets/prompt_references`).
+    #[arg(long, value_name = "DIR")]
+    distance_references: Option<PathBuf>,
+}
+
+/// Settings of the reward-density sweep.
+#[derive(Args, Debug, Clone)]
+pub struct DensityArgs {
+    #[command(flatten)]
+    connect: ConnectArgs,
+    /// The goal.
+    #[arg(long, default_value = "a rainbow")]
+    prompt: String,
+    /// The reward densities: a reward every this many steps.
+    #[arg(long, value_delimiter = ',', default_value = "1,5,10,20,30")]
+    n_evals: Vec<usize>,
+    /// Training seeds.
+    #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
+    seeds: Vec<u64>,
+    /// Training steps per run.
+    #[arg(long, default_value_t = 50_000)]
+    steps: usize,
+    /// Deterministic evaluation roll-outs per trained policy (seeds 100 + seed, 1100 + seed, ...).
+    #[arg(long, default_value_t = 10)]
+    eval_rollouts: u64,
+    /// Output directory: n_eval<N>/seed<S>/ per run; learning_curves.png, final_reward.png,
+    /// density.md and density.json at the top.
+    #[arg(long, default_value = "runs/density")]
+    out: PathBuf,
+    /// Reuse runs that already finished under --out instead of training them again.
+    #[arg(long)]
+    resume: bool,
+    /// Training runs at once (results do not depend on it).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
+    jobs: u64,
 }
 
 fn main() -> ExitCode {
@@ -237,6 +292,7 @@ fn main() -> ExitCode {
         Some(Command::Train(args)) => run::train(&args).map(|_| ()),
         Some(Command::Eval(args)) => run::eval(&args),
         Some(Command::Table(args)) => table::table(&args),
+        Some(Command::Density(args)) => density::density(&args),
         Some(Command::Dataset(args)) => run::dataset(&args),
     };
     match result {

@@ -8,19 +8,18 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use reward_server::client::ConnectArgs;
-use reward_server::proto::TemplateSet;
 use reward_train::snake::clip_env::ClipVecEnv;
 use reward_train::snake::dataset::{body_colors, prompt_color, share_mostly};
 use reward_train::snake::env::{ACTION_DIM, EPISODE_STEPS, OBS_DIM, SnakeEnv, split_action};
 use reward_train::snake::plot::{Curve, frame_grid, plot_curves};
 use reward_train::snake::ppo::{Agent, HIDDEN, PpoConfig, UpdateStats, train as ppo_train};
 use reward_train::snake::render::{FRAME_SIZE, save_png};
-use reward_train::snake::scorer::{CallStats, RewardSource, Scorer, load_references};
+use reward_train::snake::scorer::{CallStats, Goal, RewardSource, Scorer, load_references};
 use reward_train::snake::vocab::Color;
 use reward_train::snake::world::{PARTS, Part, Robot};
 use serde::{Deserialize, Serialize};
 
-use crate::{ColorCheck as ColorCheckArg, DatasetArgs, EvalArgs, RewardKind, TrainArgs};
+use crate::{ColorCheck as ColorCheckArg, DatasetArgs, EvalArgs, RewardKind, Templates, TrainArgs};
 
 /// What a training run wrote into `summary.json`.
 #[derive(Debug, Serialize, Deserialize)]
@@ -28,6 +27,9 @@ pub struct Summary {
     prompt: String,
     robot: Robot,
     templates: String,
+    /// The server's learned prompt the rewards came from, if any.
+    #[serde(default)]
+    learned_prompt: Option<String>,
     reward: String,
     n_eval: usize,
     seed: u64,
@@ -44,6 +46,18 @@ pub struct Summary {
     /// The colour check of the trained policy, when the prompt names one colour.
     #[serde(default)]
     color_check: Option<ColorCheck>,
+}
+
+impl Summary {
+    /// `Similarity` calls the run made.
+    pub fn server_calls(&self) -> u64 {
+        self.server_calls
+    }
+
+    /// Wall-clock seconds of the run.
+    pub fn seconds(&self) -> f64 {
+        self.seconds
+    }
 }
 
 /// Roll-outs of the colour check (seeds `CHECK_SEED_BASE + 1 ..= CHECK_SEED_BASE + n`).
@@ -141,12 +155,22 @@ pub fn mean(v: &[f32]) -> f32 {
     }
 }
 
+/// The goal of `--prompt`, `--templates` and `--learned-prompt`.
+pub fn goal(prompt: &str, templates: Templates, learned: Option<&str>) -> Goal {
+    match learned {
+        Some(name) => Goal::Learned(name.into()),
+        None => Goal::Text {
+            text: prompt.into(),
+            templates: templates.into(),
+        },
+    }
+}
+
 fn source(args: &TrainArgs) -> anyhow::Result<RewardSource> {
     Ok(match args.reward {
         RewardKind::Clip => RewardSource::Clip {
             connect: args.connect.clone(),
-            prompt: args.prompt.clone(),
-            templates: args.templates.into(),
+            goal: goal(&args.prompt, args.templates, args.learned_prompt.as_deref()),
         },
         RewardKind::Pixel => {
             let dir = args
@@ -212,6 +236,13 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
         Ok(())
     })?;
 
+    // Every episode's end step and return, one JSON object a line (what the curves are drawn from).
+    reward_server::atomic::write_with(&args.out.join("episodes.jsonl"), |w| {
+        for e in &episodes {
+            writeln!(w, "{}", serde_json::to_string(e)?)?;
+        }
+        Ok(())
+    })?;
     agent.save(&args.out.join("policy.safetensors"))?;
     let points: Vec<(f64, f64)> = episodes
         .iter()
@@ -220,10 +251,16 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
     plot_curves(
         &args.out.join("learning_curve.png"),
         &match args.reward {
-            RewardKind::Clip => format!(
-                "CLIP reward: \"{}\" ({:?}, n_eval {})",
-                args.prompt, args.robot, args.n_eval
-            ),
+            RewardKind::Clip => match &args.learned_prompt {
+                None => format!(
+                    "CLIP reward: \"{}\" ({:?}, n_eval {})",
+                    args.prompt, args.robot, args.n_eval
+                ),
+                Some(name) => format!(
+                    "CLIP reward: learned prompt {name} for \"{}\" ({:?}, n_eval {})",
+                    args.prompt, args.robot, args.n_eval
+                ),
+            },
             RewardKind::Pixel => format!(
                 "pixel-loss reward ({:?}, n_eval {})",
                 args.robot, args.n_eval
@@ -272,6 +309,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
         prompt: args.prompt.clone(),
         robot: args.robot,
         templates: format!("{:?}", args.templates).to_lowercase(),
+        learned_prompt: args.learned_prompt.clone(),
         reward: format!("{:?}", args.reward).to_lowercase(),
         n_eval: args.n_eval,
         seed: args.seed,
@@ -318,6 +356,53 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
     Ok(summary)
 }
 
+/// Trains `runs` on `jobs` threads at once (each run with its own server connection), or reuses
+/// those that `reuse` accepts; stops starting new runs after the first failure and returns it.
+///
+/// A run waits on the server for part of every step, so two runs at once keep two cores busier
+/// than one; a run's result does not depend on what runs beside it (its seed fixes it).
+pub fn train_all(
+    runs: Vec<(String, TrainArgs)>,
+    jobs: usize,
+    reuse: impl Fn(&TrainArgs) -> bool + Sync,
+) -> anyhow::Result<()> {
+    let total = runs.len();
+    let queue = std::sync::Mutex::new(runs.into_iter().enumerate());
+    let failed = std::sync::Mutex::new(None);
+    std::thread::scope(|scope| {
+        for _ in 0..jobs.clamp(1, total.max(1)) {
+            scope.spawn(|| {
+                loop {
+                    if failed.lock().expect("not poisoned").is_some() {
+                        return;
+                    }
+                    let Some((k, (name, run))) = queue.lock().expect("not poisoned").next() else {
+                        return;
+                    };
+                    if reuse(&run) {
+                        eprintln!("[{}/{total}] reusing {name} ({})", k + 1, run.out.display());
+                        continue;
+                    }
+                    eprintln!("[{}/{total}] training {name} ...", k + 1);
+                    if let Err(e) = train(&run).with_context(|| format!("training {name}")) {
+                        failed.lock().expect("not poisoned").get_or_insert(e);
+                    }
+                }
+            });
+        }
+    });
+    match failed.into_inner().expect("not poisoned") {
+        Some(e) => Err(e),
+        None => Ok(()),
+    }
+}
+
+/// Whether `run` finished before: its policy and a readable summary are under its `--out`.
+pub fn finished(run: &TrainArgs) -> bool {
+    let policy = run.out.join("policy.safetensors");
+    policy.exists() && summary_of(&policy).is_some()
+}
+
 /// Mean scaled CLIP reward of every frame of deterministic 30-step roll-outs, one per seed, and
 /// the final frame of each roll-out.
 pub fn rollouts_scored(
@@ -345,16 +430,11 @@ pub fn load_agent(path: &Path) -> anyhow::Result<Agent> {
     Ok(agent)
 }
 
-/// A server scorer of `prompt` under `templates`.
-pub fn scorer(
-    connect: &ConnectArgs,
-    prompt: &str,
-    templates: TemplateSet,
-) -> anyhow::Result<Scorer> {
+/// A server scorer of `goal`.
+pub fn scorer(connect: &ConnectArgs, goal: Goal) -> anyhow::Result<Scorer> {
     Ok(Scorer::new(RewardSource::Clip {
         connect: connect.clone(),
-        prompt: prompt.into(),
-        templates,
+        goal,
     })?)
 }
 
@@ -369,7 +449,10 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     if seeds.is_empty() {
         bail!("no roll-outs: --seeds is empty or --rollouts is 0");
     }
-    let mut scorer = scorer(&args.connect, &args.prompt, args.templates.into())?;
+    let mut scorer = scorer(
+        &args.connect,
+        goal(&args.prompt, args.templates, args.learned_prompt.as_deref()),
+    )?;
     let (rewards, finals) = rollouts_scored(&agent, args.robot, n_eval, &mut scorer, &seeds)?;
     let (m, sd) = mean_sd(&rewards);
     println!(

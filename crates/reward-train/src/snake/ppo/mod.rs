@@ -144,7 +144,7 @@ pub struct UpdateStats {
 }
 
 /// One finished episode.
-#[derive(Debug, Clone, Copy, serde::Serialize)]
+#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
 pub struct Episode {
     /// Environment steps when it ended.
     pub global_step: usize,
