@@ -262,6 +262,9 @@ pub fn apply(
                 Err(failed) => {
                     let (recovered, message) = *failed;
                     builder = recovered;
+                    // ONNX Runtime's messages may span lines (and end in a newline); the
+                    // start-up error is one line.
+                    let message = message.split_whitespace().collect::<Vec<_>>().join(" ");
                     format!(
                         "{} is in the library but could not start on this machine ({message}); check the driver and that the device exists",
                         provider.ort_name()

@@ -14,7 +14,7 @@ use crate::decode_pool::DecodePool;
 use crate::device::Provider;
 use crate::error::{ServiceError, StartupError};
 use crate::head_registry::{Heads, LoadedHead};
-use crate::model_dir::ModelDir;
+use crate::model_dir::{ModelDir, Precision};
 use crate::preprocess::{ImageData, Preprocessor};
 use crate::prompts::Prompts;
 use crate::similarity::{GoalBaseline, dot, ensemble, scaled_reward};
@@ -32,8 +32,8 @@ use crate::validate::{Goal, Limits, Scale, ValidEmbed, ValidSimilarity, ValidTra
 pub struct EngineConfig {
     /// The model directory (Hugging Face ONNX layout).
     pub model_dir: PathBuf,
-    /// Use the `_quantized` graphs.
-    pub quantized: bool,
+    /// Which twin of the graphs to serve: fp32, `_fp16` or `_quantized` (int8).
+    pub precision: Precision,
     /// The ONNX Runtime library, if not found automatically.
     pub ort_lib: Option<PathBuf>,
     /// How each tower's ONNX session runs (threads, spinning).
@@ -75,7 +75,7 @@ impl EngineConfig {
     pub fn new(model_dir: impl Into<PathBuf>) -> Self {
         Self {
             model_dir: model_dir.into(),
-            quantized: false,
+            precision: Precision::Fp32,
             ort_lib: None,
             session: SessionOptions::cpu(
                 std::thread::available_parallelism().map_or(1, |n| n.get()),
@@ -160,7 +160,7 @@ pub struct Engine {
 impl Engine {
     /// Loads the model directory, starts both towers and checks that they run.
     pub fn load(config: &EngineConfig) -> Result<Self, StartupError> {
-        let model = ModelDir::open(&config.model_dir, config.quantized)?;
+        let model = ModelDir::open(&config.model_dir, config.precision)?;
         let env = crate::runtime::environment(config.ort_lib.as_deref())?;
         let tokenizer = Arc::new(ClipTokenizer::from_file(
             &model.tokenizer,
@@ -232,7 +232,7 @@ impl Engine {
         if provider != Provider::Cpu {
             warm_up(&mut vision, config.vision.max_batch, &model.vision_onnx)?;
         }
-        tracing::info!(device = %provider, "execution provider");
+        tracing::info!(device = %provider, precision = %model.precision, "execution provider");
         if model.random_weights {
             tracing::warn!(
                 model = %model.root.display(),
@@ -651,7 +651,7 @@ mod tests {
         let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/tiny-clip");
         let mut config = EngineConfig::new(&root);
         config.text.queue_size = text_queue;
-        let model = ModelDir::open(&root, false).unwrap();
+        let model = ModelDir::open(&root, Precision::Fp32).unwrap();
         let fingerprint = model.fingerprint().unwrap();
         let head = root.join("heads/synth/head.safetensors");
         let heads = Heads::load(&[("synth".into(), head)], &fingerprint, DIM).unwrap();

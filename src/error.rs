@@ -39,6 +39,17 @@ pub enum StartupError {
         /// The file that was looked for.
         path: PathBuf,
     },
+    /// A graph of the precision asked for (`--precision fp16` or `int8`) is absent: the model
+    /// directory has only some of the twins.
+    #[error("model file {} is missing: --precision {precision} serves it; make it with `{command}`", path.display())]
+    MissingVariant {
+        /// The graph that was looked for.
+        path: PathBuf,
+        /// The precision asked for (`fp16`, `int8`).
+        precision: &'static str,
+        /// The command that writes it.
+        command: String,
+    },
     /// A model file exists but cannot be used.
     #[error("model file {} is malformed: {reason}", path.display())]
     Malformed {

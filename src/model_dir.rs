@@ -1,18 +1,105 @@
 //! The model directory: the Hugging Face ONNX layout of a CLIP checkpoint.
 //!
 //! `--model DIR` accepts what many published CLIP exports look like: `onnx/vision_model.onnx`,
-//! `onnx/text_model.onnx` (optionally `_quantized` twins), `tokenizer.json`,
+//! `onnx/text_model.onnx` (optionally `_fp16` and `_quantized` twins, chosen by [`Precision`]),
+//! `tokenizer.json`,
 //! `preprocessor_config.json` (old form `"size": 224` or new form `{"shortest_edge": 224}`) and
 //! `config.json`. Every missing or malformed file is a start-up error that names it.
 
+use std::fmt;
 use std::io::Read;
 use std::path::{Path, PathBuf};
+use std::str::FromStr;
 
 use serde_json::Value;
 use sha2::{Digest, Sha256};
 
 use crate::error::StartupError;
 use crate::preprocess::ImageConfig;
+
+/// Which twin of the two ONNX graphs is served (`--precision`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum Precision {
+    /// `onnx/vision_model.onnx` and `onnx/text_model.onnx`: the exported float32 graphs.
+    #[default]
+    Fp32,
+    /// `onnx/*_fp16.onnx`: float16 weights and arithmetic, float32 inputs and outputs
+    /// (`tools/export_clip.py --fp16`).
+    Fp16,
+    /// `onnx/*_quantized.onnx`: int8 dynamic quantisation of the weights
+    /// (`tools/export_clip.py --quantize`).
+    Int8,
+}
+
+impl Precision {
+    /// Every precision, in the order the command line lists them.
+    pub const ALL: [Precision; 3] = [Precision::Fp32, Precision::Fp16, Precision::Int8];
+
+    /// What the graphs' file names end with before `.onnx`.
+    pub fn suffix(self) -> &'static str {
+        match self {
+            Precision::Fp32 => "",
+            Precision::Fp16 => "_fp16",
+            Precision::Int8 => "_quantized",
+        }
+    }
+
+    /// The name used on the command line, in `Info` and in logs.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::Fp32 => "fp32",
+            Precision::Fp16 => "fp16",
+            Precision::Int8 => "int8",
+        }
+    }
+
+    /// The precision of `--precision` and its alias `--quantized` (int8) together: `--quantized`
+    /// with a `--precision` other than int8 is refused, naming both flags.
+    pub fn from_flags(precision: Option<Precision>, quantized: bool) -> Result<Precision, String> {
+        match (precision, quantized) {
+            (Some(p), true) if p != Precision::Int8 => Err(format!(
+                "--quantized (REWARD_QUANTIZED) means --precision int8 and cannot be used with \
+                 --precision {p} (REWARD_PRECISION): pass only one of them"
+            )),
+            (_, true) => Ok(Precision::Int8),
+            (p, false) => Ok(p.unwrap_or_default()),
+        }
+    }
+
+    /// The command that adds this precision's graphs to the model directory `root`.
+    pub fn make_command(self, root: &Path) -> String {
+        let root = root.display();
+        match self {
+            Precision::Fp32 => {
+                format!("tools/.venv/bin/python tools/export_clip.py CHECKPOINT {root}")
+            }
+            Precision::Fp16 => {
+                format!("tools/.venv/bin/python tools/export_clip.py --fp16-only {root}")
+            }
+            Precision::Int8 => {
+                format!("tools/.venv/bin/python tools/export_clip.py CHECKPOINT {root} --quantize")
+            }
+        }
+    }
+}
+
+impl fmt::Display for Precision {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Precision {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        let s = s.trim().to_ascii_lowercase();
+        Self::ALL
+            .into_iter()
+            .find(|p| p.name() == s)
+            .ok_or_else(|| format!("unknown precision {s:?}: use fp32, fp16 or int8"))
+    }
+}
 
 /// The files of one model directory.
 #[derive(Debug, Clone)]
@@ -31,8 +118,8 @@ pub struct ModelDir {
     pub projection_dim: usize,
     /// Longest token sequence from `config.json` (`text_config.max_position_embeddings`).
     pub context_length: usize,
-    /// Whether the `_quantized` graphs are in use.
-    pub quantized: bool,
+    /// Which twin of the graphs is in use.
+    pub precision: Precision,
     /// Whether `config.json` says the weights are random (`"random_weights": true`, as the test
     /// model tiny-clip does): its rewards mean nothing.
     pub random_weights: bool,
@@ -40,15 +127,29 @@ pub struct ModelDir {
 
 impl ModelDir {
     /// Checks that every file of the layout exists and parses the JSON configs.
-    pub fn open(root: &Path, quantized: bool) -> Result<Self, StartupError> {
+    ///
+    /// The graphs are those of `precision`; a missing fp16 or int8 twin is an error that names
+    /// the file and the command that makes it.
+    pub fn open(root: &Path, precision: Precision) -> Result<Self, StartupError> {
         if !root.is_dir() {
             return Err(StartupError::MissingModelDir {
                 path: root.to_path_buf(),
             });
         }
-        let suffix = if quantized { "_quantized" } else { "" };
-        let vision_onnx = required(root.join(format!("onnx/vision_model{suffix}.onnx")))?;
-        let text_onnx = required(root.join(format!("onnx/text_model{suffix}.onnx")))?;
+        let graph = |tower: &str| {
+            let path = root.join(format!("onnx/{tower}_model{}.onnx", precision.suffix()));
+            match precision {
+                Precision::Fp32 => required(path),
+                _ if path.is_file() => Ok(path),
+                _ => Err(StartupError::MissingVariant {
+                    path,
+                    precision: precision.name(),
+                    command: precision.make_command(root),
+                }),
+            }
+        };
+        let vision_onnx = graph("vision")?;
+        let text_onnx = graph("text")?;
         let tokenizer = required(root.join("tokenizer.json"))?;
         let preprocessor = required(root.join("preprocessor_config.json"))?;
         let config = required(root.join("config.json"))?;
@@ -73,16 +174,34 @@ impl ModelDir {
             image,
             projection_dim,
             context_length,
-            quantized,
+            precision,
             random_weights,
         })
     }
 
-    /// SHA-256 (hex) over the ONNX graphs in use and the tokenizer: what a trained head records
-    /// to prove it was trained on this very model.
+    /// Whether the int8 (`_quantized`) graphs are in use.
+    pub fn quantized(&self) -> bool {
+        self.precision == Precision::Int8
+    }
+
+    /// SHA-256 (hex) over the model's fp32 ONNX graphs and the tokenizer: what a trained head
+    /// or learned prompt records to prove it was made on this very model.
+    ///
+    /// The fp16 and int8 twins are the same model at another precision (`tools/export_clip.py`
+    /// checks them against fp32 before writing them), so the fingerprint is the fp32 graphs'
+    /// whichever twin is served, and a head trained on the model works at every precision. Only
+    /// a directory that ships no fp32 graphs is fingerprinted by the twins in use.
     pub fn fingerprint(&self) -> Result<String, StartupError> {
+        let fp32 = |tower: &str| {
+            let path = self.root.join(format!("onnx/{tower}_model.onnx"));
+            path.is_file().then_some(path)
+        };
+        let (vision, text) = match (fp32("vision"), fp32("text")) {
+            (Some(vision), Some(text)) => (vision, text),
+            _ => (self.vision_onnx.clone(), self.text_onnx.clone()),
+        };
         let mut hasher = Sha256::new();
-        for path in [&self.vision_onnx, &self.text_onnx, &self.tokenizer] {
+        for path in [&vision, &text, &self.tokenizer] {
             let mut file =
                 std::fs::File::open(path).map_err(|e| StartupError::malformed(path, e))?;
             let mut buf = vec![0u8; 1 << 20];
@@ -305,15 +424,94 @@ mod tests {
     #[test]
     fn missing_files_are_named() {
         let dir = tempfile::tempdir().unwrap();
-        let err = ModelDir::open(dir.path(), false).unwrap_err().to_string();
+        let err = ModelDir::open(dir.path(), Precision::Fp32)
+            .unwrap_err()
+            .to_string();
         assert!(
             err.contains("onnx/vision_model.onnx") && err.contains("missing"),
             "{err}"
         );
-        let err = ModelDir::open(&dir.path().join("nope"), false)
+        let err = ModelDir::open(&dir.path().join("nope"), Precision::Fp32)
             .unwrap_err()
             .to_string();
         assert!(err.contains("nope"), "{err}");
+    }
+
+    #[test]
+    fn precisions_parse_and_name_their_files() {
+        for p in Precision::ALL {
+            assert_eq!(p.name().parse::<Precision>().unwrap(), p);
+            assert_eq!(p.to_string(), p.name());
+        }
+        assert_eq!(" FP16 ".parse::<Precision>().unwrap(), Precision::Fp16);
+        let err = "bf16".parse::<Precision>().unwrap_err();
+        assert!(err.contains("fp32, fp16 or int8"), "{err}");
+        assert_eq!(Precision::default(), Precision::Fp32);
+        assert_eq!(Precision::from_flags(None, false), Ok(Precision::Fp32));
+        assert_eq!(Precision::from_flags(None, true), Ok(Precision::Int8));
+        assert_eq!(
+            Precision::from_flags(Some(Precision::Int8), true),
+            Ok(Precision::Int8)
+        );
+        assert_eq!(
+            Precision::from_flags(Some(Precision::Fp16), false),
+            Ok(Precision::Fp16)
+        );
+        let err = Precision::from_flags(Some(Precision::Fp16), true).unwrap_err();
+        assert!(
+            err.contains("--quantized") && err.contains("--precision fp16"),
+            "{err}"
+        );
+        assert_eq!(
+            [Precision::Fp32, Precision::Fp16, Precision::Int8].map(Precision::suffix),
+            ["", "_fp16", "_quantized"]
+        );
+    }
+
+    #[test]
+    fn a_missing_twin_names_the_file_and_the_command_that_makes_it() {
+        let tiny = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/tiny-clip");
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir(dir.path().join("onnx")).unwrap();
+        for f in [
+            "config.json",
+            "preprocessor_config.json",
+            "tokenizer.json",
+            "onnx/vision_model.onnx",
+            "onnx/text_model.onnx",
+        ] {
+            std::fs::copy(tiny.join(f), dir.path().join(f)).unwrap();
+        }
+        let model = ModelDir::open(dir.path(), Precision::Fp32).unwrap();
+        assert_eq!(model.precision, Precision::Fp32);
+        assert!(!model.quantized());
+        for (precision, file, command) in [
+            (
+                Precision::Fp16,
+                "onnx/vision_model_fp16.onnx",
+                "--fp16-only",
+            ),
+            (
+                Precision::Int8,
+                "onnx/vision_model_quantized.onnx",
+                "--quantize",
+            ),
+        ] {
+            let err = ModelDir::open(dir.path(), precision)
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(file) && err.contains("is missing"), "{err}");
+            assert!(
+                err.contains(&format!("--precision {precision}"))
+                    && err.contains("tools/export_clip.py")
+                    && err.contains(command),
+                "{err}"
+            );
+        }
+        let fp16 = ModelDir::open(&tiny, Precision::Fp16).unwrap();
+        assert!(fp16.vision_onnx.ends_with("onnx/vision_model_fp16.onnx"));
+        assert!(fp16.text_onnx.ends_with("onnx/text_model_fp16.onnx"));
+        assert!(ModelDir::open(&tiny, Precision::Int8).unwrap().quantized());
     }
 
     #[test]

@@ -81,7 +81,7 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         model = %info.model.root.display(),
         dim = info.embedding_dim,
         image_size = info.model.image.crop_size,
-        quantized = info.model.quantized,
+        precision = %info.model.precision,
         "model loaded"
     );
 

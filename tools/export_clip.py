@@ -6,6 +6,7 @@ The layout written here is what the server's `--model DIR` accepts (see the desi
     OUT/onnx/vision_model.onnx     pixel_values f32 [N,3,S,S]                        -> image_embeds f32 [N,D]
     OUT/onnx/text_model.onnx       input_ids i64 [N,L], attention_mask i64 [N,L]     -> text_embeds f32 [N,D]
     OUT/onnx/*_quantized.onnx      (with --quantize) the same graphs, int8 dynamic quantisation of the weights
+    OUT/onnx/*_fp16.onnx           (with --fp16) the same graphs in float16, inputs and outputs still f32/i64
     OUT/tokenizer.json             Hugging Face `tokenizers` serialisation of the CLIP BPE tokenizer
     OUT/preprocessor_config.json   CLIPImageProcessor settings (size, crop, mean, std, resample)
     OUT/config.json                the CLIPConfig (projection_dim, text max_position_embeddings, ...)
@@ -20,10 +21,16 @@ padding, attention_mask 0) does not change the row's embedding. The export check
 
 Every export is checked before this script reports success: onnxruntime against torch on a batch of 3 images
 and 3 token rows of different lengths (max abs diff < 1e-4), batch-vs-single consistency, and padding
-invariance (< 1e-5). A failed check raises, and the CLI exits non-zero.
+invariance (< 1e-5). The int8 twins must keep a cosine of 0.5 to the float graphs, the fp16 twins 0.999 on every
+row (`check_fp16`). A failed check raises, and the CLI exits non-zero.
 
 Usage:
-    python tools/export_clip.py SRC OUT [--quantize] [--exporter dynamo|legacy] [--opset 18]
+    python tools/export_clip.py SRC OUT [--quantize] [--fp16] [--exporter dynamo|legacy] [--opset 18]
+    python tools/export_clip.py --fp16-only MODEL_DIR    # add the fp16 twins to an existing model directory
+
+`--fp16-only` needs no torch and no transformers (only onnx, onnxconverter-common, onnxruntime and numpy): it
+converts MODEL_DIR's fp32 graphs and checks the twins against them. torch and transformers are imported only
+by the functions that need them.
 
 SRC is a local directory written by `save_pretrained` or a hub id (only useful where the hub is reachable).
 Importable: `load(src)` returns (model, tokenizer, image_processor) and `export(...)` writes the directory.
@@ -49,10 +56,19 @@ VISION_FILE = "vision_model.onnx"
 TEXT_FILE = "text_model.onnx"
 VISION_QUANTIZED_FILE = "vision_model_quantized.onnx"
 TEXT_QUANTIZED_FILE = "text_model_quantized.onnx"
+VISION_FP16_FILE = "vision_model_fp16.onnx"
+TEXT_FP16_FILE = "text_model_fp16.onnx"
 
 # Tolerances of the export check.
 TORCH_ATOL = 1e-4  # onnxruntime vs torch, and a row of a batch vs the same input alone
 PADDING_ATOL = 1e-5  # a text row padded after its end token vs the same row unpadded
+FP16_MIN_COSINE = 0.999  # every fp16 row against the fp32 graph's row (image and text)
+
+# Operators left in float32 by the fp16 conversion, on top of onnxconverter-common's own block list (which
+# covers operators without float16 kernels). None needed so far: CLIP's LayerNorm, Softmax and the attention mask
+# (-3.4e38, which becomes -1e4) convert with a cosine above 0.99999 on tiny-clip and snake-clip; the pooling is an
+# ArgMax over int64 ids and is untouched.
+FP16_KEEP_FLOAT32_OPS: list[str] = []
 
 
 class ExportCheckError(RuntimeError):
@@ -262,12 +278,60 @@ def quantize(src: Path, dst: Path):
     _require_self_contained(dst)
 
 
+def to_fp16(src: Path, dst: Path) -> int:
+    """Write the float16 twin of the fp32 graph `src` to `dst`; returns how many constants were clamped.
+
+    onnxconverter-common's `convert_float_to_float16` with `keep_io_types=True`: weights and arithmetic become
+    float16 and Cast nodes at the edges keep the inputs and outputs float32 (int64 stays int64), so the server
+    feeds and reads the twin exactly as it does the fp32 graph. Constants beyond float16's range are clamped
+    (the attention mask's -3.4e38 becomes -1e4, magnitudes below 1e-7 become 1e-7); the count is returned.
+    """
+    import onnx
+    from onnxconverter_common import float16
+
+    model = onnx.load(str(src))
+    block = list(float16.DEFAULT_OP_BLOCK_LIST) + FP16_KEEP_FLOAT32_OPS
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        converted = float16.convert_float_to_float16(model, keep_io_types=True, op_block_list=block)
+    clamped = sum(1 for w in caught if "will be truncated" in str(w.message))
+    onnx.save(converted, str(dst))
+    _require_self_contained(dst)
+    return clamped
+
+
+def add_fp16(out_dir, seed: int = 0) -> dict:
+    """Write `onnx/*_fp16.onnx` next to the fp32 graphs of the model directory `out_dir` and check them.
+
+    Needs only onnx, onnxconverter-common, onnxruntime and numpy (no torch): this is `--fp16-only`, and what
+    `export(..., fp16=True)` runs after its own checks. Raises ExportCheckError when a twin is off.
+    """
+    out_dir = Path(out_dir)
+    onnx_dir = out_dir / "onnx"
+    for float_file, fp16_file in ((VISION_FILE, VISION_FP16_FILE), (TEXT_FILE, TEXT_FP16_FILE)):
+        if not (onnx_dir / float_file).is_file():
+            raise ExportCheckError(f"{out_dir}: onnx/{float_file} is missing (not a model directory?)")
+        print(f"export_clip: converting onnx/{float_file} to float16")
+        clamped = to_fp16(onnx_dir / float_file, onnx_dir / fp16_file)
+        size = (onnx_dir / fp16_file).stat().st_size / (onnx_dir / float_file).stat().st_size
+        print(f"export_clip: wrote onnx/{fp16_file} ({size:.0%} of the fp32 size; {clamped} constants clamped "
+              "to float16's range)")
+        _require_no_local_paths(onnx_dir / fp16_file)
+    try:
+        return check_fp16(out_dir, seed=seed)
+    except ExportCheckError:
+        for fp16_file in (VISION_FP16_FILE, TEXT_FP16_FILE):  # a twin that fails its check is not left behind
+            (onnx_dir / fp16_file).unlink(missing_ok=True)
+        raise
+
+
 def export(model, tokenizer, image_processor, out_dir, quantize_weights: bool = False, exporter: str = "dynamo",
-           opset: int = 18, seed: int = 0) -> dict:
+           opset: int = 18, seed: int = 0, fp16: bool = False) -> dict:
     """Write the model directory `out_dir` (see the module docs) and check it. Returns the check's figures.
 
     `model` is a CLIPModel, `tokenizer` a CLIPTokenizerFast (its tokenizer.json is written), `image_processor` a
-    CLIPImageProcessor. Raises ExportCheckError when the graphs do not reproduce torch.
+    CLIPImageProcessor. `quantize_weights` adds the int8 twins, `fp16` the float16 ones (`add_fp16`). Raises
+    ExportCheckError when the graphs do not reproduce torch.
     """
     import torch
 
@@ -306,6 +370,8 @@ def export(model, tokenizer, image_processor, out_dir, quantize_weights: bool = 
         quantize(onnx_dir / VISION_FILE, onnx_dir / VISION_QUANTIZED_FILE)
         quantize(onnx_dir / TEXT_FILE, onnx_dir / TEXT_QUANTIZED_FILE)
         report.update(check_quantized(out_dir, seed=seed))
+    if fp16:
+        report.update(add_fp16(out_dir, seed=seed))
     for name in sorted(os.listdir(onnx_dir)):
         if not name.endswith(".onnx"):
             raise ExportCheckError(f"unexpected side file onnx/{name}: graphs must be self-contained")
@@ -469,25 +535,98 @@ def check_quantized(out_dir, seed: int = 0) -> dict:
     return report
 
 
+def check_fp16(out_dir, seed: int = 0) -> dict:
+    """The fp16 twins keep the fp32 graphs' inputs, outputs and element types, and every row's embedding has a
+    cosine of at least FP16_MIN_COSINE to the fp32 one: 4 random images, and 4 token rows of different lengths
+    padded to the longest and to the full context (49407- and 0-padding). Raises ExportCheckError otherwise."""
+    out_dir = Path(out_dir)
+    rng = np.random.default_rng(seed + 2)
+    report = {}
+    pairs = [(VISION_FILE, VISION_FP16_FILE), (TEXT_FILE, TEXT_FP16_FILE)]
+    for float_file, fp16_file in pairs:
+        full = _session(out_dir / "onnx" / float_file)
+        half = _session(out_dir / "onnx" / fp16_file)
+        signature = lambda values: [(v.name, v.type, v.shape) for v in values]  # noqa: E731
+        if signature(full.get_inputs()) != signature(half.get_inputs()) or \
+                signature(full.get_outputs()) != signature(half.get_outputs()):
+            raise ExportCheckError(f"{fp16_file} has inputs {signature(half.get_inputs())} and outputs "
+                                   f"{signature(half.get_outputs())}, {float_file} {signature(full.get_inputs())} "
+                                   f"and {signature(full.get_outputs())}")
+        if float_file == VISION_FILE:
+            size = full.get_inputs()[0].shape[2]
+            feeds = [{"pixel_values": rng.standard_normal((4, 3, size, size)).astype(np.float32)}]
+        else:
+            rows = _random_rows(rng, [2, 7, 16, 40], START_OF_TEXT)
+            longest = max(len(r) for r in rows)
+            context = _context_length(out_dir, full)
+            feeds = []
+            for length, pad_id in ((longest, END_OF_TEXT), (context, END_OF_TEXT), (context, 0)):
+                ids, mask = _pad(rows, length, pad_id)
+                feeds.append({"input_ids": ids, "attention_mask": mask})
+        cosines = []
+        for feed in feeds:
+            a = full.run(None, feed)[0]
+            b = half.run(None, feed)[0]
+            if b.shape != a.shape or b.dtype != np.float32 or not np.all(np.isfinite(b)):
+                raise ExportCheckError(f"{fp16_file} gives {b.dtype}{list(b.shape)}, want float32{list(a.shape)} "
+                                       "(finite)")
+            cosines.extend(_cosine_rows(a.astype(np.float64), b.astype(np.float64)))
+        cosine = float(np.min(cosines))
+        name = f"{fp16_file.removesuffix('.onnx')} cosine to float"
+        report[name] = cosine
+        status = "ok" if cosine >= FP16_MIN_COSINE else "FAIL"
+        print(f"export_clip: check {name:<34} min {cosine:.7f} (>= {FP16_MIN_COSINE}) {status}")
+        if not cosine >= FP16_MIN_COSINE:
+            raise ExportCheckError(f"{fp16_file}: a row's cosine to the float graph is only {cosine:.6f} "
+                                   f"(< {FP16_MIN_COSINE}); keep more operators in float32 (FP16_KEEP_FLOAT32_OPS)")
+    return report
+
+
+def _context_length(out_dir: Path, session) -> int:
+    """The text graph's longest row: config.json's text max_position_embeddings, else a fixed axis, else 77."""
+    config = out_dir / "config.json"
+    if config.is_file():
+        value = json.loads(config.read_text()).get("text_config", {}).get("max_position_embeddings")
+        if isinstance(value, int) and value >= 2:
+            return value
+    axis = session.get_inputs()[0].shape[1]
+    return axis if isinstance(axis, int) else 77
+
+
 # --------------------------------------------------------------------------------------------------------------
 # CLI
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("src", help="Hugging Face CLIP checkpoint: a save_pretrained directory or a hub id")
-    parser.add_argument("out", help="output model directory (created; existing files are overwritten)")
+    parser.add_argument("src", nargs="?", help="Hugging Face CLIP checkpoint: a save_pretrained directory or a hub id")
+    parser.add_argument("out", nargs="?", help="output model directory (created; existing files are overwritten)")
     parser.add_argument("--quantize", action="store_true", help="also write int8 *_quantized.onnx variants")
+    parser.add_argument("--fp16", action="store_true",
+                        help="also write float16 *_fp16.onnx variants (f32 inputs and outputs), checked against fp32")
+    parser.add_argument("--fp16-only", metavar="MODEL_DIR",
+                        help="only add the *_fp16.onnx twins to the existing model directory MODEL_DIR (no torch "
+                             "needed); takes no SRC or OUT")
     parser.add_argument("--exporter", choices=["dynamo", "legacy"], default="dynamo",
                         help="torch.onnx exporter: torch.export-based (default) or the TorchScript one")
     parser.add_argument("--opset", type=int, default=18, help="ONNX opset (>= 17; default 18)")
     parser.add_argument("--report", help="also write the check's figures as JSON to this file")
     args = parser.parse_args(argv)
+    if args.fp16_only is not None:
+        if args.src is not None or args.out is not None or args.quantize or args.fp16:
+            parser.error("--fp16-only MODEL_DIR takes no SRC, OUT, --quantize or --fp16")
+    elif args.src is None or args.out is None:
+        parser.error("SRC and OUT are required (or --fp16-only MODEL_DIR)")
 
-    model, tokenizer, image_processor = load(args.src)
     try:
-        report = export(model, tokenizer, image_processor, args.out, quantize_weights=args.quantize,
-                        exporter=args.exporter, opset=args.opset)
+        if args.fp16_only is not None:
+            if not Path(args.fp16_only).is_dir():
+                parser.error(f"--fp16-only: {args.fp16_only} is not a directory")
+            report = add_fp16(args.fp16_only)
+        else:
+            model, tokenizer, image_processor = load(args.src)
+            report = export(model, tokenizer, image_processor, args.out, quantize_weights=args.quantize,
+                            exporter=args.exporter, opset=args.opset, fp16=args.fp16)
     except ExportCheckError as err:
         print(f"export_clip: EXPORT CHECK FAILED: {err}", file=sys.stderr)
         return 1

@@ -5,11 +5,13 @@
 
 Two checkpoints go through the command line, one per exporter:
 - "modern": eos_token_id 49407 (pooling at the first end token), image size 64 / patch 16, the dynamo exporter,
-  --quantize;
+  --quantize and --fp16;
 - "legacy": eos_token_id 2 as in openai/clip-vit-base-patch32's config (pooling at argmax(input_ids)), image
   size 224 / patch 32, the TorchScript exporter.
 Each is checked for layout, input/output names, element types, dynamic axes, self-contained files, and against
-torch on fresh inputs (batch sizes 1..5, lengths 2..77, 49407- and 0-padding).
+torch on fresh inputs (batch sizes 1..5, lengths 2..77, 49407- and 0-padding): the fp32 graphs within 1e-4, the
+int8 twins within cosine 0.9 and the fp16 twins within cosine 0.999. tools/test_export_fp16.py tests the
+torch-free `--fp16-only` path.
 """
 
 from __future__ import annotations
@@ -34,8 +36,8 @@ import make_tiny_clip  # noqa: E402
 START, END = export_clip.START_OF_TEXT, export_clip.END_OF_TEXT
 
 CASES = {
-    "modern": dict(image_size=64, patch_size=16, eos_token_id=END, exporter="dynamo", quantize=True),
-    "legacy": dict(image_size=224, patch_size=32, eos_token_id=2, exporter="legacy", quantize=False),
+    "modern": dict(image_size=64, patch_size=16, eos_token_id=END, exporter="dynamo", quantize=True, fp16=True),
+    "legacy": dict(image_size=224, patch_size=32, eos_token_id=2, exporter="legacy", quantize=False, fp16=False),
 }
 PROJECTION_DIM = 24
 
@@ -65,6 +67,8 @@ def exported(case: str):
             CASES[case]["exporter"], "--report", str(report)]
     if CASES[case]["quantize"]:
         args.append("--quantize")
+    if CASES[case]["fp16"]:
+        args.append("--fp16")
     run = subprocess.run(args, capture_output=True, text=True)
     if run.returncode != 0:
         raise AssertionError(f"export_clip.py failed ({run.returncode}):\n{run.stdout}\n{run.stderr}")
@@ -95,6 +99,8 @@ def _check_layout(case):
                 "config.json"}
     if CASES[case]["quantize"]:
         expected |= {"onnx/vision_model_quantized.onnx", "onnx/text_model_quantized.onnx"}
+    if CASES[case]["fp16"]:
+        expected |= {"onnx/vision_model_fp16.onnx", "onnx/text_model_fp16.onnx"}
     got = {str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()}
     assert got == expected, (got, expected)
 
@@ -118,7 +124,8 @@ def _check_graphs(case):
     _, out, _ = exported(case)
     size = CASES[case]["image_size"]
     names = ["vision_model", "text_model"] + (["vision_model_quantized", "text_model_quantized"]
-                                              if CASES[case]["quantize"] else [])
+                                              if CASES[case]["quantize"] else []) + (
+        ["vision_model_fp16", "text_model_fp16"] if CASES[case]["fp16"] else [])
     for name in names:
         model = onnx.load(str(out / "onnx" / f"{name}.onnx"), load_external_data=False)
         onnx.checker.check_model(model)
@@ -167,10 +174,14 @@ def _check_numerics(case):
 
     src, out, report = exported(case)
     assert report["vision onnx vs torch"] < 1e-4 and report["text onnx vs torch"] < 1e-4, report
+    if CASES[case]["fp16"]:
+        assert report["vision_model_fp16 cosine to float"] >= 0.999, report
+        assert report["text_model_fp16 cosine to float"] >= 0.999, report
     model = _torch_model(src)
     rng = np.random.default_rng(7)
     size = CASES[case]["image_size"]
-    suffixes = [""] + (["_quantized"] if CASES[case]["quantize"] else [])
+    suffixes = [""] + (["_quantized"] if CASES[case]["quantize"] else []) + (["_fp16"] if CASES[case]["fp16"] else [])
+    least_cosine = {"_quantized": 0.9, "_fp16": 0.999}
     for suffix in suffixes:
         vision = _session(out / "onnx" / f"vision_model{suffix}.onnx")
         text = _session(out / "onnx" / f"text_model{suffix}.onnx")
@@ -181,7 +192,7 @@ def _check_numerics(case):
                 want = export_clip._pooled(model.get_image_features(pixel_values=torch.from_numpy(pixels))).numpy()
             assert got.shape == (n, PROJECTION_DIM) and got.dtype == np.float32
             if suffix:
-                assert _min_cosine(got, want) > 0.9, (suffix, _min_cosine(got, want))
+                assert _min_cosine(got, want) >= least_cosine[suffix], (suffix, _min_cosine(got, want))
             else:
                 assert np.abs(got - want).max() < 1e-4, np.abs(got - want).max()
         for lengths in ([2], [3, 9], [77, 4, 30, 12, 2]):
@@ -192,7 +203,7 @@ def _check_numerics(case):
                 want = np.concatenate([_text_torch(model, r) for r in rows])  # each row alone, unpadded
                 assert got.shape == (len(rows), PROJECTION_DIM) and got.dtype == np.float32
                 if suffix:
-                    assert _min_cosine(got, want) > 0.9, (suffix, _min_cosine(got, want))
+                    assert _min_cosine(got, want) >= least_cosine[suffix], (suffix, _min_cosine(got, want))
                 else:
                     assert np.abs(got - want).max() < 1e-4, (lengths, pad, length, np.abs(got - want).max())
 

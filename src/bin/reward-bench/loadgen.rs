@@ -19,7 +19,7 @@ use hdrhistogram::Histogram;
 use serde::Serialize;
 
 use reward_server::batcher::BatchModel;
-use reward_server::model_dir::ModelDir;
+use reward_server::model_dir::{ModelDir, Precision};
 use reward_server::preprocess::{ImageData, Preprocessor};
 use reward_server::proto::reward_service_client::RewardServiceClient;
 use reward_server::proto::{Image, RawImage, SimilarityRequest, image::Data};
@@ -31,8 +31,8 @@ use reward_server::tower::{SessionOptions, TextTower, VisionTower};
 pub struct BenchConfig {
     /// Model directory.
     pub model: PathBuf,
-    /// Use the int8 graphs.
-    pub quantized: bool,
+    /// Which graphs to measure (fp32, fp16 or int8).
+    pub precision: Precision,
     /// Intra-op threads for raw sessions and the server.
     pub threads: usize,
     /// Seconds each measurement runs.
@@ -75,8 +75,8 @@ pub struct Run {
 pub struct Report {
     /// Model directory.
     pub model: String,
-    /// Whether int8 graphs were used.
-    pub quantized: bool,
+    /// Which graphs were measured: "fp32", "fp16" or "int8".
+    pub precision: String,
     /// Threads per session.
     pub threads: usize,
     /// Whether idle ONNX Runtime threads spin.
@@ -183,7 +183,7 @@ fn median_ms(n: usize, mut f: impl FnMut()) -> f64 {
 
 /// Runs the whole benchmark, printing progress to stderr.
 pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
-    let model = ModelDir::open(&config.model, config.quantized)?;
+    let model = ModelDir::open(&config.model, config.precision)?;
     let env = reward_server::runtime::environment(config.ort_lib.as_deref())?;
     let pre = Preprocessor::new(model.image.clone(), u64::MAX);
     let options = SessionOptions {
@@ -331,7 +331,7 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
         .collect();
     Ok(Report {
         model: config.model.display().to_string(),
-        quantized: config.quantized,
+        precision: config.precision.to_string(),
         threads: config.threads,
         spinning: config.spinning,
         rounds,
@@ -409,9 +409,7 @@ pub fn serve(config: &BenchConfig) -> anyhow::Result<Served> {
         .args(["--max-delay", &format!("{}ms", config.max_delay_ms)])
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit());
-    if config.quantized {
-        cmd.arg("--quantized");
-    }
+    cmd.args(["--precision", config.precision.name()]);
     if let Some(lib) = &config.ort_lib {
         cmd.arg("--ort-lib").arg(lib);
     }
@@ -499,10 +497,7 @@ async fn load(addr: &str, callers: usize, seconds: f64) -> anyhow::Result<Run> {
 pub fn render(report: &Report) -> String {
     let mut out = format!(
         "model {} ({}), {} thread(s) per session, spinning {}\n\n| measurement | items/s | p50 ms | p99 ms |\n|---|---:|---:|---:|\n",
-        report.model,
-        if report.quantized { "int8" } else { "fp32" },
-        report.threads,
-        report.spinning
+        report.model, report.precision, report.threads, report.spinning
     );
     for r in report
         .raw

@@ -2,6 +2,7 @@
 use std::path::PathBuf;
 
 use clap::Parser;
+use reward_server::model_dir::Precision;
 #[path = "../../../benches/fixtures/mod.rs"]
 mod fixtures;
 mod loadgen;
@@ -17,7 +18,11 @@ struct Args {
     /// Model directory (e.g. bench-models/vit-b32 from tools/make_bench_model.py).
     #[arg(long, env = "REWARD_MODEL")]
     model: PathBuf,
-    /// Use the int8 graphs.
+    /// Which graphs to measure: fp32 (default), fp16 (onnx/*_fp16.onnx) or int8
+    /// (onnx/*_quantized.onnx); passed on to the server as --precision.
+    #[arg(long, env = "REWARD_PRECISION")]
+    precision: Option<Precision>,
+    /// The same as --precision int8.
     #[arg(long)]
     quantized: bool,
     /// Intra-op threads per session (raw runs and the server).
@@ -66,7 +71,8 @@ fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     let config = BenchConfig {
         model: args.model,
-        quantized: args.quantized,
+        precision: Precision::from_flags(args.precision, args.quantized)
+            .map_err(anyhow::Error::msg)?,
         threads: args.threads.max(1),
         seconds: args.seconds,
         callers: args.callers,

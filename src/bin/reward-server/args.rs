@@ -5,6 +5,7 @@ use std::time::Duration;
 
 use clap::{Parser, Subcommand};
 use reward_server::batcher::BatcherConfig;
+use reward_server::model_dir::Precision;
 use reward_server::{EngineConfig, ServerConfig};
 
 /// A gRPC reward server for robot learning: frozen CLIP (ONNX) with dynamic batching.
@@ -72,7 +73,13 @@ pub struct Args {
     /// Path of libonnxruntime.so (default: ORT_DYLIB_PATH, ./.venv, then python3's onnxruntime).
     #[arg(long, env = "REWARD_ORT_LIB")]
     ort_lib: Option<PathBuf>,
-    /// Use onnx/*_quantized.onnx (int8) instead of the fp32 graphs.
+    /// Which twin of the graphs to serve: fp32 (onnx/*.onnx, the default), fp16
+    /// (onnx/*_fp16.onnx, from tools/export_clip.py --fp16 or --fp16-only DIR) or int8
+    /// (onnx/*_quantized.onnx, from tools/export_clip.py --quantize). All three take and give
+    /// the same tensors.
+    #[arg(long, env = "REWARD_PRECISION")]
+    precision: Option<Precision>,
+    /// The same as --precision int8 (onnx/*_quantized.onnx); refused with another --precision.
     #[arg(long, env = "REWARD_QUANTIZED")]
     quantized: bool,
     /// Most images in one request.
@@ -246,7 +253,7 @@ impl Args {
             queue_size: self.queue_size,
         };
         let mut engine = EngineConfig::new(model);
-        engine.quantized = self.quantized;
+        engine.precision = Precision::from_flags(self.precision, self.quantized)?;
         engine.ort_lib = self.ort_lib;
         if let Some(t) = self.threads {
             engine.session.threads = t;

@@ -162,6 +162,9 @@ class ServerInfo:
     random_weights: bool = False
     """Whether the model's config.json says its weights are random (a test model such as
     models/tiny-clip: its rewards mean nothing). False from servers (and stubs) without it."""
+    precision: str = ""
+    """Which twin of the graphs the server runs (`--precision`): "fp32", "fp16" or "int8" (the
+    same as `quantized`). "" from servers older than the field."""
 
     @classmethod
     def from_proto(cls, response: Any) -> ServerInfo:

@@ -1,0 +1,222 @@
+//! `--precision fp32|fp16|int8`: the real binary serving tiny-clip's fp16 twins
+//! (`onnx/*_fp16.onnx`, from `tools/export_clip.py --fp16-only`) against its fp32 graphs, and the
+//! start-up errors of a missing twin or conflicting flags.
+
+mod common;
+
+use std::process::Command;
+
+use common::{TestServer, copy_tiny_clip, encoded, frame, repo};
+use reward_server::proto::{EmbedRequest, InfoRequest, InfoResponse};
+
+/// Least cosine of an fp16 row to its fp32 row (the export check's bound).
+const MIN_COSINE: f32 = 0.999;
+
+fn cosine(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+    dot / (common::norm(a) * common::norm(b))
+}
+
+fn request() -> EmbedRequest {
+    let kafka = std::fs::read(repo().join("tests/fixtures/franz-kafka.jpg")).unwrap();
+    EmbedRequest {
+        images: vec![
+            encoded(kafka),
+            frame(64, 64, 1),
+            frame(300, 200, 7),
+            frame(17, 90, 3),
+        ],
+        texts: vec![
+            "a photo of a cat.".into(),
+            "a red snake".into(),
+            "the robot arm picks up the red block and puts it in the bowl".into(),
+            "robot ".repeat(100),
+        ],
+    }
+}
+
+async fn embed_and_info(server: &TestServer) -> (Vec<Vec<f32>>, Vec<Vec<f32>>, InfoResponse) {
+    let mut client = server.client().await;
+    let r = client.embed(request()).await.unwrap().into_inner();
+    let info = client.info(InfoRequest {}).await.unwrap().into_inner();
+    let rows = |e: Vec<reward_server::proto::Embedding>| e.into_iter().map(|e| e.values).collect();
+    (rows(r.images), rows(r.texts), info)
+}
+
+#[tokio::test]
+async fn fp16_twins_serve_the_fp32_embeddings_within_cosine_0_999() {
+    let fp32 = TestServer::start(&[]);
+    let fp16 = TestServer::start(&["--precision", "fp16"]);
+    let (images32, texts32, info32) = embed_and_info(&fp32).await;
+    let (images16, texts16, info16) = embed_and_info(&fp16).await;
+
+    assert_eq!(info32.precision, "fp32");
+    assert!(!info32.quantized);
+    assert_eq!(info16.precision, "fp16");
+    assert!(!info16.quantized);
+    for (tower, file) in [
+        (info16.vision.as_ref(), "onnx/vision_model_fp16.onnx"),
+        (info16.text.as_ref(), "onnx/text_model_fp16.onnx"),
+    ] {
+        let onnx = &tower.unwrap().onnx_file;
+        assert!(onnx.ends_with(file), "{onnx}");
+    }
+    assert_eq!(info16.embedding_dim, info32.embedding_dim);
+    assert_eq!(
+        info16.model_fingerprint, info32.model_fingerprint,
+        "the fingerprint names the model (its fp32 graphs), whichever twin is served"
+    );
+
+    for (kind, rows16, rows32) in [
+        ("image", &images16, &images32),
+        ("text", &texts16, &texts32),
+    ] {
+        assert_eq!(rows16.len(), rows32.len());
+        let mut least = f32::INFINITY;
+        for (i, (a, b)) in rows16.iter().zip(rows32).enumerate() {
+            assert!(
+                (common::norm(a) - 1.0).abs() < 1e-5,
+                "{kind} {i} is not unit"
+            );
+            let c = cosine(a, b);
+            assert!(c >= MIN_COSINE, "{kind} {i}: cosine {c} to fp32");
+            least = least.min(c);
+        }
+        eprintln!("{kind}: least cosine of fp16 to fp32 {least}");
+        // The twins are really in use: float16 arithmetic does not give fp32's bits.
+        assert!(
+            rows16
+                .iter()
+                .zip(rows32)
+                .any(|(a, b)| common::max_diff(a, b) > 0.0),
+            "{kind} embeddings are bit-identical: fp32 graphs served?"
+        );
+    }
+    let logged = fp16.stderr();
+    assert!(
+        logged
+            .iter()
+            .any(|l| l.contains("execution provider") && l.contains("precision=fp16")),
+        "the start log names the precision: {logged:?}"
+    );
+}
+
+/// A head trained on the model (on its fp32 embeddings) serves at every precision.
+#[tokio::test]
+async fn the_models_own_head_serves_at_every_precision() {
+    for precision in ["fp16", "int8"] {
+        let server = TestServer::start(&["--precision", precision, "--model-heads"]);
+        let (_, _, info) = embed_and_info(&server).await;
+        let heads: Vec<&str> = info.heads.iter().map(|h| h.name.as_str()).collect();
+        assert_eq!(heads, ["synth"], "{precision}: {heads:?}");
+    }
+}
+
+#[tokio::test]
+async fn quantized_is_the_int8_precision() {
+    let server = TestServer::start(&["--quantized"]);
+    let (_, _, info) = embed_and_info(&server).await;
+    assert_eq!(info.precision, "int8");
+    assert!(info.quantized);
+    assert!(
+        info.vision
+            .unwrap()
+            .onnx_file
+            .ends_with("onnx/vision_model_quantized.onnx")
+    );
+}
+
+/// Runs the binary to its exit; (success, exit code, stderr).
+fn run(args: &[&str], env: &[(&str, &str)]) -> (bool, Option<i32>, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_reward-server"))
+        .args(["--listen", "127.0.0.1:0", "--no-metrics"])
+        .args(args)
+        .current_dir(repo())
+        .env_remove("REWARD_PRECISION")
+        .env_remove("REWARD_QUANTIZED")
+        .envs(env.iter().copied())
+        .env("RUST_LOG", "error")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(!stderr.contains("panicked"), "panic: {stderr}");
+    (out.status.success(), out.status.code(), stderr)
+}
+
+fn last_line(stderr: &str) -> &str {
+    stderr.lines().last().unwrap_or_default()
+}
+
+#[test]
+fn a_missing_twin_stops_start_up_naming_the_file_and_the_command_that_makes_it() {
+    let dir = tempfile::tempdir().unwrap();
+    copy_tiny_clip(dir.path()); // the fp32 graphs only
+    let model = dir.path().to_str().unwrap();
+    for (args, env, file, command) in [
+        (
+            vec!["--model", model, "--precision", "fp16"],
+            vec![],
+            "onnx/vision_model_fp16.onnx",
+            format!("tools/export_clip.py --fp16-only {model}"),
+        ),
+        (
+            vec!["--model", model],
+            vec![("REWARD_PRECISION", "fp16")],
+            "onnx/vision_model_fp16.onnx",
+            format!("tools/export_clip.py --fp16-only {model}"),
+        ),
+        (
+            vec!["--model", model, "--precision", "int8"],
+            vec![],
+            "onnx/vision_model_quantized.onnx",
+            "--quantize".to_string(),
+        ),
+    ] {
+        let (ok, _, err) = run(&args, &env);
+        assert!(!ok, "{args:?} {env:?} started");
+        let line = last_line(&err);
+        assert!(
+            line.contains(file) && line.contains("is missing") && line.contains(&command),
+            "{args:?} {env:?}: {err}"
+        );
+    }
+    // With only the text twin missing, that is the file named.
+    std::fs::copy(
+        common::tiny_clip().join("onnx/vision_model_fp16.onnx"),
+        dir.path().join("onnx/vision_model_fp16.onnx"),
+    )
+    .unwrap();
+    let (ok, _, err) = run(&["--model", model, "--precision", "fp16"], &[]);
+    assert!(!ok);
+    assert!(
+        last_line(&err).contains("onnx/text_model_fp16.onnx is missing"),
+        "{err}"
+    );
+}
+
+#[test]
+fn quantized_with_another_precision_is_refused_naming_both_flags() {
+    let tiny = common::tiny_clip();
+    let model = tiny.to_str().unwrap();
+    for (args, env) in [
+        (
+            vec!["--model", model, "--quantized", "--precision", "fp16"],
+            vec![],
+        ),
+        (
+            vec!["--model", model, "--precision", "fp32"],
+            vec![("REWARD_QUANTIZED", "true")],
+        ),
+    ] {
+        let (ok, code, err) = run(&args, &env);
+        assert!(!ok && code == Some(2), "{args:?} {env:?}: {code:?} {err}");
+        assert!(
+            err.contains("--quantized") && err.contains("--precision"),
+            "{args:?}: {err}"
+        );
+    }
+    let (ok, code, err) = run(&["--model", model, "--precision", "bf16"], &[]);
+    assert!(!ok && code == Some(2), "{err}");
+    assert!(err.contains("fp32, fp16 or int8"), "{err}");
+}
