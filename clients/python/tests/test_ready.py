@@ -122,3 +122,13 @@ def test_a_server_that_is_not_serving_is_waited_for() -> None:
         wait.answered(b"\x08\x02")
         with pytest.raises(Unavailable, match="answers NOT_SERVING"):
             wait.attempt_timeout(1.5)
+
+
+def test_starting_a_running_server_again_starts_no_second_process() -> None:
+    """`with LocalServer(...).start() as s` runs one server, and stopping it leaves none."""
+    with start_server() as server:
+        first = server._process
+        assert server.start() is server
+        assert server._process is first, "a second process was started"
+        assert first is not None and first.poll() is None
+    assert first.poll() is not None, "stop() ended the one process"

@@ -94,7 +94,13 @@ class LocalServer:
         self._stderr = tempfile.TemporaryFile(mode="w+")
 
     def start(self) -> LocalServer:
-        """Starts the process and waits until it prints both listening addresses."""
+        """Starts the process and waits until it prints both listening addresses.
+
+        Starting a server that is already running does nothing (so `with server.start() as s`
+        runs one process, not two).
+        """
+        if self._process is not None and self._process.poll() is None:
+            return self
         env = dict(os.environ, RUST_LOG=os.environ.get("RUST_LOG", "warn"))
         self._process = subprocess.Popen(
             self.command,
