@@ -68,8 +68,8 @@ cd "$REPO"
 ORT_VERSION=${ORT_VERSION:-$(sed -n 's/^ORT_VERSION ?= //p' Makefile)}
 STAGE=${STAGE:-target/gpu-stage}
 WHEELS=${WHEELS:-target/gpu-wheel}
-KEEP=${KEEP:-/tmp/reward-gpu-stage}
-UNPACKED=${UNPACKED:-/tmp/reward-gpu}
+KEEP=${KEEP:-$REPO/target/gpu-received}
+UNPACKED=${UNPACKED:-$REPO/target/gpu-unpacked}
 OUT=${OUT:-runs/gpu-check}
 PYTHON=${PYTHON:-python3}
 THREADS=${THREADS:-2}
