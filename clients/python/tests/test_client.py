@@ -38,6 +38,7 @@ def test_info_describes_the_served_model(client: RewardClient) -> None:
     assert len(info.model_fingerprint) == 64
     assert info.max_images_per_request >= 1
     assert info.device == "cpu" and info.server_version
+    assert info.precision == "fp32" and not info.quantized
     for tower, onnx in ((info.vision, "vision_model"), (info.text, "text_model")):
         assert isinstance(tower, TowerInfo)
         assert tower.max_batch >= 1 and tower.queue_size >= 1 and onnx in tower.onnx_file
