@@ -43,9 +43,10 @@ def series(
     prometheus: Prometheus, expr: str, start: float, end: float
 ) -> list[tuple[str, list[float], list[float]]]:
     """(labels, times since start, values) of each series of a range query."""
-    answer = prometheus.query_range(
-        expr.replace("$__rate_interval", RATE_INTERVAL), start, end, step=1
-    )
+    # Grafana fills in the rate window and the instance/pod variables ("All" is ".*").
+    expr = expr.replace("$__rate_interval", RATE_INTERVAL)
+    expr = expr.replace("$instance", ".*").replace("$pod", ".*")
+    answer = prometheus.query_range(expr, start, end, step=1)
     if answer["status"] != "success":
         raise RuntimeError(f"{expr}: {answer.get('error')}")
     out = []
