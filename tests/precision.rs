@@ -4,9 +4,7 @@
 
 mod common;
 
-use std::process::Command;
-
-use common::{TestServer, copy_tiny_clip, encoded, frame, repo};
+use common::{TestServer, copy_tiny_clip, encoded, frame, last_line, repo, run_to_exit as run};
 use reward_server::proto::{EmbedRequest, InfoRequest, InfoResponse};
 
 /// Least cosine of an fp16 row to its fp32 row (the export check's bound).
@@ -125,27 +123,6 @@ async fn quantized_is_the_int8_precision() {
             .onnx_file
             .ends_with("onnx/vision_model_quantized.onnx")
     );
-}
-
-/// Runs the binary to its exit; (success, exit code, stderr).
-fn run(args: &[&str], env: &[(&str, &str)]) -> (bool, Option<i32>, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_reward-server"))
-        .args(["--listen", "127.0.0.1:0", "--no-metrics"])
-        .args(args)
-        .current_dir(repo())
-        .env_remove("REWARD_PRECISION")
-        .env_remove("REWARD_QUANTIZED")
-        .envs(env.iter().copied())
-        .env("RUST_LOG", "error")
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(!stderr.contains("panicked"), "panic: {stderr}");
-    (out.status.success(), out.status.code(), stderr)
-}
-
-fn last_line(stderr: &str) -> &str {
-    stderr.lines().last().unwrap_or_default()
 }
 
 #[test]

@@ -4,24 +4,11 @@ mod common;
 
 use std::process::Command;
 
-use common::{copy_tiny_clip, repo, tiny_clip};
+use common::{copy_tiny_clip, last_line, repo, tiny_clip};
 
 fn run(args: &[&str], env: &[(&str, &str)]) -> (bool, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_reward-server"))
-        .args(["--listen", "127.0.0.1:0", "--no-metrics"])
-        .args(args)
-        .current_dir(repo())
-        .envs(env.iter().copied())
-        .env("RUST_LOG", "error")
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(!stderr.contains("panicked"), "panic: {stderr}");
-    (out.status.success(), stderr)
-}
-
-fn last_line(stderr: &str) -> &str {
-    stderr.lines().last().unwrap_or_default()
+    let (ok, _, stderr) = common::run_to_exit(args, env);
+    (ok, stderr)
 }
 
 #[test]

@@ -213,13 +213,6 @@ def test_the_command_line_refuses_mixed_modes():
 
 
 if __name__ == "__main__":
-    failed = 0
-    for name, fn in list(globals().items()):
-        if name.startswith("test_") and callable(fn):
-            try:
-                fn()
-                print(f"PASS {name}")
-            except Exception as err:  # noqa: BLE001 - report every failure, then exit non-zero
-                failed += 1
-                print(f"FAIL {name}: {type(err).__name__}: {err}")
-    sys.exit(1 if failed else 0)
+    import selftest
+
+    sys.exit(selftest.run(globals()))

@@ -296,15 +296,6 @@ def test_the_server_agrees():
 
 
 if __name__ == "__main__":
-    failed = 0
-    for name, fn in list(globals().items()):
-        if name.startswith("test_") and callable(fn):
-            try:
-                fn()
-                print(f"PASS {name}")
-            except unittest.SkipTest as why:
-                print(f"SKIP {name}: {why}")
-            except Exception as err:  # noqa: BLE001 - report every failure, then exit non-zero
-                failed += 1
-                print(f"FAIL {name}: {type(err).__name__}: {err}")
-    sys.exit(1 if failed else 0)
+    import selftest
+
+    sys.exit(selftest.run(globals()))

@@ -9,6 +9,7 @@ gets a throwaway config, data directory and port; it scrapes every second.
 
 from __future__ import annotations
 
+import fnmatch
 import hashlib
 import json
 import os
@@ -273,3 +274,43 @@ def finite_points(result: dict[str, Any]) -> int:
             if value not in ("NaN", "+Inf", "-Inf"):
                 points += 1
     return points
+
+
+def dockerfile_instructions(path: Path) -> list[tuple[str, str]]:
+    """(INSTRUCTION, arguments) pairs of a Dockerfile, continuation lines joined, comments dropped."""
+    lines, current = [], ""
+    for raw in path.read_text().splitlines():
+        if not current and (not raw.strip() or raw.lstrip().startswith("#")):
+            continue
+        current += raw.rstrip("\\").strip() + " "
+        if not raw.endswith("\\"):
+            lines.append(current.strip())
+            current = ""
+    return [
+        (line.split(None, 1)[0].upper(), line.split(None, 1)[1] if " " in line else "")
+        for line in lines
+    ]
+
+
+def ignored_by(path: str, ignore_file: Path) -> bool:
+    """Whether a build context's ignore file excludes `path` (last matching rule wins)."""
+    result = False
+    for rule in ignore_file.read_text().splitlines():
+        rule = rule.strip()
+        if not rule or rule.startswith("#"):
+            continue
+        negate = rule.startswith("!")
+        pattern = rule.lstrip("!").rstrip("/")
+        if fnmatch.fnmatch(path, pattern) or path.startswith(pattern + "/"):
+            result = not negate
+    return result
+
+
+def container(deployment: dict) -> dict:
+    """The reward-server container of a Deployment."""
+    return deployment["spec"]["template"]["spec"]["containers"][0]
+
+
+def container_env(deployment: dict) -> dict[str, str | None]:
+    """The reward-server container's environment, name to value."""
+    return {e["name"]: e.get("value") for e in container(deployment)["env"]}

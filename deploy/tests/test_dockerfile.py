@@ -6,7 +6,6 @@ No Docker engine runs here, so the image itself is not built; what can be checke
 
 from __future__ import annotations
 
-import fnmatch
 import json
 import re
 import shutil
@@ -16,26 +15,20 @@ from pathlib import Path
 
 import pytest
 import yaml
-from stack import REPO
+from stack import REPO, dockerfile_instructions, ignored_by
 
 DOCKERFILE = REPO / "deploy" / "Dockerfile"
 IGNORE = REPO / "deploy" / "Dockerfile.dockerignore"
 
 
 def instructions() -> list[tuple[str, str]]:
-    """(INSTRUCTION, arguments) pairs, continuation lines joined, comments dropped."""
-    lines, current = [], ""
-    for raw in DOCKERFILE.read_text().splitlines():
-        if not current and (not raw.strip() or raw.lstrip().startswith("#")):
-            continue
-        current += raw.rstrip("\\").strip() + " "
-        if not raw.endswith("\\"):
-            lines.append(current.strip())
-            current = ""
-    return [
-        (line.split(None, 1)[0].upper(), line.split(None, 1)[1] if " " in line else "")
-        for line in lines
-    ]
+    """The CPU Dockerfile's (INSTRUCTION, arguments) pairs."""
+    return dockerfile_instructions(DOCKERFILE)
+
+
+def ignored(path: str) -> bool:
+    """Whether the CPU build context's ignore file excludes `path`."""
+    return ignored_by(path, IGNORE)
 
 
 def final_stage() -> list[tuple[str, str]]:
@@ -43,20 +36,6 @@ def final_stage() -> list[tuple[str, str]]:
     steps = instructions()
     start = max(i for i, (op, _) in enumerate(steps) if op == "FROM")
     return steps[start:]
-
-
-def ignored(path: str) -> bool:
-    """Whether the build context's ignore file excludes `path` (last matching rule wins)."""
-    result = False
-    for rule in IGNORE.read_text().splitlines():
-        rule = rule.strip()
-        if not rule or rule.startswith("#"):
-            continue
-        negate = rule.startswith("!")
-        pattern = rule.lstrip("!").rstrip("/")
-        if fnmatch.fnmatch(path, pattern) or path.startswith(pattern + "/"):
-            result = not negate
-    return result
 
 
 def test_hadolint_finds_nothing() -> None:

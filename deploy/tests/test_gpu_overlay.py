@@ -15,7 +15,6 @@ synthetic library.
 
 from __future__ import annotations
 
-import fnmatch
 import json
 import os
 import re
@@ -31,7 +30,8 @@ import pytest
 import yaml
 from reward_client import RewardClient
 from reward_client.testing import LocalServer
-from stack import MODEL, REPO
+from stack import MODEL, REPO, container, dockerfile_instructions, ignored_by
+from stack import container_env as env
 from test_manifests import VERSIONS
 
 BASE = REPO / "deploy" / "k8s"
@@ -55,26 +55,10 @@ IMAGE_TENSOR_BYTES = 12 * 224**2  # one queued ViT-B/32 input, 3 x 224 x 224 flo
 # Dockerfile.gpu
 
 
-def instructions(path: Path) -> list[tuple[str, str]]:
-    """(INSTRUCTION, arguments) pairs of a Dockerfile, continuation lines joined, comments dropped."""
-    lines, current = [], ""
-    for raw in path.read_text().splitlines():
-        if not current and (not raw.strip() or raw.lstrip().startswith("#")):
-            continue
-        current += raw.rstrip("\\").strip() + " "
-        if not raw.endswith("\\"):
-            lines.append(current.strip())
-            current = ""
-    return [
-        (line.split(None, 1)[0].upper(), line.split(None, 1)[1] if " " in line else "")
-        for line in lines
-    ]
-
-
 def stages(path: Path) -> list[list[tuple[str, str]]]:
     """The instructions of each stage, FROM first, in order."""
     out: list[list[tuple[str, str]]] = []
-    for op, args in instructions(path):
+    for op, args in dockerfile_instructions(path):
         if op == "FROM":
             out.append([])
         if out:
@@ -85,7 +69,7 @@ def stages(path: Path) -> list[list[tuple[str, str]]]:
 def global_args(path: Path) -> dict[str, str]:
     """The ARG defaults declared before the first FROM."""
     args = {}
-    for op, a in instructions(path):
+    for op, a in dockerfile_instructions(path):
         if op == "FROM":
             break
         if op == "ARG" and "=" in a:
@@ -97,20 +81,6 @@ def global_args(path: Path) -> dict[str, str]:
 def resolve(text: str, args: dict[str, str]) -> str:
     """`text` with ${NAME} replaced by the ARG defaults."""
     return re.sub(r"\$\{(\w+)\}", lambda m: args[m.group(1)], text)
-
-
-def ignored(path: str, ignore_file: Path) -> bool:
-    """Whether a build context's ignore file excludes `path` (last matching rule wins)."""
-    result = False
-    for rule in ignore_file.read_text().splitlines():
-        rule = rule.strip()
-        if not rule or rule.startswith("#"):
-            continue
-        negate = rule.startswith("!")
-        pattern = rule.lstrip("!").rstrip("/")
-        if fnmatch.fnmatch(path, pattern) or path.startswith(pattern + "/"):
-            result = not negate
-    return result
 
 
 def rules(ignore_file: Path) -> list[str]:
@@ -155,16 +125,16 @@ def test_every_copied_path_exists_and_is_in_the_gpu_build_context() -> None:
             for source in sources:
                 source = resolve(source, args)
                 assert (REPO / source).exists(), f"COPY {source}: no such path in the repository"
-                assert not ignored(source, GPU_IGNORE), f"COPY {source}: excluded by {GPU_IGNORE.name}"
+                assert not ignored_by(source, GPU_IGNORE), f"COPY {source}: excluded by {GPU_IGNORE.name}"
     # The same context as the CPU image: the heavy folders stay out.
     assert rules(GPU_IGNORE) == rules(CPU_IGNORE)
     for heavy in ("target", ".venv", "bench-models", "target/release/reward-server"):
-        assert ignored(heavy, GPU_IGNORE), f"{heavy} would be sent to the build"
+        assert ignored_by(heavy, GPU_IGNORE), f"{heavy} would be sent to the build"
 
 
 def test_every_base_image_is_pinned_and_the_runtime_is_cuda_with_cudnn() -> None:
     args = global_args(GPU_DOCKERFILE)
-    bases = [resolve(a.split()[0], args) for op, a in instructions(GPU_DOCKERFILE) if op == "FROM"]
+    bases = [resolve(a.split()[0], args) for op, a in dockerfile_instructions(GPU_DOCKERFILE) if op == "FROM"]
     for base in bases:
         name, _, tag = base.partition(":")
         assert tag and tag != "latest" and re.match(r"\d", tag), f"{base}: pin a version tag"
@@ -258,16 +228,6 @@ def patch_operations() -> list[dict]:
 def gpu_deployment(base: dict | None = None) -> dict:
     """The base Deployment (or `base`) with the overlay's patch applied."""
     return jsonpatch.apply_patch(base or base_deployment(), patch_operations())
-
-
-def container(deployment: dict) -> dict:
-    """The reward-server container."""
-    return deployment["spec"]["template"]["spec"]["containers"][0]
-
-
-def env(deployment: dict) -> dict[str, str | None]:
-    """The container's environment, name to value."""
-    return {e["name"]: e.get("value") for e in container(deployment)["env"]}
 
 
 def test_the_overlay_patches_the_base_deployment_with_a_pinned_gpu_image() -> None:

@@ -18,7 +18,8 @@ import kubernetes_validate
 import pytest
 import yaml
 from reward_client.testing import LocalServer
-from stack import MODEL, REPO
+from stack import MODEL, REPO, container
+from stack import container_env as env
 from test_manifests import VERSIONS
 
 BASE = REPO / "deploy" / "k8s"
@@ -41,16 +42,6 @@ def secure_deployment() -> dict:
     (patch,) = kustomization()["patches"]
     operations = yaml.safe_load((SECURE / patch["path"]).read_text())
     return jsonpatch.apply_patch(base_deployment(), operations)
-
-
-def container(deployment: dict) -> dict:
-    """The reward-server container."""
-    return deployment["spec"]["template"]["spec"]["containers"][0]
-
-
-def env(deployment: dict) -> dict[str, str | None]:
-    """The container's environment, name to value."""
-    return {e["name"]: e.get("value") for e in container(deployment)["env"]}
 
 
 def test_the_overlay_patches_the_base_deployment() -> None:

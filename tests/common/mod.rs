@@ -267,6 +267,30 @@ pub async fn concurrent_embeds(
     outcomes
 }
 
+/// Runs the server binary with `args` and `env` (on loopback, no metrics, from the repository
+/// root, without the caller's precision settings) to its exit: (success, exit code, stderr).
+/// A panic is a failure of the test, whatever the exit.
+pub fn run_to_exit(args: &[&str], env: &[(&str, &str)]) -> (bool, Option<i32>, String) {
+    let out = Command::new(server_binary())
+        .args(["--listen", "127.0.0.1:0", "--no-metrics"])
+        .args(args)
+        .current_dir(repo())
+        .env_remove("REWARD_PRECISION")
+        .env_remove("REWARD_QUANTIZED")
+        .envs(env.iter().copied())
+        .env("RUST_LOG", "error")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(!stderr.contains("panicked"), "panic: {stderr}");
+    (out.status.success(), out.status.code(), stderr)
+}
+
+/// The last line of `stderr`: where a start-up error stands.
+pub fn last_line(stderr: &str) -> &str {
+    stderr.lines().last().unwrap_or_default()
+}
+
 /// Copies the files of tiny-clip that the server reads into `to`.
 pub fn copy_tiny_clip(to: &Path) {
     std::fs::create_dir_all(to.join("onnx")).unwrap();

@@ -264,11 +264,8 @@ impl Scorer {
             .block_on(remote.client.embed(request))
             .map_err(|s| RpcError::status("Embed", s))?
             .into_inner();
-        Ok(response
-            .images
-            .into_iter()
-            .map(|e| normalized(e.values))
-            .collect())
+        // `Embedding` is always L2-normalised by the server.
+        Ok(response.images.into_iter().map(|e| e.values).collect())
     }
 
     /// The names of the learned prompts the server serves (empty for the pixel scorer).
@@ -283,15 +280,6 @@ impl Scorer {
             .into_inner();
         Ok(info.prompts.into_iter().map(|p| p.name).collect())
     }
-}
-
-/// `v` scaled to unit length (as it is when its length is 0).
-fn normalized(mut v: Vec<f32>) -> Vec<f32> {
-    let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
-    if norm > 0.0 {
-        v.iter_mut().for_each(|x| *x /= norm);
-    }
-    v
 }
 
 /// Cosine distance `1 - cos(a, b)` of two unit-length vectors.
@@ -336,8 +324,7 @@ mod tests {
 
     #[test]
     fn distances_are_zero_for_a_match() {
-        let e = normalized(vec![3.0, 4.0]);
-        assert_eq!(e, vec![0.6, 0.8]);
+        let e = [0.6, 0.8];
         assert!(cosine_distance(&e, &e).abs() < 1e-6);
         assert!((cosine_distance(&[1.0, 0.0], &[0.0, 1.0]) - 1.0).abs() < 1e-6);
         assert!((cosine_distance(&[1.0, 0.0], &[-1.0, 0.0]) - 2.0).abs() < 1e-6);

@@ -19,7 +19,8 @@ use reward_train::snake::scorer::Goal;
 use serde::Serialize;
 
 use crate::run::{
-    Summary, finished, load_agent, mean, mean_sd, rollouts_scored, scorer, summary_of, train_all,
+    Summary, eval_seeds, finished, load_agent, mean, mean_sd, rollouts_scored, scorer, summary_of,
+    train_all,
 };
 use crate::{DensityArgs, TrainArgs};
 
@@ -140,9 +141,7 @@ pub fn density(args: &DensityArgs) -> anyhow::Result<()> {
             point.seconds.push(summary.seconds());
             per_seed_curves.push(binned(&episodes, n_eval, args.steps, 50));
             let agent = load_agent(&policy)?;
-            let seeds: Vec<u64> = (0..args.eval_rollouts.max(1))
-                .map(|k| 100 + seed + 1000 * k)
-                .collect();
+            let seeds = eval_seeds(seed, args.eval_rollouts);
             let (rewards, _) = rollouts_scored(&agent, defaults.robot, n_eval, &mut eval, &seeds)?;
             point.eval_per_seed.push(mean(&rewards));
         }

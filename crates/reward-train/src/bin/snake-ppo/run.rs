@@ -403,6 +403,14 @@ pub fn finished(run: &TrainArgs) -> bool {
     policy.exists() && summary_of(&policy).is_some()
 }
 
+/// The evaluation roll-outs of training seed `seed` (Table 1 and the density sweep): seeds
+/// 100 + seed, 1100 + seed, ..., at least one.
+pub fn eval_seeds(seed: u64, rollouts: u64) -> Vec<u64> {
+    (0..rollouts.max(1))
+        .map(|k| 100 + seed + 1000 * k)
+        .collect()
+}
+
 /// Mean scaled CLIP reward of every frame of deterministic 30-step roll-outs, one per seed, and
 /// the final frame of each roll-out.
 pub fn rollouts_scored(
@@ -541,4 +549,15 @@ pub fn dataset(args: &DatasetArgs) -> anyhow::Result<()> {
         args.out.join("captions.jsonl").display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_training_seed_has_its_own_evaluation_roll_outs() {
+        assert_eq!(eval_seeds(1, 3), vec![101, 1101, 2101]);
+        assert_eq!(eval_seeds(2, 0), vec![102], "at least one roll-out");
+    }
 }

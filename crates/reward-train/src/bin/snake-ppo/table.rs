@@ -22,7 +22,9 @@ use reward_train::snake::scorer::{Goal, Scorer, cosine_distance, load_references
 use reward_train::snake::world::Robot;
 use serde::Serialize;
 
-use crate::run::{finished, load_agent, mean, mean_sd, rollouts_scored, scorer, train_all};
+use crate::run::{
+    eval_seeds, finished, load_agent, mean, mean_sd, rollouts_scored, scorer, train_all,
+};
 use crate::{RewardKind, TableArgs, Templates, TrainArgs};
 
 /// The study's five prompts.
@@ -151,32 +153,27 @@ impl References {
     /// The mean over `finals` of each frame's mean distance to the references: in CLIP image
     /// space (`embedded` are the finals' embeddings) and in pixels.
     fn distances(&self, finals: &[Vec<u8>], embedded: &[Vec<f32>]) -> (f32, f32) {
-        let clip: Vec<f32> = embedded
-            .iter()
-            .map(|e| {
-                mean(
-                    &self
-                        .embeddings
-                        .iter()
-                        .map(|r| cosine_distance(e, r))
-                        .collect::<Vec<_>>(),
-                )
-            })
-            .collect();
-        let pixel: Vec<f32> = finals
-            .iter()
-            .map(|f| {
-                mean(
-                    &self
-                        .frames
-                        .iter()
-                        .map(|r| pixel_distance(f, r))
-                        .collect::<Vec<_>>(),
-                )
-            })
-            .collect();
-        (mean(&clip), mean(&pixel))
+        (
+            mean_distance(embedded, &self.embeddings, |a, b| cosine_distance(a, b)),
+            mean_distance(finals, &self.frames, |a, b| pixel_distance(a, b)),
+        )
     }
+}
+
+/// The mean over `items` of each item's mean `distance` to `references`.
+fn mean_distance<T>(items: &[T], references: &[T], distance: impl Fn(&T, &T) -> f32) -> f32 {
+    let per_item: Vec<f32> = items
+        .iter()
+        .map(|x| {
+            mean(
+                &references
+                    .iter()
+                    .map(|r| distance(x, r))
+                    .collect::<Vec<_>>(),
+            )
+        })
+        .collect();
+    mean(&per_item)
 }
 
 /// One row's cells, and the final frame of one evaluation roll-out per prompt.
@@ -185,13 +182,6 @@ struct RowResult {
     robot: Robot,
     cells: Vec<Cell>,
     frames: Vec<Option<Vec<u8>>>,
-}
-
-/// The evaluation roll-outs of training seed `seed`: seeds 100 + seed, 1100 + seed, ...
-fn eval_seeds(seed: u64, rollouts: u64) -> Vec<u64> {
-    (0..rollouts.max(1))
-        .map(|k| 100 + seed + 1000 * k)
-        .collect()
 }
 
 /// Scores the policies of one cell (`policy(seed)` for each training seed) on the
@@ -482,12 +472,6 @@ pub fn table(args: &TableArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn each_training_seed_has_its_own_evaluation_roll_outs() {
-        assert_eq!(eval_seeds(1, 3), vec![101, 1101, 2101]);
-        assert_eq!(eval_seeds(2, 0), vec![102], "at least one roll-out");
-    }
 
     #[test]
     fn the_rows_are_the_studys() {
