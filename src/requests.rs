@@ -294,13 +294,41 @@ struct BodyState {
     held: std::sync::Mutex<Option<OwnedSemaphorePermit>>,
 }
 
-/// A request body that takes its bytes from the server-wide budget as they arrive, and notes
-/// when it fails (the caller reset the stream mid-message).
+/// A request body that takes its bytes from the server-wide budget, and notes when it fails
+/// (the caller reset the stream mid-message).
+///
+/// A message's bytes are taken all at once when its 5-byte gRPC header (flag, big-endian
+/// length) arrives, when the whole message fits the budget: taken piece by piece as they
+/// arrive, concurrent messages could each hold part of the budget and all be refused, none
+/// able to finish. Bytes beyond what a header announced (a header split across frames, a
+/// length over the budget, which the message-size limit then refuses) are taken as they come.
 struct Watched {
     inner: Body,
     state: Arc<BodyState>,
     /// The budget, for reward RPCs; `None` counts nothing.
     budget: Option<(Arc<Semaphore>, u64)>,
+    /// Bytes taken for the message being received that have not arrived yet.
+    reserved: u64,
+    /// Whether the first frame has been looked at for a message header.
+    header_seen: bool,
+}
+
+impl Watched {
+    /// Bytes to take from the budget for a data frame of `n` bytes starting with `data`.
+    fn bytes_to_take(&mut self, data: &[u8], limit: u64) -> u64 {
+        let n = data.len() as u64;
+        if !std::mem::replace(&mut self.header_seen, true) && data.len() >= 5 {
+            let length = u32::from_be_bytes([data[1], data[2], data[3], data[4]]);
+            let whole = 5 + u64::from(length);
+            if whole <= limit && whole >= n {
+                self.reserved = whole - n;
+                return whole;
+            }
+        }
+        let covered = n.min(self.reserved);
+        self.reserved -= covered;
+        n - covered
+    }
 }
 
 impl http_body::Body for Watched {
@@ -315,9 +343,11 @@ impl http_body::Body for Watched {
         match &polled {
             Poll::Ready(Some(Err(_))) => self.state.broken.store(true, Ordering::SeqCst),
             Poll::Ready(Some(Ok(frame))) => {
-                if let (Some(data), Some((budget, limit))) = (frame.data_ref(), &self.budget) {
-                    let n = u32::try_from(data.len()).unwrap_or(u32::MAX);
-                    match budget.clone().try_acquire_many_owned(n) {
+                if let (Some(data), Some((budget, limit))) = (frame.data_ref(), self.budget.clone())
+                {
+                    let take = self.bytes_to_take(data, limit);
+                    let n = u32::try_from(take).unwrap_or(u32::MAX);
+                    match budget.try_acquire_many_owned(n) {
                         Ok(permit) => {
                             let mut held =
                                 self.state.held.lock().unwrap_or_else(|p| p.into_inner());
@@ -440,6 +470,8 @@ where
                 inner,
                 state: body.clone(),
                 budget,
+                reserved: 0,
+                header_seen: false,
             })
         });
         Box::pin(async move {
@@ -481,6 +513,49 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn watched() -> Watched {
+        Watched {
+            inner: Body::empty(),
+            state: Arc::default(),
+            budget: None,
+            reserved: 0,
+            header_seen: false,
+        }
+    }
+
+    /// A gRPC message frame: flag, big-endian length, then the first `sent` bytes.
+    fn message(length: u32, sent: usize) -> Vec<u8> {
+        let mut m = vec![0u8];
+        m.extend(length.to_be_bytes());
+        m.resize(5 + sent, 7);
+        m
+    }
+
+    #[test]
+    fn a_message_is_taken_whole_when_its_header_arrives() {
+        let mut w = watched();
+        assert_eq!(w.bytes_to_take(&message(1000, 100), 4096), 1005);
+        assert_eq!(w.bytes_to_take(&[0; 600], 4096), 0, "already taken");
+        assert_eq!(w.bytes_to_take(&[0; 300], 4096), 0);
+        assert_eq!(
+            w.bytes_to_take(&[0; 50], 4096),
+            50,
+            "beyond the header's length"
+        );
+    }
+
+    #[test]
+    fn without_a_usable_header_bytes_are_taken_as_they_come() {
+        // Over the budget: the message-size limit refuses it; count what arrives.
+        let mut w = watched();
+        assert_eq!(w.bytes_to_take(&message(10_000, 100), 4096), 105);
+        assert_eq!(w.bytes_to_take(&[0; 100], 4096), 100);
+        // A header split across frames.
+        let mut w = watched();
+        assert_eq!(w.bytes_to_take(&[0, 0, 0], 4096), 3);
+        assert_eq!(w.bytes_to_take(&[0; 10], 4096), 10);
+    }
 
     #[test]
     fn grpc_timeouts_parse_in_every_unit() {
