@@ -11,8 +11,9 @@
 //!   its queued jobs, which the batchers then skip.
 //! - **Admission.** At most `--max-concurrent-requests` reward RPCs run at once; one more is
 //!   refused with RESOURCE_EXHAUSTED before its body is read. Request bodies take their bytes
-//!   from one server-wide budget (`--max-inflight-request-bytes`) as they arrive and hold them
-//!   until the request ends; a body that does not fit now is refused with RESOURCE_EXHAUSTED.
+//!   from one server-wide budget (`--max-inflight-request-bytes`), a whole message at once when
+//!   its gRPC header arrives, and hold them until the request ends; a body that does not fit
+//!   now is refused with RESOURCE_EXHAUSTED.
 //!   Together these bound the memory that request messages can take.
 //! - **Codes.** tonic's own refusals of oversized messages (OUT_OF_RANGE, or RESOURCE_EXHAUSTED
 //!   after decompression) are the caller's mistake: they become INVALID_ARGUMENT, so
