@@ -5,6 +5,14 @@ PYTHON ?= python3
 VENV := .venv
 ORT_VERSION ?= 1.31.1
 ORT_STAMP := $(VENV)/.ort-$(ORT_VERSION)
+# OpenVINO (`--device openvino`): the onnxruntime-openvino wheel's library, in its own virtualenv
+# (the wheel cannot share one with onnxruntime). Its newest release is built on ONNX Runtime 1.24.
+OPENVINO_VERSION ?= 1.24.1
+OPENVINO_VENV := .venv-openvino
+OPENVINO_STAMP := $(OPENVINO_VENV)/.ort-openvino-$(OPENVINO_VERSION)
+# Expanded when a recipe runs, after the virtualenv exists.
+OPENVINO_LIB = $(firstword $(wildcard $(OPENVINO_VENV)/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.*))
+OPENVINO_PRECISION ?= bf16
 MODEL ?= models/snake-clip
 # The trajectory reward head served with the default model (trained by `reward-head train`); a
 # head only works with the CLIP it was trained on, so another MODEL serves no head unless HEADS says.
@@ -22,7 +30,7 @@ PIP := $(VENV)/bin/pip --quiet --disable-pip-version-check
 PYTEST := $(VENV)/bin/python -m pytest -q -rs -p no:cacheprovider --timeout=300
 TEST_SERVER := target/debug/reward-server
 
-.PHONY: all venv python-venv build serve test test-python test-deploy server-debug lint fmt bench bench-model reward-bench clean
+.PHONY: all venv openvino-venv python-venv build serve serve-openvino test test-python test-deploy server-debug lint fmt bench bench-model reward-bench clean
 
 all: build
 
@@ -33,6 +41,14 @@ $(ORT_STAMP):
 
 ## venv: the project's virtualenv with ONNX Runtime (the server finds it on its own)
 venv: $(ORT_STAMP)
+
+$(OPENVINO_STAMP):
+	$(PYTHON) -m venv $(OPENVINO_VENV)
+	$(OPENVINO_VENV)/bin/pip install --quiet --disable-pip-version-check "onnxruntime-openvino==$(OPENVINO_VERSION)"
+	touch $@
+
+## openvino-venv: .venv-openvino with the onnxruntime-openvino wheel (its library runs --device openvino)
+openvino-venv: $(OPENVINO_STAMP)
 
 $(PY_STAMP): $(ORT_STAMP) $(PY_REQUIREMENTS) $(PY_CLIENT_SOURCES)
 	$(PIP) install $(addprefix -r ,$(PY_REQUIREMENTS))
@@ -53,9 +69,16 @@ serve: venv
 	$(CARGO) build --release -p reward-server --bin reward-server
 	./target/release/reward-server --model $(MODEL) $(HEADS) $(ARGS)
 
+## serve-openvino: `make serve` on OpenVINO with bf16 inference (this repo's fastest CPU path; README, GPUs and other execution providers)
+serve-openvino: venv openvino-venv
+	$(CARGO) build --release -p reward-server --bin reward-server
+	./target/release/reward-server --model $(MODEL) $(HEADS) --device openvino \
+		--openvino-precision $(OPENVINO_PRECISION) --ort-lib $(OPENVINO_LIB) $(ARGS)
+
 ## test: every test that runs without a GPU or downloads (Rust, then Python client and deployment)
-test: venv
-	$(CARGO) test --workspace --all-targets
+test: venv openvino-venv
+	@test -n "$(OPENVINO_LIB)" || { echo "no libonnxruntime.so in $(OPENVINO_VENV): make openvino-venv failed"; exit 1; }
+	REWARD_TEST_OPENVINO_LIB=$(abspath $(OPENVINO_LIB)) $(CARGO) test --workspace --all-targets
 	$(MAKE) test-python test-deploy
 
 # The binary `cargo test --workspace --all-targets` builds (with the tests' feature set), so
@@ -95,4 +118,4 @@ bench: venv
 
 clean:
 	$(CARGO) clean
-	rm -rf $(VENV) $(PY_CLIENT)/build $(PY_CLIENT)/src/*.egg-info
+	rm -rf $(VENV) $(OPENVINO_VENV) $(PY_CLIENT)/build $(PY_CLIENT)/src/*.egg-info

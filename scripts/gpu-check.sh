@@ -629,13 +629,15 @@ bench() { # NAME DEVICE MAX_BATCH CALLERS
         return
     fi
     printf '### reward-bench, server on %s, --max-batch %s, callers %s\n\n```\n' "$device" "$batch" "$callers" >>"$REPORT"
-    # The server reward-bench starts inherits the environment: REWARD_DEVICE picks its provider;
-    # 256 callers need more than the default 64 concurrent requests.
-    if ! env REWARD_DEVICE="$device" REWARD_TRT_ENGINE_CACHE="$WORK/trt-cache" \
+    # --device runs raw vision on the device beside the CPU provider and serves on it; the server
+    # reward-bench starts inherits the environment: 256 callers need more than the default 64
+    # concurrent requests.
+    if ! env REWARD_TRT_ENGINE_CACHE="$WORK/trt-cache" \
         REWARD_MAX_CONCURRENT_REQUESTS=1024 RUST_LOG=warn PYTHONPATH="$GPU_PYTHONPATH" \
-        timeout 300 "$BENCH_BIN" --model "$MODEL" --threads "$THREADS" --seconds "$WINDOW_S" \
-        --rounds "$ROUNDS" --callers "$callers" --max-batch "$batch" --server-binary "$SERVER_BIN" \
-        --ort-lib "$ORT_GPU_LIB" --python "$PYTHON" --json "$OUT/bench-$name.json" \
+        timeout 300 "$BENCH_BIN" --model "$MODEL" --device "$device" --threads "$THREADS" \
+        --seconds "$WINDOW_S" --rounds "$ROUNDS" --callers "$callers" --max-batch "$batch" \
+        --server-binary "$SERVER_BIN" --ort-lib "$ORT_GPU_LIB" --python "$PYTHON" \
+        --json "$OUT/bench-$name.json" \
         >"$WORK/bench.txt" 2>"$WORK/bench.err"; then
         cat "$WORK/bench.err" >>"$LOG"
         printf '```\n' >>"$REPORT"

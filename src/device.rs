@@ -11,7 +11,7 @@ use std::fmt;
 use std::path::PathBuf;
 use std::str::FromStr;
 
-use ort::ep::{self, ExecutionProvider};
+use ort::ep::{self, ArbitrarilyConfigurableExecutionProvider, ExecutionProvider};
 use ort::session::builder::SessionBuilder;
 
 use crate::error::StartupError;
@@ -88,6 +88,7 @@ impl Provider {
         &self,
         builder: SessionBuilder,
         options: &ProviderOptions,
+        threads: usize,
     ) -> Result<SessionBuilder, Box<(SessionBuilder, String)>> {
         let dispatch = match self {
             Self::Cpu => return Ok(builder),
@@ -106,9 +107,21 @@ impl Provider {
                 trt.build()
             }
             Self::OpenVino { device_type } => {
-                let mut ov = ep::OpenVINO::default().with_device_type(device_type);
-                if let Some(precision) = &options.openvino_precision {
-                    ov = ov.with_precision(precision);
+                // OpenVINO's own default is 8 threads, whatever the machine or --threads.
+                let mut ov = ep::OpenVINO::default()
+                    .with_device_type(device_type)
+                    .with_num_threads(threads.max(1));
+                match options.openvino_precision {
+                    None => {}
+                    // bf16 is not one of the provider's `precision` values: it is the OpenVINO
+                    // runtime's inference precision hint, passed through its `load_config` JSON.
+                    Some(OpenVinoPrecision::Bf16) => {
+                        let config = serde_json::json!({
+                            device_type.as_str(): { "INFERENCE_PRECISION_HINT": "bf16" }
+                        });
+                        ov = ov.with_arbitrary_config("load_config", config);
+                    }
+                    Some(precision) => ov = ov.with_precision(precision.ort_value()),
                 }
                 ov.build()
             }
@@ -223,8 +236,61 @@ pub struct ProviderOptions {
     pub trt_engine_cache: Option<PathBuf>,
     /// Let TensorRT run in fp16.
     pub trt_fp16: bool,
-    /// OpenVINO's precision hint (`FP32`, `FP16`, `ACCURACY`).
-    pub openvino_precision: Option<String>,
+    /// OpenVINO's inference precision (its own default when `None`: f32 on a CPU).
+    pub openvino_precision: Option<OpenVinoPrecision>,
+}
+
+/// The arithmetic OpenVINO runs the graphs in (the graphs themselves stay fp32).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OpenVinoPrecision {
+    /// float32 everywhere.
+    Fp32,
+    /// float16 (GPUs and NPUs).
+    Fp16,
+    /// bfloat16 matrix arithmetic (CPUs with AMX or AVX-512 BF16); about 2x fp32 on this
+    /// project's Sapphire Rapids machine at the same zero-shot accuracy.
+    Bf16,
+    /// The model's own precision, no lowering at all.
+    Accuracy,
+}
+
+impl OpenVinoPrecision {
+    /// The value of the provider's `precision` option (bf16 has none; see [`Provider::OpenVino`]).
+    fn ort_value(self) -> &'static str {
+        match self {
+            Self::Fp32 => "FP32",
+            Self::Fp16 => "FP16",
+            Self::Bf16 => "BF16",
+            Self::Accuracy => "ACCURACY",
+        }
+    }
+}
+
+impl fmt::Display for OpenVinoPrecision {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Self::Fp32 => "fp32",
+            Self::Fp16 => "fp16",
+            Self::Bf16 => "bf16",
+            Self::Accuracy => "accuracy",
+        })
+    }
+}
+
+impl FromStr for OpenVinoPrecision {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "fp32" | "f32" => Ok(Self::Fp32),
+            "fp16" | "f16" => Ok(Self::Fp16),
+            "bf16" => Ok(Self::Bf16),
+            "accuracy" => Ok(Self::Accuracy),
+            _ => Err(format!(
+                "unknown OpenVINO precision {s:?}: use fp32, fp16, bf16 or accuracy"
+            )),
+        }
+    }
 }
 
 /// Registers the first provider of `device` that the library and machine can run; returns the
@@ -234,6 +300,7 @@ pub fn apply(
     mut builder: SessionBuilder,
     device: &Device,
     options: &ProviderOptions,
+    threads: usize,
 ) -> Result<(SessionBuilder, Provider), StartupError> {
     let mut failures = Vec::new();
     for (i, provider) in device.chain.iter().enumerate() {
@@ -257,7 +324,7 @@ pub fn apply(
                 provider.install_hint()
             )
         } else {
-            match provider.register(builder, options) {
+            match provider.register(builder, options, threads) {
                 Ok(registered) => return Ok((registered, provider.clone())),
                 Err(failed) => {
                     let (recovered, message) = *failed;
@@ -300,5 +367,19 @@ mod tests {
         assert!(parse("cuda:x").unwrap_err().contains("not a GPU index"));
         assert!(parse("cpu,cuda").unwrap_err().contains("last"));
         assert!(parse("cuda,cuda:0").unwrap_err().contains("twice"));
+    }
+
+    #[test]
+    fn openvino_precisions_parse_and_bad_ones_name_the_values() {
+        let parse = |s: &str| s.parse::<OpenVinoPrecision>();
+        assert_eq!(parse("BF16").unwrap(), OpenVinoPrecision::Bf16);
+        assert_eq!(parse("f32").unwrap(), OpenVinoPrecision::Fp32);
+        assert_eq!(parse("FP16").unwrap().ort_value(), "FP16");
+        assert_eq!(parse("Accuracy").unwrap().to_string(), "accuracy");
+        assert!(
+            parse("int8")
+                .unwrap_err()
+                .contains("fp32, fp16, bf16 or accuracy")
+        );
     }
 }

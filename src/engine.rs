@@ -232,7 +232,20 @@ impl Engine {
         if provider != Provider::Cpu {
             warm_up(&mut vision, config.vision.max_batch, &model.vision_onnx)?;
         }
-        tracing::info!(device = %provider, precision = %model.precision, "execution provider");
+        match (
+            &provider,
+            config.session.provider_options.openvino_precision,
+        ) {
+            (Provider::OpenVino { .. }, Some(inference)) => tracing::info!(
+                device = %provider,
+                precision = %model.precision,
+                inference = %inference,
+                "execution provider"
+            ),
+            _ => {
+                tracing::info!(device = %provider, precision = %model.precision, "execution provider")
+            }
+        }
         if model.random_weights {
             tracing::warn!(
                 model = %model.root.display(),

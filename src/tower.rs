@@ -57,8 +57,12 @@ fn open_session(
         .map_err(|e| fail(&e))?
         .with_intra_op_spinning(options.spinning)
         .map_err(|e| fail(&e))?;
-    let (mut builder, provider) =
-        crate::device::apply(builder, &options.device, &options.provider_options)?;
+    let (mut builder, provider) = crate::device::apply(
+        builder,
+        &options.device,
+        &options.provider_options,
+        options.threads,
+    )?;
     let session = builder.commit_from_file(path).map_err(|e| fail(&e))?;
     Ok((session, provider))
 }

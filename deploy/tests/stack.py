@@ -9,6 +9,7 @@ gets a throwaway config, data directory and port; it scrapes every second.
 
 from __future__ import annotations
 
+import copy
 import fnmatch
 import hashlib
 import json
@@ -314,3 +315,191 @@ def container(deployment: dict) -> dict:
 def container_env(deployment: dict) -> dict[str, str | None]:
     """The reward-server container's environment, name to value."""
     return {e["name"]: e.get("value") for e in container(deployment)["env"]}
+
+
+# ---------------------------------------------------------------------------------------------
+# kustomize, as far as deploy/k8s* use it
+
+
+KUSTOMIZE_FIELDS = {"apiVersion", "kind", "resources", "components", "patches", "images", "labels"}
+"""The kustomization fields the renderer below understands; any other makes it fail."""
+
+# The strategic-merge keys of the lists of a Deployment that have one (Kubernetes' OpenAPI
+# `x-kubernetes-patch-merge-key`), by their path with list indices left out. Lists not named here
+# are replaced whole by a strategic-merge patch, as Kubernetes' own (tolerations among them).
+_POD = ("spec", "template", "spec")
+SMP_MERGE_KEYS: dict[tuple[str, ...], str] = {
+    _POD + ("volumes",): "name",
+    _POD + ("imagePullSecrets",): "name",
+    **{
+        _POD + (containers, *field): key
+        for containers in ("containers", "initContainers")
+        for field, key in (((), "name"), (("env",), "name"), (("volumeMounts",), "mountPath"),
+                           (("ports",), "containerPort"))
+    },
+}
+
+
+def strategic_merge(original: Any, patch: Any, path: tuple[str, ...] = ()) -> Any:
+    """`patch` merged into `original` the way kustomize merges a strategic-merge patch of a
+    Deployment: maps key by key, a null deleting its key; lists with a merge key (SMP_MERGE_KEYS)
+    item by item, the patch's items first in its order (merged with the original's of the same
+    key), then the original's other items in theirs; every other list and value replaced. Patch
+    directives (`$patch`, `$setElementOrder`, ...) are not supported and raise ValueError."""
+    if isinstance(patch, dict):
+        directives = [k for k in patch if str(k).startswith("$")]
+        if directives:
+            raise ValueError(f"{'.'.join(path)}: patch directives {directives} are not supported")
+        merged = dict(original) if isinstance(original, dict) else {}
+        for key, value in patch.items():
+            if value is None:
+                merged.pop(key, None)
+            else:
+                merged[key] = strategic_merge(merged.get(key), value, (*path, key))
+        return merged
+    if isinstance(patch, list):
+        key = SMP_MERGE_KEYS.get(path)
+        if key is None:
+            return [strategic_merge(None, item, path) for item in patch]
+        before = original if isinstance(original, list) else []
+        by_key = {item[key]: item for item in before}
+        patched = [strategic_merge(by_key.get(item[key]), item, path) for item in patch]
+        named = {item[key] for item in patch}
+        return patched + [item for item in before if item[key] not in named]
+    return patch
+
+
+def _selected(resource: dict, target: dict) -> bool:
+    """Whether a patch's target selects `resource` (by kind and name, all that is used here)."""
+    unknown = set(target) - {"kind", "name"}
+    if unknown:
+        raise ValueError(f"patch target fields {sorted(unknown)} are not supported")
+    names = {"kind": resource["kind"], "name": resource["metadata"]["name"]}
+    return all(names[field] == value for field, value in target.items())
+
+
+def _apply_patch(resources: list[dict], root: Path, entry: dict) -> None:
+    """Applies one `patches` entry (a file: a JSON patch when it holds a list, else a
+    strategic-merge patch) to the resources it targets, in place. A patch that selects nothing
+    raises: kustomize skips a targeted one silently, but here that is a broken component."""
+    unknown = set(entry) - {"path", "target"}
+    if unknown:
+        raise ValueError(f"{root}: patch fields {sorted(unknown)} are not supported")
+    import jsonpatch  # only the deployment tests have it
+
+    patch = yaml.safe_load((root / entry["path"]).read_text())
+    target = entry.get("target")
+    if target is None:
+        if isinstance(patch, list):
+            raise ValueError(f"{root / entry['path']}: a JSON patch needs a target")
+        target = {"kind": patch["kind"], "name": patch["metadata"]["name"]}
+    selected = [i for i, r in enumerate(resources) if _selected(r, target)]
+    if not selected:
+        raise ValueError(f"{root / entry['path']}: no resource matches {target}")
+    for i in selected:
+        if not isinstance(patch, list) and resources[i]["kind"] != "Deployment":
+            raise ValueError(f"{root / entry['path']}: merge keys are only known for Deployments")
+        if isinstance(patch, list):
+            resources[i] = jsonpatch.apply_patch(resources[i], patch)
+        else:
+            # The patch's own type and name only say what it is for: the target's are kept.
+            body = {k: v for k, v in patch.items() if k not in ("apiVersion", "kind", "metadata")}
+            metadata = {k: v for k, v in patch.get("metadata", {}).items() if k != "name"}
+            if metadata:
+                body["metadata"] = metadata
+            resources[i] = strategic_merge(resources[i], body)
+
+
+def _apply_labels(resources: list[dict], root: Path, entry: dict) -> None:
+    """Applies one `labels` entry: its pairs on every resource's metadata.labels (the only
+    placement used here: includeSelectors and includeTemplates false)."""
+    if entry.get("includeSelectors", False) or entry.get("includeTemplates", False):
+        raise ValueError(f"{root}: labels on selectors or templates are not supported")
+    for resource in resources:
+        resource.setdefault("metadata", {}).setdefault("labels", {}).update(entry["pairs"])
+
+
+def _apply_image(resources: list[dict], root: Path, entry: dict) -> None:
+    """Applies one `images` entry (name, newName, newTag) to the containers of the
+    resources' pod templates whose image is `name`, with or without a tag."""
+    unknown = set(entry) - {"name", "newName", "newTag"}
+    if unknown:
+        raise ValueError(f"{root}: image fields {sorted(unknown)} are not supported")
+    for resource in resources:
+        pod = resource.get("spec", {}).get("template", {}).get("spec", {})
+        for c in pod.get("containers", []) + pod.get("initContainers", []):
+            if "@" in c["image"]:
+                raise ValueError(f"{c['image']}: image digests are not supported")
+            # The tag is after the last colon, unless that colon is a registry's port.
+            name, colon, tag = c["image"].rpartition(":")
+            if not colon or "/" in tag:
+                name, tag = c["image"], ""
+            if name == entry["name"]:
+                tag = entry.get("newTag", tag)
+                c["image"] = entry.get("newName", name) + (f":{tag}" if tag else "")
+
+
+def _accumulate(root: Path, resources: list[dict], kind: str) -> list[dict]:
+    """kustomize's accumulation of the kustomization in `root` onto `resources`: its resources
+    (files, or directories built on their own), then its components in order (each applied to
+    everything accumulated so far), then its own patches in order, labels and images."""
+    k = yaml.safe_load((root / "kustomization.yaml").read_text())
+    if k.get("kind", "Kustomization") != kind:
+        raise ValueError(f"{root}: a {k.get('kind', 'Kustomization')} where a {kind} belongs")
+    unknown = set(k) - KUSTOMIZE_FIELDS
+    if unknown:
+        raise ValueError(f"{root}: kustomization fields {sorted(unknown)} are not supported")
+    for entry in k.get("resources", []):
+        path = root / entry
+        if path.is_dir():
+            resources += kustomize_build(path)
+        else:
+            resources += [d for d in yaml.safe_load_all(path.read_text()) if d]
+    for entry in k.get("components", []):
+        resources = _accumulate(root / entry, resources, "Component")
+    for entry in k.get("patches", []):
+        _apply_patch(resources, root, entry)
+    for entry in k.get("labels", []):
+        _apply_labels(resources, root, entry)
+    for entry in k.get("images", []):
+        _apply_image(resources, root, entry)
+    return resources
+
+
+def kustomize_build(root: Path) -> list[dict]:
+    """What `kubectl kustomize root` renders, for the fields deploy/k8s* use (KUSTOMIZE_FIELDS;
+    anything else raises instead of being ignored), in the order the resources are listed rather
+    than kustomize's order by kind."""
+    return _accumulate(root, [], "Kustomization")
+
+
+def apply_component(resources: list[dict], root: Path) -> list[dict]:
+    """The component in `root` applied to `resources`, as an overlay listing it would."""
+    return _accumulate(root, copy.deepcopy(resources), "Component")
+
+
+def kubectl_kustomize(root: Path) -> list[dict] | None:
+    """`kubectl kustomize root`, parsed; None when kubectl is not installed."""
+    kubectl = shutil.which("kubectl")
+    if kubectl is None:
+        return None
+    out = subprocess.run(
+        [kubectl, "kustomize", str(root)], capture_output=True, text=True, check=True
+    ).stdout
+    return [d for d in yaml.safe_load_all(out) if d]
+
+
+def by_kind(docs: list[dict]) -> dict[tuple[str, str], dict]:
+    """Rendered resources by (kind, name); raises on a duplicate."""
+    out: dict[tuple[str, str], dict] = {}
+    for doc in docs:
+        key = (doc["kind"], doc["metadata"]["name"])
+        assert key not in out, f"{key} rendered twice"
+        out[key] = doc
+    return out
+
+
+def rendered_deployment(docs: list[dict]) -> dict:
+    """The one Deployment of a render."""
+    (deployment,) = [d for d in docs if d["kind"] == "Deployment"]
+    return deployment

@@ -1,10 +1,12 @@
-"""The GPU deployment: deploy/Dockerfile.gpu, the deploy/k8s-gpu overlay and scripts/gpu-check.sh.
+"""The GPU deployment: deploy/Dockerfile.gpu, the deploy/k8s-gpu overlay (the base plus
+deploy/components/gpu) and scripts/gpu-check.sh.
 
 No GPU, Docker engine or cluster is here, so what is checked is what can be without one: the
 Dockerfile statically (hadolint, its build stage is the CPU image's, pinned bases, the CUDA
 major the onnxruntime-gpu wheel needs, non-root, the health subcommand, the CPU image's ports
-and settings); the overlay as kustomize applies it (its RFC 6902 patch applied with `jsonpatch`,
-validated strictly, compared with `kubectl kustomize` where installed); and the settings it
+and settings); the overlay as kustomize renders it (stack.kustomize_build applies the component's
+patches, the render is validated strictly and compared with `kubectl kustomize` where installed;
+test_overlay_renders.py holds it to its render from before it was a component); and the settings it
 passes against the real server binary, which must accept every one of them and, asked for
 `cuda` with the CPU-only library this machine has, stop at start-up with one line naming the
 provider and the wheel (and, given onnxruntime-gpu's library through ORT_GPU_LIB, with a line
@@ -30,12 +32,24 @@ import pytest
 import yaml
 from reward_client import RewardClient
 from reward_client.testing import LocalServer
-from stack import MODEL, REPO, container, dockerfile_instructions, ignored_by
+from stack import (
+    MODEL,
+    REPO,
+    apply_component,
+    by_kind,
+    container,
+    dockerfile_instructions,
+    ignored_by,
+    kubectl_kustomize,
+    kustomize_build,
+    rendered_deployment,
+)
 from stack import container_env as env
 from test_manifests import VERSIONS
 
 BASE = REPO / "deploy" / "k8s"
 GPU = REPO / "deploy" / "k8s-gpu"
+GPU_COMPONENT = REPO / "deploy" / "components" / "gpu"
 DOCKERFILE = REPO / "deploy" / "Dockerfile"
 GPU_DOCKERFILE = REPO / "deploy" / "Dockerfile.gpu"
 GPU_IGNORE = REPO / "deploy" / "Dockerfile.gpu.dockerignore"
@@ -45,8 +59,8 @@ SCRIPT = REPO / "scripts" / "gpu-check.sh"
 # (libcudart.so.13, libcublas.so.13) and its wheel's `cuda` extra (nvidia-cuda-runtime~=13.0).
 # A new ORT_VERSION fails the test until its line is added here, after looking at its wheel.
 ONNXRUNTIME_GPU_CUDA_MAJOR = {"1.31.1": 13}
-# The host memory ONNX Runtime takes with CUDA, cuDNN, cuBLAS and ViT-B/32 fp32, as gpu.yaml's
-# comment estimates it (not measured: no GPU was at hand).
+# The host memory ONNX Runtime takes with CUDA, cuDNN, cuBLAS and ViT-B/32 fp32, as
+# deploy/components/gpu/gpu.yaml's comment estimates it (not measured: no GPU was at hand).
 GPU_HOST_MODEL_BYTES = 2.5e9
 IMAGE_TENSOR_BYTES = 12 * 224**2  # one queued ViT-B/32 input, 3 x 224 x 224 float32
 
@@ -214,33 +228,52 @@ def kustomization() -> dict:
     return yaml.safe_load((GPU / "kustomization.yaml").read_text())
 
 
+def component() -> dict:
+    """The GPU component's kustomization.yaml."""
+    return yaml.safe_load((GPU_COMPONENT / "kustomization.yaml").read_text())
+
+
 def base_deployment() -> dict:
     """The base Deployment."""
     return yaml.safe_load((BASE / "deployment.yaml").read_text())
 
 
+def patches() -> dict[str, list | dict]:
+    """The component's patches of the Deployment by file name: a JSON patch (a list) or a
+    strategic-merge patch (a Deployment)."""
+    return {p["path"]: yaml.safe_load((GPU_COMPONENT / p["path"]).read_text())
+            for p in component()["patches"]}
+
+
 def patch_operations() -> list[dict]:
-    """The overlay's JSON patch of the Deployment."""
-    (patch,) = kustomization()["patches"]
-    return yaml.safe_load((GPU / patch["path"]).read_text())
+    """The component's JSON patch (of the Deployment's env)."""
+    (operations,) = [p for p in patches().values() if isinstance(p, list)]
+    return operations
 
 
 def gpu_deployment(base: dict | None = None) -> dict:
-    """The base Deployment (or `base`) with the overlay's patch applied."""
-    return jsonpatch.apply_patch(base or base_deployment(), patch_operations())
+    """The overlay's Deployment as kustomize renders it, or the component applied to `base`."""
+    if base is None:
+        return rendered_deployment(kustomize_build(GPU))
+    return rendered_deployment(apply_component([base], GPU_COMPONENT))
 
 
-def test_the_overlay_patches_the_base_deployment_with_a_pinned_gpu_image() -> None:
+def test_the_overlay_is_the_base_plus_the_component_with_a_pinned_gpu_image() -> None:
     k = kustomization()
     assert k["resources"] == ["../k8s"]
-    (patch,) = k["patches"]
-    assert patch["target"] == {"kind": "Deployment", "name": base_deployment()["metadata"]["name"]}
-    (image,) = k["images"]
+    assert k["components"] == ["../components/gpu"]
+    assert not {"patches", "images"} & set(k), "the component owns the overlay's changes"
+    c = component()
+    assert (c["apiVersion"], c["kind"]) == ("kustomize.config.k8s.io/v1alpha1", "Component")
+    for patch in c["patches"]:
+        assert patch["target"] == {"kind": "Deployment", "name": base_deployment()["metadata"]["name"]}
+    (image,) = c["images"]
     base_images = yaml.safe_load((BASE / "kustomization.yaml").read_text())["images"]
     (base_image,) = base_images
     assert image["name"] == base_image["name"] == container(base_deployment())["image"]
     # The crate's version, as the base's tag, marked as the GPU build; never `latest`.
     assert image["newTag"] == f"{base_image['newTag']}-cuda"
+    assert container(gpu_deployment())["image"] == f"{image['name']}:{image['newTag']}"
 
 
 @pytest.mark.parametrize("version", VERSIONS)
@@ -249,21 +282,12 @@ def test_the_patched_deployment_validates_strictly(version: str) -> None:
 
 
 def test_kustomize_renders_what_the_tests_check() -> None:
-    kubectl = shutil.which("kubectl")
-    if kubectl is None:
-        pytest.skip("kubectl is not installed (the patch is still applied with jsonpatch above)")
-    out = subprocess.run(
-        [kubectl, "kustomize", str(GPU)], capture_output=True, text=True, check=True
-    ).stdout
-    docs = list(yaml.safe_load_all(out))
-    (rendered,) = [d for d in docs if d["kind"] == "Deployment"]
-    expected = gpu_deployment()
-    (image,) = kustomization()["images"]
-    assert container(rendered)["image"] == f"{container(expected)['image']}:{image['newTag']}"
-    container(rendered)["image"] = container(expected)["image"]
-    assert rendered["spec"]["template"]["spec"] == expected["spec"]["template"]["spec"]
+    rendered = kubectl_kustomize(GPU)
+    if rendered is None:
+        pytest.skip("kubectl is not installed (stack.kustomize_build still renders the overlay)")
+    assert by_kind(rendered) == by_kind(kustomize_build(GPU))
     # The base's other resources come along unchanged.
-    assert {d["kind"] for d in docs} >= {"Service", "HorizontalPodAutoscaler", "NetworkPolicy"}
+    assert {d["kind"] for d in rendered} >= {"Service", "HorizontalPodAutoscaler", "NetworkPolicy"}
 
 
 def test_a_reordered_base_makes_the_patch_fail_instead_of_changing_the_wrong_variable() -> None:
@@ -272,12 +296,18 @@ def test_a_reordered_base_makes_the_patch_fail_instead_of_changing_the_wrong_var
     variables[2], variables[3] = variables[3], variables[2]
     with pytest.raises(jsonpatch.JsonPatchTestFailed):
         gpu_deployment(base)
-    # Every replacement of an env entry is guarded by a test of its name.
+    # Every replacement of an env entry is guarded by a test of its name, and new entries are
+    # appended, so the secure component's appended entries never shift what is replaced.
     operations = patch_operations()
     for i, op in enumerate(operations):
-        if op["op"] == "replace" and "/env/" in op["path"]:
+        assert "/env/" in op["path"], "the JSON patch is the env's; the rest is strategic"
+        if op["op"] == "replace":
             guard = operations[i - 1]
             assert guard["op"] == "test" and guard["path"] == op["path"].rsplit("/", 1)[0] + "/name"
+        elif op["op"] == "add":
+            assert op["path"].endswith("/env/-"), op
+        else:
+            assert op["op"] == "test", op
 
 
 def test_each_pod_gets_one_gpu_on_a_gpu_node() -> None:
@@ -329,7 +359,7 @@ def test_the_worst_case_memory_fits_the_limit() -> None:
     assert peak < limit, f"{peak / 1e9:.2f} GB worst case over the {limit / 1e9:.2f} GB limit"
     assert limit > quantity(container(base_deployment())["resources"]["limits"]["memory"])
     # The comment's figures are the ones used here.
-    comment = (GPU / "gpu.yaml").read_text()
+    comment = (GPU_COMPONENT / "gpu.yaml").read_text()
     assert f"{GPU_HOST_MODEL_BYTES / 1e9:.1f} GB" in comment and f"= {peak / 1e9:.1f} GB" in comment
 
 
@@ -506,7 +536,7 @@ def test_the_fatbin_pruner_keeps_only_the_named_architecture(tmp_path: Path) -> 
 # What scripts/gpu-check.sh passes to reward-server and to reward-bench.
 SCRIPT_SERVER_FLAGS = ("--model", "--listen", "--no-metrics", "--device", "--ort-lib", "--threads",
                        "--trt-engine-cache", "--max-batch")
-SCRIPT_BENCH_FLAGS = ("--model", "--threads", "--seconds", "--rounds", "--callers", "--max-batch",
+SCRIPT_BENCH_FLAGS = ("--model", "--device", "--threads", "--seconds", "--rounds", "--callers", "--max-batch",
                       "--server-binary", "--ort-lib", "--python", "--json")
 
 
@@ -517,7 +547,7 @@ def test_the_flags_and_settings_the_gpu_check_passes_are_the_binaries(binary: Pa
         assert flag in text and re.search(rf"^\s+{flag}\b", server_help, flags=re.M), flag
     # The settings it hands reward-bench's server through the environment are server flags too.
     used = set(re.findall(r"\b(REWARD_[A-Z_]+)=", text))
-    assert {"REWARD_DEVICE", "REWARD_MAX_CONCURRENT_REQUESTS"} <= used
+    assert {"REWARD_MAX_CONCURRENT_REQUESTS", "REWARD_TRT_ENGINE_CACHE"} <= used
     assert used <= set(re.findall(r"\[env: (\w+)=", server_help)), used
     bench = binary.parent / "reward-bench"
     if not bench.is_file():

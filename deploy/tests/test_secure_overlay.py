@@ -1,8 +1,10 @@
 """The secure overlay (deploy/k8s-secure): TLS and API keys on, probes over TLS.
 
-The overlay is a JSON patch of the base Deployment, the same RFC 6902 patch kustomize applies;
-the tests apply it with `jsonpatch`, validate the result strictly, check it against the server's
-flags, and run its probe command for real against a server started with the overlay's settings.
+The overlay is the base plus deploy/components/secure, whose patches (a JSON patch appending to
+the env, a strategic-merge patch for the rest) kustomize applies; the tests render it with
+stack.kustomize_build (compared with `kubectl kustomize` where installed), validate the result
+strictly, check it against the server's flags, and run its probe command for real against a
+server started with the overlay's settings.
 """
 
 from __future__ import annotations
@@ -13,17 +15,25 @@ import shutil
 import subprocess
 from pathlib import Path
 
-import jsonpatch
 import kubernetes_validate
 import pytest
 import yaml
 from reward_client.testing import LocalServer
-from stack import MODEL, REPO, container
+from stack import (
+    MODEL,
+    REPO,
+    by_kind,
+    container,
+    kubectl_kustomize,
+    kustomize_build,
+    rendered_deployment,
+)
 from stack import container_env as env
 from test_manifests import VERSIONS
 
 BASE = REPO / "deploy" / "k8s"
 SECURE = REPO / "deploy" / "k8s-secure"
+SECURE_COMPONENT = REPO / "deploy" / "components" / "secure"
 MOUNT_ROOT = "/etc/reward-server"
 
 
@@ -37,19 +47,30 @@ def base_deployment() -> dict:
     return yaml.safe_load((BASE / "deployment.yaml").read_text())
 
 
+def component() -> dict:
+    """The secure component's kustomization.yaml."""
+    return yaml.safe_load((SECURE_COMPONENT / "kustomization.yaml").read_text())
+
+
 def secure_deployment() -> dict:
-    """The base Deployment with the overlay's patch applied."""
-    (patch,) = kustomization()["patches"]
-    operations = yaml.safe_load((SECURE / patch["path"]).read_text())
-    return jsonpatch.apply_patch(base_deployment(), operations)
+    """The overlay's Deployment as kustomize renders it."""
+    return rendered_deployment(kustomize_build(SECURE))
 
 
-def test_the_overlay_patches_the_base_deployment() -> None:
+def test_the_overlay_is_the_base_plus_the_component() -> None:
     k = kustomization()
     assert k["resources"] == ["../k8s"]
-    (patch,) = k["patches"]
+    assert k["components"] == ["../components/secure"]
+    assert "patches" not in k, "the component owns the overlay's changes"
+    c = component()
+    assert (c["apiVersion"], c["kind"]) == ("kustomize.config.k8s.io/v1alpha1", "Component")
     base = base_deployment()
-    assert patch["target"] == {"kind": "Deployment", "name": base["metadata"]["name"]}
+    for patch in c["patches"]:
+        assert patch["target"] == {"kind": "Deployment", "name": base["metadata"]["name"]}
+    # The base's image, tag included: TLS does not change what runs.
+    assert "images" not in c
+    base_image = container(rendered_deployment(kustomize_build(BASE)))["image"]
+    assert container(secure_deployment())["image"] == base_image
 
 
 @pytest.mark.parametrize("version", VERSIONS)
@@ -58,19 +79,10 @@ def test_the_patched_deployment_validates_strictly(version: str) -> None:
 
 
 def test_kustomize_renders_what_the_tests_check() -> None:
-    kubectl = shutil.which("kubectl")
-    if kubectl is None:
-        pytest.skip("kubectl is not installed (the patch is still applied with jsonpatch above)")
-    out = subprocess.run(
-        [kubectl, "kustomize", str(SECURE)], capture_output=True, text=True, check=True
-    ).stdout
-    (rendered,) = [d for d in yaml.safe_load_all(out) if d["kind"] == "Deployment"]
-    expected = secure_deployment()
-    # The base's kustomization pins the image tag; everything else is the patch's doing.
-    image = container(rendered)["image"]
-    assert image.startswith(container(expected)["image"] + ":")
-    container(rendered)["image"] = container(expected)["image"]
-    assert rendered["spec"]["template"]["spec"] == expected["spec"]["template"]["spec"]
+    rendered = kubectl_kustomize(SECURE)
+    if rendered is None:
+        pytest.skip("kubectl is not installed (stack.kustomize_build still renders the overlay)")
+    assert by_kind(rendered) == by_kind(kustomize_build(SECURE))
 
 
 def test_secrets_are_mounted_as_directories_and_the_flags_point_into_them(binary: Path) -> None:

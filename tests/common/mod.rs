@@ -45,6 +45,41 @@ pub fn tiny_clip() -> PathBuf {
     repo().join("models/tiny-clip")
 }
 
+/// The `onnxruntime-openvino` wheel's library, for the OpenVINO tests: `REWARD_TEST_OPENVINO_LIB`
+/// (which `make test` sets after installing the wheel into `.venv-openvino`; a path there that
+/// does not exist fails the test), else `.venv-openvino`'s if it exists. `None` (the test is
+/// skipped, saying so) only where neither is, e.g. a bare `cargo test` on a fresh clone.
+pub fn openvino_lib() -> Option<PathBuf> {
+    if let Some(path) = std::env::var_os("REWARD_TEST_OPENVINO_LIB").filter(|p| !p.is_empty()) {
+        let path = PathBuf::from(path);
+        assert!(
+            path.is_file(),
+            "REWARD_TEST_OPENVINO_LIB={} does not exist: run `make openvino-venv`",
+            path.display()
+        );
+        return Some(path);
+    }
+    let lib = repo().join(".venv-openvino/lib");
+    let found = std::fs::read_dir(&lib).ok().and_then(|dirs| {
+        dirs.filter_map(Result::ok).find_map(|python| {
+            let capi = python.path().join("site-packages/onnxruntime/capi");
+            std::fs::read_dir(capi)
+                .ok()?
+                .filter_map(Result::ok)
+                .find_map(|f| {
+                    let name = f.file_name().to_string_lossy().into_owned();
+                    (name.starts_with("libonnxruntime.so.") && f.path().is_file()).then(|| f.path())
+                })
+        })
+    });
+    if found.is_none() {
+        eprintln!(
+            "skipped: no onnxruntime-openvino library (run `make openvino-venv`, or set REWARD_TEST_OPENVINO_LIB)"
+        );
+    }
+    found
+}
+
 /// A running server process, stopped with SIGTERM when dropped.
 pub struct TestServer {
     child: Option<Child>,

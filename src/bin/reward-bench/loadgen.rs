@@ -9,6 +9,13 @@
 //! ...), each server window's ratio is taken against the baselines of its own round, and the
 //! medians are printed. A call that straddles a window's edge counts by the share of it inside
 //! the window, so the 64-caller figure does not move in steps of a whole batch.
+//!
+//! With `--device` other than cpu, a second raw vision session runs on that device from the same
+//! ONNX Runtime library, measured in every round right after the CPU one (cpu batch 1, cpu batch
+//! 32, device batch 1, device batch 32), and the server serves on the device; the device's
+//! speed-up over the CPU provider and each server run's share of both raw sessions are taken
+//! within each round, so the machine's drift moves both sides alike. (A fallback list that ends
+//! on the CPU, such as `cuda,cpu` on a library without CUDA, measures the CPU provider only.)
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -19,6 +26,7 @@ use hdrhistogram::Histogram;
 use serde::Serialize;
 
 use reward_server::batcher::BatchModel;
+use reward_server::device::{Device, Provider, ProviderOptions};
 use reward_server::model_dir::{ModelDir, Precision};
 use reward_server::preprocess::{ImageData, Preprocessor};
 use reward_server::proto::reward_service_client::RewardServiceClient;
@@ -49,6 +57,10 @@ pub struct BenchConfig {
     pub server_binary: PathBuf,
     /// ONNX Runtime library, if not found automatically.
     pub ort_lib: Option<PathBuf>,
+    /// Where the server runs and, unless it is cpu, a second raw vision session.
+    pub device: Device,
+    /// Settings of the device's provider (raw session and server).
+    pub provider_options: ProviderOptions,
     /// Rounds of interleaved windows.
     pub rounds: usize,
     /// Python interpreter with onnxruntime for the plain reference (`None`: skip it).
@@ -77,14 +89,22 @@ pub struct Report {
     pub model: String,
     /// Which graphs were measured: "fp32", "fp16" or "int8".
     pub precision: String,
+    /// The `--device` the server ran with, as given ("cpu" by default; a fallback list such as
+    /// "cuda:0,cpu" whole).
+    pub device: String,
     /// Threads per session.
     pub threads: usize,
     /// Whether idle ONNX Runtime threads spin.
     pub spinning: bool,
     /// Rounds of interleaved windows the medians are over.
     pub rounds: usize,
-    /// Raw session runs (vision batch 1 and 32, text padded both ways), medians over rounds.
+    /// Raw session runs (vision batch 1 and 32 on the CPU provider, then on the device when it
+    /// is not cpu, then text padded both ways on the CPU), medians over rounds.
     pub raw: Vec<Run>,
+    /// The device's raw vision session against the CPU provider's, when `--device` got a
+    /// provider other than the CPU.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub device_vs_cpu: Option<DeviceRatio>,
     /// The plain Python onnxruntime session at vision batch 32, median over rounds.
     pub python_batch32: Option<Run>,
     /// Server runs, one per caller count, medians over rounds.
@@ -102,10 +122,25 @@ pub struct Report {
 pub struct Ratio {
     /// The server run.
     pub name: String,
-    /// Median over rounds of server / raw vision batch 32 (this process's own session).
+    /// Median over rounds of server / raw vision batch 32 (this process's own session on the CPU
+    /// provider, whatever the device).
     pub of_raw_batch32: f64,
+    /// Median over rounds of server / raw vision batch 32 on the device, when it was measured.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub of_device_raw_batch32: Option<f64>,
     /// Median over rounds of server / Python onnxruntime batch 32, when measured.
     pub of_python_batch32: Option<f64>,
+}
+
+/// The device's raw vision throughput over the CPU provider's, both from the same library.
+#[derive(Debug, Clone, Serialize)]
+pub struct DeviceRatio {
+    /// The provider the device's session ran on (e.g. "openvino:CPU").
+    pub provider: String,
+    /// Median over rounds of device / CPU items per second at batch 1.
+    pub raw_batch1: f64,
+    /// Median over rounds of device / CPU items per second at batch 32.
+    pub raw_batch32: f64,
 }
 
 fn median(mut values: Vec<f64>) -> f64 {
@@ -138,19 +173,26 @@ fn summarize(name: impl Into<String>, h: &Histogram<u64>, items: u64, elapsed: D
     }
 }
 
-/// Calls `f` (which handles `batch` items) repeatedly for `seconds`, after one warm-up call.
-fn measure(name: &str, batch: usize, seconds: f64, mut f: impl FnMut()) -> Run {
-    f();
+/// Calls `f` (which handles `batch` items) repeatedly for `seconds`, after one warm-up call; the
+/// first call that fails ends the measurement with its error, naming it.
+fn measure(
+    name: &str,
+    batch: usize,
+    seconds: f64,
+    mut f: impl FnMut() -> Result<(), String>,
+) -> anyhow::Result<Run> {
+    let mut call = || f().map_err(|e| anyhow::anyhow!("{name}: {e}"));
+    call()?;
     let mut h = histogram();
     let started = Instant::now();
     let mut calls = 0u64;
     while started.elapsed().as_secs_f64() < seconds || calls < 3 {
         let t = Instant::now();
-        f();
+        call()?;
         h.record(t.elapsed().as_micros().max(1) as u64).ok();
         calls += 1;
     }
-    summarize(name, &h, calls * batch as u64, started.elapsed())
+    Ok(summarize(name, &h, calls * batch as u64, started.elapsed()))
 }
 
 /// A 64x64 frame like the Snake's renderer produces; `seed` varies the pixels.
@@ -189,6 +231,38 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
     let options = SessionOptions {
         spinning: config.spinning,
         ..SessionOptions::cpu(config.threads)
+    };
+    // The device's session first, so a provider that cannot start ends the run with its one-line
+    // start-up error before anything is measured.
+    let mut device_vision = if config.device == Device::default() {
+        None
+    } else {
+        eprintln!("vision session on --device {} ...", config.device);
+        let device_options = SessionOptions {
+            device: config.device.clone(),
+            provider_options: config.provider_options.clone(),
+            ..options.clone()
+        };
+        let tower = VisionTower::load(
+            &env,
+            &model.vision_onnx,
+            &device_options,
+            model.image.crop_size,
+        )?;
+        if *tower.provider() == Provider::Cpu {
+            // A fallback list that ended on the CPU: its runs would repeat the CPU provider's.
+            eprintln!(
+                "--device {} fell back to the CPU provider: raw vision runs there only",
+                config.device
+            );
+            None
+        } else {
+            eprintln!(
+                "raw vision runs on {} beside the CPU provider",
+                tower.provider()
+            );
+            Some(tower)
+        }
     };
 
     eprintln!("preprocessing ...");
@@ -241,8 +315,8 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
                 pad_full,
             )?;
             raw.push(measure(name, ids.len(), config.seconds, || {
-                text.run(&ids).expect("text run");
-            }));
+                text.run(&ids).map(drop)
+            })?);
         }
     }
 
@@ -255,8 +329,9 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
         .build()?;
     let rounds = config.rounds.max(1);
     let mut python_ok = config.python.is_some();
-    let (mut raw_rounds, mut python_rounds, mut server_rounds) =
-        (Vec::new(), Vec::new(), Vec::new());
+    let device_provider = device_vision.as_ref().map(|t| t.provider().to_string());
+    let (mut raw_rounds, mut device_rounds, mut python_rounds, mut server_rounds) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for round in 1..=rounds {
         let mut this_raw = Vec::new();
         for batch in [1usize, 32] {
@@ -266,10 +341,19 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
                 &format!("raw vision batch {batch}"),
                 batch,
                 config.seconds,
-                || {
-                    vision.run(&inputs).expect("vision run");
-                },
-            ));
+                || vision.run(&inputs).map(drop),
+            )?);
+        }
+        let mut this_device = Vec::new();
+        if let (Some(tower), Some(provider)) = (device_vision.as_mut(), &device_provider) {
+            for batch in [1usize, 32] {
+                let name = format!("raw vision batch {batch} on {provider}");
+                eprintln!("round {round}/{rounds}: {name} ...");
+                let inputs = vec![tensor.clone(); batch];
+                this_device.push(measure(&name, batch, config.seconds, || {
+                    tower.run(&inputs).map(drop)
+                })?);
+            }
         }
         let python = match (&config.python, python_ok) {
             (Some(python), true) => {
@@ -291,6 +375,7 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
             this_server.push(runtime.block_on(load(&server.addr, callers, config.seconds))?);
         }
         raw_rounds.push(this_raw);
+        device_rounds.push(this_device);
         python_rounds.push(python);
         server_rounds.push(this_server);
     }
@@ -298,7 +383,21 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
     let column = |rows: &[Vec<Run>], i: usize| -> Run {
         median_run(&rows.iter().map(|r| r[i].clone()).collect::<Vec<_>>())
     };
-    raw.splice(0..0, (0..2).map(|i| column(&raw_rounds, i)));
+    let device_runs = if device_provider.is_some() { 2 } else { 0 };
+    raw.splice(
+        0..0,
+        (0..2)
+            .map(|i| column(&raw_rounds, i))
+            .chain((0..device_runs).map(|i| column(&device_rounds, i))),
+    );
+    // Median over rounds of `f(round)`.
+    let over_rounds = |f: &dyn Fn(usize) -> f64| median((0..rounds).map(f).collect());
+    let ips = |rows: &[Vec<Run>], r: usize, i: usize| rows[r][i].items_per_second;
+    let device_vs_cpu = device_provider.as_ref().map(|provider| DeviceRatio {
+        provider: provider.clone(),
+        raw_batch1: over_rounds(&|r| ips(&device_rounds, r, 0) / ips(&raw_rounds, r, 0)),
+        raw_batch32: over_rounds(&|r| ips(&device_rounds, r, 1) / ips(&raw_rounds, r, 1)),
+    });
     let python_batch32 = python_rounds
         .iter()
         .cloned()
@@ -314,6 +413,9 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
                     })
                     .collect(),
             ),
+            of_device_raw_batch32: device_provider
+                .as_ref()
+                .map(|_| over_rounds(&|r| ips(&server_rounds, r, i) / ips(&device_rounds, r, 1))),
             of_python_batch32: python_batch32.as_ref().map(|_| {
                 median(
                     (0..rounds)
@@ -332,10 +434,12 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
     Ok(Report {
         model: config.model.display().to_string(),
         precision: config.precision.to_string(),
+        device: config.device.to_string(),
         threads: config.threads,
         spinning: config.spinning,
         rounds,
         raw,
+        device_vs_cpu,
         python_batch32,
         server: (0..config.callers.len())
             .map(|i| column(&server_rounds, i))
@@ -410,6 +514,17 @@ pub fn serve(config: &BenchConfig) -> anyhow::Result<Served> {
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit());
     cmd.args(["--precision", config.precision.name()]);
+    cmd.arg("--device").arg(config.device.to_string());
+    let provider = &config.provider_options;
+    if let Some(precision) = provider.openvino_precision {
+        cmd.arg("--openvino-precision").arg(precision.to_string());
+    }
+    if provider.trt_fp16 {
+        cmd.arg("--trt-fp16");
+    }
+    if let Some(dir) = &provider.trt_engine_cache {
+        cmd.arg("--trt-engine-cache").arg(dir);
+    }
     if let Some(lib) = &config.ort_lib {
         cmd.arg("--ort-lib").arg(lib);
     }
@@ -496,8 +611,8 @@ async fn load(addr: &str, callers: usize, seconds: f64) -> anyhow::Result<Run> {
 /// The report as the README's table, with the ratios the targets are stated in.
 pub fn render(report: &Report) -> String {
     let mut out = format!(
-        "model {} ({}), {} thread(s) per session, spinning {}\n\n| measurement | items/s | p50 ms | p99 ms |\n|---|---:|---:|---:|\n",
-        report.model, report.precision, report.threads, report.spinning
+        "model {} ({}), device {}, {} thread(s) per session, spinning {}\n\n| measurement | items/s | p50 ms | p99 ms |\n|---|---:|---:|---:|\n",
+        report.model, report.precision, report.device, report.threads, report.spinning
     );
     for r in report
         .raw
@@ -538,23 +653,50 @@ pub fn render(report: &Report) -> String {
         "ratios (medians over {} interleaved rounds, each against its own round's baselines):\n",
         report.rounds
     );
-    for r in &report.ratios {
+    let device = report.device_vs_cpu.as_ref();
+    if let Some(d) = device {
         out += &format!(
-            "{}: {:.1}% of raw batch-32 throughput",
-            r.name,
-            100.0 * r.of_raw_batch32
+            "{} vs the CPU provider, same library, same rounds: raw batch 1 {:.2}x, raw batch 32 {:.2}x\n",
+            d.provider, d.raw_batch1, d.raw_batch32
         );
+    }
+    for r in &report.ratios {
+        match (device, r.of_device_raw_batch32) {
+            (Some(d), Some(of_device)) => {
+                out += &format!(
+                    "{}: {:.1}% of {} raw batch-32 throughput, {:.1}% of the CPU provider's",
+                    r.name,
+                    100.0 * of_device,
+                    d.provider,
+                    100.0 * r.of_raw_batch32
+                )
+            }
+            _ => {
+                out += &format!(
+                    "{}: {:.1}% of raw batch-32 throughput",
+                    r.name,
+                    100.0 * r.of_raw_batch32
+                )
+            }
+        }
         match r.of_python_batch32 {
             Some(p) => out += &format!(", {:.1}% of Python onnxruntime batch 32\n", 100.0 * p),
             None => out += "\n",
         }
     }
-    if let (Some(b1), Some(s1)) = (
-        find("raw vision batch 1"),
-        report.server.iter().find(|r| r.name == "server, 1 callers"),
-    ) {
+    let server1 = report.server.iter().find(|r| r.name == "server, 1 callers");
+    if let (Some(b1), Some(s1)) = (find("raw vision batch 1"), server1) {
         out += &format!(
             "1 caller p50 minus raw batch-1 p50: {:+.2} ms\n",
+            s1.p50_ms - b1.p50_ms
+        );
+    }
+    if let (Some(d), Some(s1)) = (device, server1)
+        && let Some(b1) = find(&format!("raw vision batch 1 on {}", d.provider))
+    {
+        out += &format!(
+            "1 caller p50 minus {} raw batch-1 p50: {:+.2} ms\n",
+            d.provider,
             s1.p50_ms - b1.p50_ms
         );
     }

@@ -1,7 +1,9 @@
 //! `reward-bench`: raw ONNX throughput vs the server's, on one machine, in one run.
 use std::path::PathBuf;
+use std::process::ExitCode;
 
 use clap::Parser;
+use reward_server::device::{Device, OpenVinoPrecision, ProviderOptions};
 use reward_server::model_dir::Precision;
 #[path = "../../../benches/fixtures/mod.rs"]
 mod fixtures;
@@ -11,7 +13,9 @@ mod soak;
 use loadgen::BenchConfig;
 
 /// Measures raw Session::run throughput (batch 1 and 32), text padding, preprocessing, and the
-/// server over loopback with concurrent single-image callers; prints the ratios.
+/// server over loopback with concurrent single-image callers; prints the ratios. With a --device
+/// other than cpu, raw vision also runs on that device beside the CPU provider, in the same
+/// rounds, and the server serves on it.
 #[derive(Parser, Debug)]
 #[command(version, about)]
 struct Args {
@@ -46,9 +50,25 @@ struct Args {
     /// The reward-server binary (default: next to this one).
     #[arg(long)]
     server_binary: Option<PathBuf>,
-    /// Path of libonnxruntime.so.
+    /// Path of libonnxruntime.so. With a --device other than cpu it must have both the CPU
+    /// provider and that device's (the onnxruntime-gpu and onnxruntime-openvino wheels' do).
     #[arg(long, env = "REWARD_ORT_LIB")]
     ort_lib: Option<PathBuf>,
+    /// Where the server runs, and a second raw vision session beside the CPU one: cpu,
+    /// cuda[:ID], tensorrt[:ID], openvino[:CPU|GPU|NPU], or a fallback list such as cuda,cpu.
+    #[arg(long, env = "REWARD_DEVICE", default_value = "cpu")]
+    device: Device,
+    /// OpenVINO: the arithmetic it runs in (fp32, fp16, bf16 or accuracy), for the raw device
+    /// session and the server.
+    #[arg(long, env = "REWARD_OPENVINO_PRECISION")]
+    openvino_precision: Option<OpenVinoPrecision>,
+    /// TensorRT: allow fp16 kernels (raw device session and server).
+    #[arg(long, env = "REWARD_TRT_FP16")]
+    trt_fp16: bool,
+    /// TensorRT: keep built engines and the timing cache in this folder (raw device session and
+    /// server).
+    #[arg(long, env = "REWARD_TRT_ENGINE_CACHE")]
+    trt_engine_cache: Option<PathBuf>,
     /// Rounds of interleaved windows (raw, Python, server); figures are medians over rounds.
     #[arg(long, default_value_t = 3)]
     rounds: usize,
@@ -67,8 +87,19 @@ struct Args {
     soak: Option<f64>,
 }
 
-fn main() -> anyhow::Result<()> {
-    let args = Args::parse();
+/// Runs the benchmark; an error (a provider that cannot start, a missing model, a server that
+/// would not listen) ends it with one line on stderr and exit status 1, never a backtrace.
+fn main() -> ExitCode {
+    match bench(Args::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("Error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn bench(args: Args) -> anyhow::Result<()> {
     let config = BenchConfig {
         model: args.model,
         precision: Precision::from_flags(args.precision, args.quantized)
@@ -83,6 +114,12 @@ fn main() -> anyhow::Result<()> {
             .server_binary
             .unwrap_or_else(loadgen::sibling_server_binary),
         ort_lib: args.ort_lib,
+        device: args.device,
+        provider_options: ProviderOptions {
+            trt_engine_cache: args.trt_engine_cache,
+            trt_fp16: args.trt_fp16,
+            openvino_precision: args.openvino_precision,
+        },
         rounds: args.rounds.max(1),
         python: (!args.no_python).then(|| {
             args.python.unwrap_or_else(|| {

@@ -5,6 +5,7 @@ use std::time::Duration;
 
 use clap::{Parser, Subcommand};
 use reward_server::batcher::BatcherConfig;
+use reward_server::device::{Device, Provider};
 use reward_server::model_dir::Precision;
 use reward_server::{EngineConfig, ServerConfig};
 
@@ -47,16 +48,17 @@ pub struct Args {
     /// list such as cuda,cpu. A provider the ONNX Runtime library or the machine lacks stops
     /// start-up unless a later one in the list runs.
     #[arg(long, env = "REWARD_DEVICE", default_value = "cpu")]
-    device: reward_server::device::Device,
+    device: Device,
     /// TensorRT: keep built engines and the timing cache in this folder, so restarts skip the build.
     #[arg(long, env = "REWARD_TRT_ENGINE_CACHE")]
     trt_engine_cache: Option<PathBuf>,
     /// TensorRT: allow fp16 kernels.
     #[arg(long, env = "REWARD_TRT_FP16")]
     trt_fp16: bool,
-    /// OpenVINO: precision hint (FP32, FP16 or ACCURACY).
+    /// OpenVINO: the arithmetic it runs in: fp32, fp16 (GPUs), bf16 (CPUs with AMX or
+    /// AVX-512 BF16) or accuracy (the model's own); default OpenVINO's (fp32 on a CPU).
     #[arg(long, env = "REWARD_OPENVINO_PRECISION")]
-    openvino_precision: Option<String>,
+    openvino_precision: Option<reward_server::device::OpenVinoPrecision>,
     /// Longest a job waits for company that is already on its way, e.g. "5ms".
     #[arg(long, env = "REWARD_MAX_DELAY", default_value = "5ms", value_parser = humantime::parse_duration)]
     max_delay: Duration,
@@ -216,6 +218,18 @@ fn positive(s: &str) -> Result<usize, String> {
     }
 }
 
+/// A provider's flags without that provider in `--device` do nothing: said once at start-up (a
+/// warning, not a refusal: deployments set these through the environment for every device).
+fn warn_unused_provider_flags(device: &Device, trt: bool, openvino: bool) {
+    let has = |f: fn(&Provider) -> bool| device.chain.iter().any(f);
+    if trt && !has(|p| matches!(p, Provider::TensorRt { .. })) {
+        tracing::warn!(%device, "--trt-engine-cache and --trt-fp16 only apply to --device tensorrt: ignored");
+    }
+    if openvino && !has(|p| matches!(p, Provider::OpenVino { .. })) {
+        tracing::warn!(%device, "--openvino-precision only applies to --device openvino: ignored");
+    }
+}
+
 fn parse_head(spec: &str) -> Result<(String, PathBuf), String> {
     reward_server::head_registry::parse_spec(spec)
 }
@@ -259,6 +273,11 @@ impl Args {
             engine.session.threads = t;
         }
         engine.session.spinning = self.ort_spinning;
+        warn_unused_provider_flags(
+            &self.device,
+            self.trt_engine_cache.is_some() || self.trt_fp16,
+            self.openvino_precision.is_some(),
+        );
         engine.session.device = self.device;
         // Without --max-batch, a GPU gets bigger batches once it is known to be the one in use.
         engine.gpu_max_batch = self.max_batch.is_none().then_some(128);

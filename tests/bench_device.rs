@@ -1,0 +1,154 @@
+//! `reward-bench --device`: the real binaries, on tiny-clip. With OpenVINO (the
+//! `onnxruntime-openvino` wheel's library, which has the CPU provider too) the report has raw
+//! vision on the device beside the CPU provider's, the ratios between them, and the server serving
+//! on the device; `--device cpu` reports none of that; a device the library lacks ends the run
+//! with its one start-up line, not a panic.
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+
+use common::{last_line, openvino_lib, repo, server_binary, tiny_clip};
+
+/// Runs a short reward-bench (one round, half-second windows, one caller) with `extra` flags;
+/// returns whether it succeeded, its stdout and its stderr.
+fn bench(extra: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_reward-bench"))
+        .arg("--model")
+        .arg(tiny_clip())
+        .arg("--server-binary")
+        .arg(server_binary())
+        .args(["--seconds", "0.5", "--rounds", "1", "--callers", "1"])
+        .args(["--no-python", "--threads", "1"])
+        .args(extra)
+        .current_dir(repo())
+        .env_remove("REWARD_DEVICE")
+        .env_remove("REWARD_OPENVINO_PRECISION")
+        .env_remove("REWARD_TRT_FP16")
+        .env_remove("REWARD_TRT_ENGINE_CACHE")
+        .env_remove("REWARD_PRECISION")
+        .env("RUST_LOG", "warn,reward_server::engine=info")
+        .env("RUST_BACKTRACE", "1")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(!stderr.contains("panicked"), "panic: {stderr}");
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    (out.status.success(), stdout, stderr)
+}
+
+fn report(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn items_per_second(report: &serde_json::Value, name: &str) -> f64 {
+    report["raw"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["name"] == name)
+        .unwrap_or_else(|| panic!("no raw run {name:?} in {report}"))["items_per_second"]
+        .as_f64()
+        .unwrap()
+}
+
+#[test]
+fn openvino_runs_beside_the_cpu_provider_and_the_ratios_are_reported() {
+    let Some(lib) = openvino_lib() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("bench.json");
+    let (ok, stdout, stderr) = bench(&[
+        "--device",
+        "openvino",
+        "--openvino-precision",
+        "bf16",
+        "--ort-lib",
+        lib.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stderr}");
+    // The server it started serves on the device, with the precision passed through.
+    assert!(
+        stderr.contains("execution provider device=openvino:CPU precision=fp32 inference=bf16"),
+        "{stderr}"
+    );
+    let r = report(&json);
+    assert_eq!(r["device"], "openvino:CPU");
+    for name in [
+        "raw vision batch 1",
+        "raw vision batch 32",
+        "raw vision batch 1 on openvino:CPU",
+        "raw vision batch 32 on openvino:CPU",
+    ] {
+        assert!(items_per_second(&r, name) > 0.0, "{name}: {r}");
+    }
+    let d = &r["device_vs_cpu"];
+    assert_eq!(d["provider"], "openvino:CPU");
+    for key in ["raw_batch1", "raw_batch32"] {
+        assert!(d[key].as_f64().unwrap() > 0.0, "{key}: {r}");
+    }
+    let ratio = &r["ratios"][0];
+    assert_eq!(ratio["name"], "server, 1 callers");
+    for key in ["of_raw_batch32", "of_device_raw_batch32"] {
+        assert!(ratio[key].as_f64().unwrap() > 0.0, "{key}: {r}");
+    }
+    assert!(
+        stdout
+            .contains("openvino:CPU vs the CPU provider, same library, same rounds: raw batch 1 "),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("of openvino:CPU raw batch-32 throughput, ")
+            && stdout.contains("% of the CPU provider's"),
+        "{stdout}"
+    );
+}
+
+#[test]
+fn on_the_cpu_the_report_has_no_device_figures() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("bench.json");
+    let (ok, stdout, stderr) = bench(&["--device", "cpu", "--json", json.to_str().unwrap()]);
+    assert!(ok, "{stderr}");
+    let r = report(&json);
+    assert_eq!(r["device"], "cpu");
+    assert!(r.get("device_vs_cpu").is_none(), "{r}");
+    assert!(r["ratios"][0].get("of_device_raw_batch32").is_none(), "{r}");
+    let names: Vec<&str> = r["raw"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|run| run["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names,
+        [
+            "raw vision batch 1",
+            "raw vision batch 32",
+            "raw text batch 16, padded to longest",
+            "raw text batch 16, padded to context"
+        ]
+    );
+    assert!(
+        stdout.contains("server, 1 callers: ") && stdout.contains("% of raw batch-32 throughput"),
+        "{stdout}"
+    );
+    assert!(!stdout.contains("vs the CPU provider"), "{stdout}");
+}
+
+#[test]
+fn a_device_the_library_lacks_ends_the_run_with_its_start_up_line() {
+    let (ok, stdout, stderr) = bench(&["--device", "cuda"]);
+    assert!(!ok, "cuda ran on the CPU-only library: {stdout}");
+    let line = last_line(&stderr);
+    assert!(
+        line.starts_with("Error: --device cuda:0: ")
+            && line.contains("CUDAExecutionProvider")
+            && line.contains("onnxruntime-gpu"),
+        "{stderr}"
+    );
+    assert!(!stderr.to_lowercase().contains("backtrace"), "{stderr}");
+    assert!(stdout.is_empty(), "measured before failing: {stdout}");
+}

@@ -1,0 +1,225 @@
+//! `--device openvino` with the `onnxruntime-openvino` wheel's library (`make openvino-venv`):
+//! the real binary serving snake-clip on OpenVINO, at its default f32 and with bf16 inference,
+//! against the same model on ONNX Runtime's CPU provider; and the start-up of a device OpenVINO
+//! does not have. Without that library (a bare `cargo test` on a fresh clone) the OpenVINO tests
+//! say they are skipped; `make test` installs it and always runs them.
+
+mod common;
+
+use std::path::Path;
+
+use common::{TestServer, encoded, last_line, openvino_lib, repo, run_to_exit as run};
+use reward_server::proto::{EmbedRequest, InfoRequest};
+
+/// Least cosine of an OpenVINO f32 row to the CPU provider's (the same arithmetic, other kernels).
+const MIN_COSINE_F32: f32 = 0.9999;
+/// Least cosine of a bf16-inference row to the CPU provider's fp32 row (the fp16 twins' bound).
+const MIN_COSINE_BF16: f32 = 0.999;
+
+fn cosine(a: &[f32], b: &[f32]) -> f32 {
+    let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+    dot / (common::norm(a) * common::norm(b))
+}
+
+/// The 50 reference pictures of the five CLIP Snake goals, and each one's goal.
+fn references() -> (Vec<Vec<u8>>, Vec<String>, Vec<usize>) {
+    let root = repo().join("assets/prompt_references");
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("manifest.json")).unwrap())
+            .unwrap();
+    let goals = manifest["goals"].as_object().unwrap();
+    let (mut pictures, mut labels) = (Vec::new(), Vec::new());
+    for (i, goal) in goals.values().enumerate() {
+        for reference in goal["references"].as_array().unwrap() {
+            let file = root.join(reference["file"].as_str().unwrap());
+            pictures.push(std::fs::read(file).unwrap());
+            labels.push(i);
+        }
+    }
+    (pictures, goals.keys().cloned().collect(), labels)
+}
+
+/// What one server makes of the references: image rows, goal-text rows, `Info.device`.
+async fn embed(server: &TestServer) -> (Vec<Vec<f32>>, Vec<Vec<f32>>, String) {
+    let (pictures, goals, _) = references();
+    let mut client = server.client().await;
+    let r = client
+        .embed(EmbedRequest {
+            images: pictures.into_iter().map(encoded).collect(),
+            texts: goals,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let info = client.info(InfoRequest {}).await.unwrap().into_inner();
+    let rows = |e: Vec<reward_server::proto::Embedding>| e.into_iter().map(|e| e.values).collect();
+    (rows(r.images), rows(r.texts), info.device)
+}
+
+/// Each picture's goal: the goal text its embedding is most similar to (CLIP's zero-shot pick).
+fn picks(images: &[Vec<f32>], texts: &[Vec<f32>]) -> Vec<usize> {
+    images
+        .iter()
+        .map(|image| {
+            (0..texts.len())
+                .max_by(|&a, &b| cosine(image, &texts[a]).total_cmp(&cosine(image, &texts[b])))
+                .unwrap()
+        })
+        .collect()
+}
+
+fn snake_clip() -> std::path::PathBuf {
+    repo().join("models/snake-clip")
+}
+
+fn start_openvino(lib: &Path, extra: &[&str]) -> TestServer {
+    let lib = lib.to_str().unwrap();
+    let mut args = vec!["--device", "openvino", "--ort-lib", lib];
+    args.extend_from_slice(extra);
+    TestServer::start_with_model(&snake_clip(), &args)
+}
+
+#[tokio::test]
+async fn openvino_serves_the_cpu_providers_embeddings_and_zero_shot_picks() {
+    let Some(lib) = openvino_lib() else { return };
+    let cpu = TestServer::start_with_model(&snake_clip(), &[]);
+    let f32 = start_openvino(&lib, &[]);
+    let bf16 = start_openvino(&lib, &["--openvino-precision", "bf16"]);
+    let (images, texts, device) = embed(&cpu).await;
+    assert_eq!(device, "cpu");
+    let (_, _, labels) = references();
+    let cpu_picks = picks(&images, &texts);
+    let right = cpu_picks
+        .iter()
+        .zip(&labels)
+        .filter(|(p, l)| p == l)
+        .count();
+    assert!(
+        right >= 45,
+        "snake-clip picks {right} of 50 goals right on the CPU"
+    );
+
+    for (name, server, least_allowed) in [
+        ("f32", &f32, MIN_COSINE_F32),
+        ("bf16", &bf16, MIN_COSINE_BF16),
+    ] {
+        let (ov_images, ov_texts, device) = embed(server).await;
+        assert_eq!(device, "openvino:CPU", "{name}: Info.device");
+        assert_eq!(
+            server.metric("reward_device_info{provider=\"openvino:CPU\"}"),
+            1.0,
+            "{name}"
+        );
+        for (kind, ov, reference) in [("image", &ov_images, &images), ("text", &ov_texts, &texts)] {
+            assert_eq!(ov.len(), reference.len());
+            let mut least = f32::INFINITY;
+            for (i, (a, b)) in ov.iter().zip(reference).enumerate() {
+                assert!(
+                    (common::norm(a) - 1.0).abs() < 1e-5,
+                    "{name} {kind} {i} is not unit"
+                );
+                least = least.min(cosine(a, b));
+            }
+            eprintln!(
+                "openvino {name}: least cosine of a {kind} row to the CPU provider's {least}"
+            );
+            assert!(
+                least >= least_allowed,
+                "openvino {name}: a {kind} row at cosine {least} to the CPU provider's"
+            );
+        }
+        assert_eq!(
+            picks(&ov_images, &ov_texts),
+            cpu_picks,
+            "openvino {name} picks other goals than the CPU provider"
+        );
+    }
+    // bf16 is really in use: its rows are not the f32 ones.
+    let (bf16_images, _, _) = embed(&bf16).await;
+    let (f32_images, _, _) = embed(&f32).await;
+    let moved = bf16_images
+        .iter()
+        .zip(&f32_images)
+        .map(|(a, b)| common::max_diff(a, b))
+        .fold(0.0, f32::max);
+    assert!(
+        moved > 1e-4,
+        "bf16 rows within {moved} of f32's: was the hint applied?"
+    );
+    let logged = bf16.stderr();
+    assert!(
+        logged
+            .iter()
+            .any(|l| l.contains("execution provider") && l.contains("inference=bf16")),
+        "the start log names the inference precision: {logged:?}"
+    );
+}
+
+#[test]
+fn an_openvino_device_the_machine_lacks_stops_startup_in_one_line() {
+    let Some(lib) = openvino_lib() else { return };
+    let model = snake_clip();
+    let (model, lib) = (model.to_str().unwrap(), lib.to_str().unwrap());
+    // No Intel GPU or NPU on a CI machine (this test assumes as much; it fails, saying so, on
+    // one that has them).
+    for device in ["openvino:GPU", "openvino:NPU"] {
+        let (ok, code, stderr) = run(
+            &["--model", model, "--device", device, "--ort-lib", lib],
+            &[],
+        );
+        assert!(!ok, "{device} started: does this machine have one?");
+        assert_eq!(code, Some(1), "{stderr}");
+        let line = last_line(&stderr);
+        for part in [
+            device,
+            "OpenVINOExecutionProvider",
+            "could not start on this machine",
+        ] {
+            assert!(line.contains(part), "{part:?} missing from {line:?}");
+        }
+    }
+}
+
+#[tokio::test]
+async fn a_missing_openvino_device_falls_back_to_the_cpu_when_listed() {
+    let Some(lib) = openvino_lib() else { return };
+    let server = TestServer::start_with_model(
+        &snake_clip(),
+        &[
+            "--device",
+            "openvino:GPU,cpu",
+            "--ort-lib",
+            lib.to_str().unwrap(),
+        ],
+    );
+    let (_, _, device) = embed(&server).await;
+    assert_eq!(device, "cpu");
+    assert!(
+        server
+            .stderr()
+            .iter()
+            .any(|l| l.contains("trying the next one of --device") && l.contains("openvino:GPU")),
+        "the fallback is logged"
+    );
+}
+
+#[test]
+fn openvino_precision_without_openvino_is_ignored_with_a_warning() {
+    let model = snake_clip();
+    let model = model.to_str().unwrap();
+    let (ok, code, stderr) = run(&["--model", model, "--openvino-precision", "int8"], &[]);
+    assert!(!ok && code == Some(2), "{stderr}");
+    assert!(
+        stderr.contains("unknown OpenVINO precision \"int8\": use fp32, fp16, bf16 or accuracy"),
+        "{stderr}"
+    );
+    let server = TestServer::start_with_model(&snake_clip(), &["--openvino-precision", "bf16"]);
+    assert!(
+        server
+            .stderr()
+            .iter()
+            .any(|l| l.contains("--openvino-precision only applies to --device openvino")),
+        "{:?}",
+        server.stderr()
+    );
+}
