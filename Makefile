@@ -12,7 +12,8 @@ OPENVINO_VENV := .venv-openvino
 OPENVINO_STAMP := $(OPENVINO_VENV)/.ort-openvino-$(OPENVINO_VERSION)
 # Expanded when a recipe runs, after the virtualenv exists.
 OPENVINO_LIB = $(firstword $(wildcard $(OPENVINO_VENV)/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.*))
-OPENVINO_PRECISION ?= bf16
+# bf16 where the CPU has AMX (2-3x here); without it OpenVINO's bf16 is slower than fp32.
+OPENVINO_PRECISION ?= $(if $(shell grep -m 1 -ow amx_bf16 /proc/cpuinfo 2>/dev/null),bf16,fp32)
 MODEL ?= models/snake-clip
 # The trajectory reward head served with the default model (trained by `reward-head train`); a
 # head only works with the CLIP it was trained on, so another MODEL serves no head unless HEADS says.
@@ -69,7 +70,7 @@ serve: venv
 	$(CARGO) build --release -p reward-server --bin reward-server
 	./target/release/reward-server --model $(MODEL) $(HEADS) $(ARGS)
 
-## serve-openvino: `make serve` on OpenVINO with bf16 inference (this repo's fastest CPU path; README, GPUs and other execution providers)
+## serve-openvino: `make serve` on OpenVINO, bf16 on CPUs with AMX (this machine's fastest path; README, GPUs and other execution providers)
 serve-openvino: venv openvino-venv
 	$(CARGO) build --release -p reward-server --bin reward-server
 	./target/release/reward-server --model $(MODEL) $(HEADS) --device openvino \

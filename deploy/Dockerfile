@@ -9,10 +9,23 @@
 #   docker run --rm -p 50051:50051 -p 9464:9464 -v "$PWD/models/clip-vit-b32:/models/model:ro" reward-server
 # Flags are environment variables (REWARD_THREADS, REWARD_MAX_BATCH, ...; see `reward-server --help`)
 # or arguments after the image name.
+#
+# The OpenVINO flavour is the same Dockerfile with the onnxruntime-openvino wheel's library and
+# OpenVINO beside it (215 MB of libraries, the CPU wheel's 29 MB; x86-64 only; OpenVINO's CPU
+# device: its GPU plugin needs an OpenCL ICD the image lacks). bf16 pays off with AMX (README).
+# The wheel's newest release is 1.24.1 (the Makefile's OPENVINO_VERSION; a test checks), so both
+# build args change together:
+#   docker build -f deploy/Dockerfile --build-arg ORT_PACKAGE=onnxruntime-openvino --build-arg ORT_VERSION=1.24.1 -t reward-server:0.1.0-openvino .
+# The device is picked at run time, not baked in (deploy/components/openvino sets it in Kubernetes):
+#   docker run --rm -p 50051:50051 -p 9464:9464 -e REWARD_DEVICE=openvino -e REWARD_OPENVINO_PRECISION=bf16 reward-server:0.1.0-openvino
+# Without REWARD_DEVICE it serves on ONNX Runtime's CPU provider, from the same library.
 
 ARG RUST_VERSION=1.92
 ARG PYTHON_VERSION=3.11
 ARG DEBIAN_VERSION=bookworm
+# The wheel the ONNX Runtime library comes from: onnxruntime (the CPU provider) or
+# onnxruntime-openvino (with ORT_VERSION=1.24.1, see above).
+ARG ORT_PACKAGE=onnxruntime
 # Keep in step with ORT_VERSION in the Makefile (a test checks).
 ARG ORT_VERSION=1.31.1
 
@@ -30,11 +43,18 @@ COPY crates crates
 RUN cargo build --release --locked -p reward-server --bin reward-server \
     && install -D target/release/reward-server /out/reward-server
 
-# Only the shared library of the onnxruntime wheel is needed, not its Python package.
+# Only the shared libraries of the wheel are needed, not its Python package: every lib*.so* of its
+# capi folder, which find each other there (RPATH $ORIGIN). The CPU wheel's are libonnxruntime and
+# libonnxruntime_providers_shared; the OpenVINO wheel's add the OpenVINO provider, OpenVINO, its
+# device plugins (loaded at run time from that folder) and TBB. `test -f` stops the build when the
+# wheel has no libonnxruntime.so.${ORT_VERSION}, which ORT_DYLIB_PATH below names.
 FROM python:${PYTHON_VERSION}-slim-bookworm AS onnxruntime
+ARG ORT_PACKAGE
 ARG ORT_VERSION
-RUN pip install --no-cache-dir --no-deps --target /wheel "onnxruntime==${ORT_VERSION}" \
-    && install -D "/wheel/onnxruntime/capi/libonnxruntime.so.${ORT_VERSION}" "/out/libonnxruntime.so.${ORT_VERSION}"
+RUN pip install --no-cache-dir --no-deps --target /wheel "${ORT_PACKAGE}==${ORT_VERSION}" \
+    && test -f "/wheel/onnxruntime/capi/libonnxruntime.so.${ORT_VERSION}" \
+    && mkdir -p /out \
+    && cp /wheel/onnxruntime/capi/lib*.so* /out/
 
 # The runtime needs no Python: the health check is the server binary's own `health` subcommand.
 FROM debian:${DEBIAN_VERSION}-slim

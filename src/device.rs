@@ -293,6 +293,25 @@ impl FromStr for OpenVinoPrecision {
     }
 }
 
+/// Whether this CPU has AMX bf16 (`amx_bf16` in `/proc/cpuinfo`'s flags), where OpenVINO's bf16
+/// doubles throughput; `None` where that cannot be read (not Linux). Without it bf16 costs: with
+/// plain AVX-512 OpenVINO emulates it (about 1/30 of fp32 where simulated).
+pub fn cpu_has_amx_bf16() -> Option<bool> {
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    Some(flags_have(&cpuinfo, "amx_bf16"))
+}
+
+/// Whether the first `flags` line of a `/proc/cpuinfo` text lists `flag`.
+fn flags_have(cpuinfo: &str, flag: &str) -> bool {
+    cpuinfo
+        .lines()
+        .find_map(|l| {
+            l.strip_prefix("flags")
+                .map(|rest| rest.trim_start_matches([' ', '\t', ':']))
+        })
+        .is_some_and(|flags| flags.split_whitespace().any(|f| f == flag))
+}
+
 /// Registers the first provider of `device` that the library and machine can run; returns the
 /// builder and the provider in use. A provider that fails is logged when another follows it,
 /// and is the start-up error when it was the last.
@@ -333,7 +352,7 @@ pub fn apply(
                     // start-up error is one line.
                     let message = message.split_whitespace().collect::<Vec<_>>().join(" ");
                     format!(
-                        "{} is in the library but could not start on this machine ({message}); check the driver and that the device exists",
+                        "{} is in the library but could not start on this machine ({message}); check that the provider's libraries (libonnxruntime_providers_*.so and what they load) sit beside the ONNX Runtime library, the driver, and that the device exists",
                         provider.ort_name()
                     )
                 }
@@ -367,6 +386,16 @@ mod tests {
         assert!(parse("cuda:x").unwrap_err().contains("not a GPU index"));
         assert!(parse("cpu,cuda").unwrap_err().contains("last"));
         assert!(parse("cuda,cuda:0").unwrap_err().contains("twice"));
+    }
+
+    #[test]
+    fn amx_is_read_from_the_flags_line_only() {
+        let sapphire = "processor\t: 0\nmodel name\t: Xeon amx_bf16\nflags\t\t: fpu avx512f amx_bf16 amx_tile\n";
+        assert!(flags_have(sapphire, "amx_bf16"));
+        let ice_lake = "model name\t: amx_bf16 lookalike\nflags\t\t: fpu avx512f avx512_bf16x\n";
+        assert!(!flags_have(ice_lake, "amx_bf16"));
+        assert!(!flags_have(ice_lake, "avx512_bf16"));
+        assert!(!flags_have("", "amx_bf16"));
     }
 
     #[test]

@@ -14,6 +14,7 @@ import fnmatch
 import hashlib
 import json
 import os
+import re
 import struct
 import shutil
 import subprocess
@@ -503,3 +504,41 @@ def rendered_deployment(docs: list[dict]) -> dict:
     """The one Deployment of a render."""
     (deployment,) = [d for d in docs if d["kind"] == "Deployment"]
     return deployment
+
+
+# ---------------------------------------------------------------------------------------------
+# ONNX Runtime wheels' libraries and throwaway overlays
+
+
+def wheel_library(venv: Path) -> Path | None:
+    """The libonnxruntime.so.* of the onnxruntime wheel installed in `venv` (relative to the
+    repository), found as the Makefile's OPENVINO_LIB is; None when there is none."""
+    capi = "lib/python3*/site-packages/onnxruntime/capi"
+    found = sorted((REPO / venv).glob(f"{capi}/libonnxruntime.so.*"))
+    return found[0] if found else None
+
+
+def makefile_variable(name: str) -> str:
+    """The default of a `NAME ?= value` line of the Makefile."""
+    match = re.search(rf"^{name} \?= (\S+)$", (REPO / "Makefile").read_text(), flags=re.M)
+    if match is None:
+        raise KeyError(f"the Makefile sets no {name} ?= ...")
+    return match.group(1)
+
+
+def overlay_of(tmp_path: Path, components: list[str], name: str = "overlay") -> Path:
+    """An overlay `resources: [../k8s]` with `components` (names under deploy/components), over
+    copies of deploy/k8s and deploy/components in tmp_path, as a user's own overlay would be."""
+    if not (tmp_path / "k8s").exists():
+        shutil.copytree(REPO / "deploy" / "k8s", tmp_path / "k8s")
+        shutil.copytree(REPO / "deploy" / "components", tmp_path / "components")
+    overlay = tmp_path / name
+    overlay.mkdir()
+    k = {
+        "apiVersion": "kustomize.config.k8s.io/v1beta1",
+        "kind": "Kustomization",
+        "resources": ["../k8s"],
+        "components": [f"../components/{c}" for c in components],
+    }
+    (overlay / "kustomization.yaml").write_text(yaml.safe_dump(k, sort_keys=False))
+    return overlay

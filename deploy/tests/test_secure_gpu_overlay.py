@@ -23,7 +23,7 @@ from stack import MODEL, REPO, container, kustomize_build, rendered_deployment
 from stack import container_env as env
 from test_gpu_overlay import gpu_deployment, local_env
 from test_manifests import VERSIONS
-from test_secure_overlay import MOUNT_ROOT, make_certificates, probes, secure_deployment
+from test_secure_overlay import MOUNT_ROOT, assert_probes_serve, probes, secure_deployment, write_secrets
 
 SECURE_GPU = REPO / "deploy" / "k8s-secure-gpu"
 BASE = REPO / "deploy" / "k8s"
@@ -121,10 +121,7 @@ def test_the_probes_pass_against_a_server_with_all_the_overlays_settings(
     # then each probe's command as the kubelet would run it.
     deployment = secure_gpu_deployment()
     root = tmp_path / "etc"
-    command = probes(deployment)["readinessProbe"]
-    make_certificates(root / "tls", command[command.index("--tls-server-name") + 1])
-    (root / "api-keys").mkdir()
-    (root / "api-keys" / "keys").write_text("k-1234567890\n")
+    write_secrets(deployment, root)
     values = local_env(deployment, tmp_path)
     values["REWARD_DEVICE"] = "cuda,cpu"
     for name in ("REWARD_TLS_CERT", "REWARD_TLS_KEY", "REWARD_API_KEY_FILE"):
@@ -134,9 +131,4 @@ def test_the_probes_pass_against_a_server_with_all_the_overlays_settings(
     with LocalServer(binary, MODEL, cwd=REPO) as server:
         port = server.address.rsplit(":", 1)[1]
         assert server.metric("reward_device_info", provider="cpu") == 1.0
-        for name, cmd in probes(deployment).items():
-            cmd = [a.replace(MOUNT_ROOT, str(root)) for a in cmd]
-            cmd[cmd.index("--server") + 1] = f"127.0.0.1:{port}"
-            result = subprocess.run([str(binary), *cmd[1:]], capture_output=True, text=True)
-            assert result.returncode == 0 and result.stdout.strip() == "SERVING", (
-                name, result.stdout, result.stderr)
+        assert_probes_serve(binary, deployment, root, port)

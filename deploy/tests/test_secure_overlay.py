@@ -143,6 +143,30 @@ def make_certificates(tls: Path, name: str) -> None:
             "-days", "1", "-extfile", str(ext))
 
 
+def write_secrets(deployment: dict, root: Path) -> None:
+    """The two Secrets' files as the pod would have them, under `root` instead of /etc/reward-server:
+    a certificate for the name the probes check, and one API key."""
+    command = probes(deployment)["readinessProbe"]
+    make_certificates(root / "tls", command[command.index("--tls-server-name") + 1])
+    (root / "api-keys").mkdir()
+    (root / "api-keys" / "keys").write_text("# training fleet\nk-1234567890\n")
+
+
+def run_probe(binary: Path, cmd: list[str], root: Path, port: str) -> subprocess.CompletedProcess[str]:
+    """One probe command of the Deployment, with its mounts under `root`, against 127.0.0.1:port."""
+    cmd = [a.replace(MOUNT_ROOT, str(root)) for a in cmd]
+    cmd[cmd.index("--server") + 1] = f"127.0.0.1:{port}"
+    return subprocess.run([str(binary), *cmd[1:]], capture_output=True, text=True)
+
+
+def assert_probes_serve(binary: Path, deployment: dict, root: Path, port: str) -> None:
+    """Every probe of the Deployment answers SERVING against the server on `port`."""
+    for name, cmd in probes(deployment).items():
+        result = run_probe(binary, cmd, root, port)
+        assert result.returncode == 0 and result.stdout.strip() == "SERVING", (
+            name, result.stdout, result.stderr)
+
+
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")
 def test_the_probe_command_passes_against_a_server_with_the_overlays_settings(
     binary: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
@@ -151,27 +175,16 @@ def test_the_probe_command_passes_against_a_server_with_the_overlays_settings(
     root = tmp_path / "etc"
     deployment = secure_deployment()
     command = probes(deployment)["readinessProbe"]
-    make_certificates(root / "tls", command[command.index("--tls-server-name") + 1])
-    (root / "api-keys").mkdir()
-    (root / "api-keys" / "keys").write_text("# training fleet\nk-1234567890\n")
+    write_secrets(deployment, root)
     values = env(deployment)
     for name in ("REWARD_TLS_CERT", "REWARD_TLS_KEY", "REWARD_API_KEY_FILE"):
         monkeypatch.setenv(name, str(values[name]).replace(MOUNT_ROOT, str(root)))
     with LocalServer(binary, MODEL, ["--threads", "1"]).start() as server:
         port = server.address.rsplit(":", 1)[1]
-
-        def probe(cmd: list[str]) -> subprocess.CompletedProcess[str]:
-            cmd = [a.replace(MOUNT_ROOT, str(root)) for a in cmd]
-            cmd[cmd.index("--server") + 1] = f"127.0.0.1:{port}"
-            return subprocess.run([str(binary), *cmd[1:]], capture_output=True, text=True)
-
-        for name, cmd in probes(deployment).items():
-            result = probe(cmd)
-            assert result.returncode == 0 and result.stdout.strip() == "SERVING", (
-                name, result.stdout, result.stderr)
+        assert_probes_serve(binary, deployment, root, port)
         # A probe that does not check the certificate's name fails: the name is what the
         # overlay's comment tells the certificate to carry.
         wrong = copy.copy(command)
         wrong[wrong.index("--tls-server-name") + 1] = "someone-else"
-        result = probe(wrong)
+        result = run_probe(binary, wrong, root, port)
         assert result.returncode == 1 and "certificate" in result.stderr.lower(), result.stderr

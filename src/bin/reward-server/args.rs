@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use clap::{Parser, Subcommand};
 use reward_server::batcher::BatcherConfig;
-use reward_server::device::{Device, Provider};
+use reward_server::device::{Device, OpenVinoPrecision, Provider};
 use reward_server::model_dir::Precision;
 use reward_server::{EngineConfig, ServerConfig};
 
@@ -58,7 +58,7 @@ pub struct Args {
     /// OpenVINO: the arithmetic it runs in: fp32, fp16 (GPUs), bf16 (CPUs with AMX or
     /// AVX-512 BF16) or accuracy (the model's own); default OpenVINO's (fp32 on a CPU).
     #[arg(long, env = "REWARD_OPENVINO_PRECISION")]
-    openvino_precision: Option<reward_server::device::OpenVinoPrecision>,
+    openvino_precision: Option<OpenVinoPrecision>,
     /// Longest a job waits for company that is already on its way, e.g. "5ms".
     #[arg(long, env = "REWARD_MAX_DELAY", default_value = "5ms", value_parser = humantime::parse_duration)]
     max_delay: Duration,
@@ -230,6 +230,23 @@ fn warn_unused_provider_flags(device: &Device, trt: bool, openvino: bool) {
     }
 }
 
+/// bf16 on a CPU without AMX is slower than fp32, much slower where AVX-512 emulates it: said at
+/// start-up, with what to use instead.
+fn warn_slow_bf16(device: &Device, precision: Option<OpenVinoPrecision>) {
+    let on_cpu = device
+        .chain
+        .iter()
+        .any(|p| matches!(p, Provider::OpenVino { device_type } if device_type == "CPU"));
+    if on_cpu
+        && precision == Some(OpenVinoPrecision::Bf16)
+        && reward_server::device::cpu_has_amx_bf16() == Some(false)
+    {
+        tracing::warn!(
+            "--openvino-precision bf16 on a CPU without AMX (no amx_bf16 in /proc/cpuinfo): OpenVINO runs bf16 slower than fp32 there (about 1/30 of it where AVX-512 emulates bf16); use --openvino-precision fp32"
+        );
+    }
+}
+
 fn parse_head(spec: &str) -> Result<(String, PathBuf), String> {
     reward_server::head_registry::parse_spec(spec)
 }
@@ -278,6 +295,7 @@ impl Args {
             self.trt_engine_cache.is_some() || self.trt_fp16,
             self.openvino_precision.is_some(),
         );
+        warn_slow_bf16(&self.device, self.openvino_precision);
         engine.session.device = self.device;
         // Without --max-batch, a GPU gets bigger batches once it is known to be the one in use.
         engine.gpu_max_batch = self.max_batch.is_none().then_some(128);
