@@ -59,8 +59,9 @@ fn venv_candidates() -> Vec<PathBuf> {
     out
 }
 
-/// `lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so*` inside a virtualenv.
-fn in_virtualenv(venv: &Path) -> Option<PathBuf> {
+/// `lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so*` inside a virtualenv (the
+/// fully versioned file first), e.g. the OpenVINO tests' `.venv-openvino`.
+pub fn in_virtualenv(venv: &Path) -> Option<PathBuf> {
     let lib = std::fs::read_dir(venv.join("lib")).ok()?;
     lib.filter_map(Result::ok)
         .filter(|e| e.file_name().to_string_lossy().starts_with("python"))

@@ -8,18 +8,13 @@ mod common;
 
 use std::path::Path;
 
-use common::{TestServer, encoded, last_line, openvino_lib, repo, run_to_exit as run};
+use common::{TestServer, cosine, encoded, last_line, openvino_lib, repo, run_to_exit as run};
 use reward_server::proto::{EmbedRequest, InfoRequest};
 
 /// Least cosine of an OpenVINO f32 row to the CPU provider's (the same arithmetic, other kernels).
 const MIN_COSINE_F32: f32 = 0.9999;
 /// Least cosine of a bf16-inference row to the CPU provider's fp32 row (the fp16 twins' bound).
 const MIN_COSINE_BF16: f32 = 0.999;
-
-fn cosine(a: &[f32], b: &[f32]) -> f32 {
-    let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
-    dot / (common::norm(a) * common::norm(b))
-}
 
 /// The 50 reference pictures of the five CLIP Snake goals, and each one's goal.
 fn references() -> (Vec<Vec<u8>>, Vec<String>, Vec<usize>) {
@@ -99,6 +94,7 @@ async fn openvino_serves_the_cpu_providers_embeddings_and_zero_shot_picks() {
         "snake-clip picks {right} of 50 goals right on the CPU"
     );
 
+    let mut served = Vec::new();
     for (name, server, least_allowed) in [
         ("f32", &f32, MIN_COSINE_F32),
         ("bf16", &bf16, MIN_COSINE_BF16),
@@ -133,13 +129,13 @@ async fn openvino_serves_the_cpu_providers_embeddings_and_zero_shot_picks() {
             cpu_picks,
             "openvino {name} picks other goals than the CPU provider"
         );
+        served.push(ov_images);
     }
     // bf16 is really in use: its rows are not the f32 ones.
-    let (bf16_images, _, _) = embed(&bf16).await;
-    let (f32_images, _, _) = embed(&f32).await;
+    let (f32_images, bf16_images) = (&served[0], &served[1]);
     let moved = bf16_images
         .iter()
-        .zip(&f32_images)
+        .zip(f32_images)
         .map(|(a, b)| common::max_diff(a, b))
         .fold(0.0, f32::max);
     assert!(

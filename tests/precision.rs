@@ -4,17 +4,13 @@
 
 mod common;
 
-use common::{TestServer, copy_tiny_clip, encoded, frame, last_line, repo, run_to_exit as run};
+use common::{
+    TestServer, copy_tiny_clip, cosine, encoded, frame, last_line, repo, run_to_exit as run,
+};
 use reward_server::proto::{EmbedRequest, InfoRequest, InfoResponse};
 
 /// Least cosine of an fp16 row to its fp32 row (the export check's bound).
 const MIN_COSINE: f32 = 0.999;
-
-fn cosine(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
-    dot / (common::norm(a) * common::norm(b))
-}
 
 fn request() -> EmbedRequest {
     let kafka = std::fs::read(repo().join("tests/fixtures/franz-kafka.jpg")).unwrap();

@@ -7,7 +7,7 @@ mod common;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use common::{TestServer, frame, repo, server_binary, tiny_clip};
+use common::{TestServer, cosine, frame, repo, server_binary, tiny_clip};
 use reward_server::proto::{
     EmbedRequest, Embedding, InfoRequest, SimilarityRequest,
     reward_service_client::RewardServiceClient,
@@ -49,12 +49,6 @@ fn write_prompt(path: &Path, embedding: &[f32], goal: &str, fingerprint: &str) {
     let tmp = path.with_extension("tmp");
     std::fs::write(&tmp, bytes).unwrap();
     std::fs::rename(tmp, path).unwrap();
-}
-
-fn cosine(a: &[f32], b: &[f32]) -> f32 {
-    let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
-    let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
-    dot / (norm(a) * norm(b))
 }
 
 async fn similarities(

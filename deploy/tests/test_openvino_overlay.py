@@ -373,10 +373,10 @@ def test_vit_b32_on_openvino_fits_the_components_memory_figure(
     binary: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # The figure the memory limit is sized with, rechecked where the benchmark model is at hand
-    # (`make bench-model`): the overlay's settings on ViT-B/32, full batches and the text tower,
+    # (`tools/make_bench_model.py`): the overlay's settings on ViT-B/32, full batches and the text tower,
     # then the peak RSS; and the start-up inside the base's startup budget.
     if not (VIT_B32 / "onnx" / "vision_model.onnx").is_file():
-        pytest.skip(f"no {VIT_B32.relative_to(REPO)} (`make bench-model`)")
+        pytest.skip(f"no {VIT_B32.relative_to(REPO)} (tools/make_bench_model.py, README: Performance)")
     if "release" not in binary.parts:
         # A debug build spends 15 s of its start-up on the 580 MB model (the CPU provider's too).
         pytest.skip("a release build only: REWARD_SERVER_BIN=target/release/reward-server")
@@ -396,5 +396,6 @@ def test_vit_b32_on_openvino_fits_the_components_memory_figure(
             for _ in range(2):
                 client.embed(images=frames)
         peak = peak_rss_bytes(server.pid)
+    print(f"ViT-B/32 on OpenVINO with the overlay's settings: ready in {started:.1f} s, peak RSS {peak / 2**20:.0f} MiB")
     assert peak < OPENVINO_MODEL_BYTES, f"peak RSS {peak / 2**20:.0f} MiB"
     assert started < startup["periodSeconds"] * startup["failureThreshold"] / 4, started

@@ -59,19 +59,7 @@ pub fn openvino_lib() -> Option<PathBuf> {
         );
         return Some(path);
     }
-    let lib = repo().join(".venv-openvino/lib");
-    let found = std::fs::read_dir(&lib).ok().and_then(|dirs| {
-        dirs.filter_map(Result::ok).find_map(|python| {
-            let capi = python.path().join("site-packages/onnxruntime/capi");
-            std::fs::read_dir(capi)
-                .ok()?
-                .filter_map(Result::ok)
-                .find_map(|f| {
-                    let name = f.file_name().to_string_lossy().into_owned();
-                    (name.starts_with("libonnxruntime.so.") && f.path().is_file()).then(|| f.path())
-                })
-        })
-    });
+    let found = reward_server::runtime::in_virtualenv(&repo().join(".venv-openvino"));
     if found.is_none() {
         eprintln!(
             "skipped: no onnxruntime-openvino library (run `make openvino-venv`, or set REWARD_TEST_OPENVINO_LIB)"
@@ -394,6 +382,13 @@ pub fn max_diff(a: &[f32], b: &[f32]) -> f32 {
 /// Euclidean norm.
 pub fn norm(a: &[f32]) -> f32 {
     a.iter().map(|x| x * x).sum::<f32>().sqrt()
+}
+
+/// Cosine similarity of two equally long vectors.
+pub fn cosine(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+    dot / (norm(a) * norm(b))
 }
 
 /// Whether the peer closes `s` within `limit` (EOF or a reset), reading whatever it sends.
