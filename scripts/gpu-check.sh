@@ -27,7 +27,9 @@
 #      stops start-up with one line (SKIPPED, not FAIL, unless TENSORRT=1 or STRICT=1);
 #   5. a plain Python onnxruntime-gpu session with CUDAExecutionProvider at batch 1, 32 and 128;
 #   6. reward-bench, server on CUDA (and TensorRT when it ran), against the same library's CPU
-#      provider at THREADS=2 intra-op threads in the same run: once at the README's CPU settings
+#      provider at THREADS=2 intra-op threads in the same run, with raw vision on the device both
+#      plain and through I/O binding (page-locked memory) in every round
+#      (--compare-io-binding): once at the README's CPU settings
 #      (--max-batch 32, callers 1,8,64), once at GPU settings (--max-batch 128, callers 1,64,256).
 # Everything goes to $OUT/gpu-check.txt (the device tool copies $OUT back), reward-bench's JSON
 # to $OUT/bench-*.json, the servers' and tools' output to $OUT/log.txt. Planned for about 6
@@ -549,6 +551,9 @@ with guard("cuda serves"):
         check(info.vision.max_batch == 128, "GPU default batch", f"vision max_batch {info.vision.max_batch}")
         check(gpu.metric("reward_device_info", provider="cuda:0") == 1.0, "device metric",
               'reward_device_info{provider="cuda:0"} == 1')
+        bound = re.findall(r"execution provider.*?io_binding=(\S+)", gpu.stderr())
+        check(bound[-1:] == ["page-locked"], "cuda binds page-locked memory",
+              f"start log io_binding={bound[-1] if bound else '?'} (--io-binding auto)")
     if on_cpu is not None:
         for kind in ("images", "texts"):
             cos = cosine(getattr(on_gpu, kind), getattr(on_cpu, kind))
@@ -637,7 +642,7 @@ bench() { # NAME DEVICE MAX_BATCH CALLERS
         timeout 300 "$BENCH_BIN" --model "$MODEL" --device "$device" --threads "$THREADS" \
         --seconds "$WINDOW_S" --rounds "$ROUNDS" --callers "$callers" --max-batch "$batch" \
         --server-binary "$SERVER_BIN" --ort-lib "$ORT_GPU_LIB" --python "$PYTHON" \
-        --json "$OUT/bench-$name.json" \
+        --compare-io-binding --json "$OUT/bench-$name.json" \
         >"$WORK/bench.txt" 2>"$WORK/bench.err"; then
         cat "$WORK/bench.err" >>"$LOG"
         printf '```\n' >>"$REPORT"
@@ -651,6 +656,7 @@ bench() { # NAME DEVICE MAX_BATCH CALLERS
     cat "$WORK/bench.txt" >>"$REPORT"
     printf '```\n' >>"$REPORT"
     result PASS "reward-bench $name" "$(grep -m 1 'server, 1 callers' "$WORK/bench.txt" | tr -s ' ')"
+    result INFO "I/O binding $name" "$(grep -m 1 '^I/O binding' "$WORK/bench.txt" || echo 'not measured')"
 }
 
 run_checks() {

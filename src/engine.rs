@@ -232,6 +232,10 @@ impl Engine {
         if provider != Provider::Cpu {
             warm_up(&mut vision, config.vision.max_batch, &model.vision_onnx)?;
         }
+        // "off", or where the bound buffers live ("page-locked" on CUDA and TensorRT).
+        let io_binding = vision
+            .io_binding()
+            .map_or_else(|| "off".to_string(), |memory| memory.to_string());
         match (
             &provider,
             config.session.provider_options.openvino_precision,
@@ -240,11 +244,15 @@ impl Engine {
                 device = %provider,
                 precision = %model.precision,
                 inference = %inference,
+                %io_binding,
                 "execution provider"
             ),
-            _ => {
-                tracing::info!(device = %provider, precision = %model.precision, "execution provider")
-            }
+            _ => tracing::info!(
+                device = %provider,
+                precision = %model.precision,
+                %io_binding,
+                "execution provider"
+            ),
         }
         if model.random_weights {
             tracing::warn!(

@@ -38,6 +38,7 @@ mod error;
 pub mod f32_tensors;
 pub mod head;
 pub mod head_registry;
+pub mod io_binding;
 mod metrics;
 pub mod model_dir;
 pub mod preprocess;

@@ -14,6 +14,7 @@ use ort::value::{TensorElementType, TensorRef, ValueType};
 use crate::batcher::BatchModel;
 use crate::device::{Device, Provider, ProviderOptions};
 use crate::error::StartupError;
+use crate::io_binding::{BoundIo, IoBindingMode};
 use crate::similarity::l2_normalize;
 
 /// How each tower's ONNX session runs.
@@ -28,6 +29,8 @@ pub struct SessionOptions {
     pub device: Device,
     /// Their settings.
     pub provider_options: ProviderOptions,
+    /// Whether the vision tower binds its input and output ([`crate::io_binding`]).
+    pub io_binding: IoBindingMode,
 }
 
 impl SessionOptions {
@@ -38,6 +41,7 @@ impl SessionOptions {
             spinning: true,
             device: Device::default(),
             provider_options: ProviderOptions::default(),
+            io_binding: IoBindingMode::default(),
         }
     }
 }
@@ -147,6 +151,8 @@ fn normalised_rows(shape: &[i64], data: &[f32], n: usize) -> Result<Vec<Vec<f32>
 pub struct VisionTower {
     session: Session,
     provider: Provider,
+    /// `Some` when the session runs through I/O binding.
+    bound: Option<BoundIo>,
     input: String,
     output: String,
     size: usize,
@@ -156,6 +162,11 @@ impl VisionTower {
     /// The execution provider the session runs on.
     pub fn provider(&self) -> &Provider {
         &self.provider
+    }
+
+    /// Where the bound input and output live, when the session is bound.
+    pub fn io_binding(&self) -> Option<crate::io_binding::HostMemory> {
+        self.bound.as_ref().map(BoundIo::memory)
     }
 
     /// Loads the vision graph for `size x size` inputs and checks that it runs.
@@ -183,9 +194,29 @@ impl VisionTower {
             ));
         }
         let output = find_output(&session, path, "image_embeds")?;
+        let bound = if options.io_binding.binds(&provider) {
+            match BoundIo::new(&session, &provider, &input, &output) {
+                Ok(bound) => Some(bound),
+                // `auto` asked for a saving, not for binding: a provider that cannot bind runs
+                // plain. `on` was asked for by name, so it stops start-up.
+                Err(e) if options.io_binding == IoBindingMode::Auto => {
+                    tracing::warn!(device = %provider, error = %e, "I/O binding unavailable; the vision tower runs without it");
+                    None
+                }
+                Err(e) => {
+                    return Err(StartupError::malformed(
+                        path,
+                        format!("--io-binding on: cannot bind the session on {provider}: {e}"),
+                    ));
+                }
+            }
+        } else {
+            None
+        };
         Ok(Self {
             session,
             provider,
+            bound,
             input,
             output,
             size,
@@ -210,9 +241,15 @@ impl BatchModel for VisionTower {
                 inputs[i].len()
             ));
         }
+        let shape = [n, 3, self.size, self.size];
+        if let Some(bound) = &mut self.bound {
+            return bound.run(&mut self.session, inputs, shape, |dims, values| {
+                normalised_rows(dims, values, n)
+            });
+        }
         let data = inputs.concat();
-        let tensor = TensorRef::from_array_view(([n, 3, self.size, self.size], data.as_slice()))
-            .map_err(|e| e.to_string())?;
+        let tensor =
+            TensorRef::from_array_view((shape, data.as_slice())).map_err(|e| e.to_string())?;
         let outputs = self
             .session
             .run(ort::inputs![self.input.as_str() => tensor])

@@ -537,7 +537,7 @@ def test_the_fatbin_pruner_keeps_only_the_named_architecture(tmp_path: Path) -> 
 SCRIPT_SERVER_FLAGS = ("--model", "--listen", "--no-metrics", "--device", "--ort-lib", "--threads",
                        "--trt-engine-cache", "--max-batch")
 SCRIPT_BENCH_FLAGS = ("--model", "--device", "--threads", "--seconds", "--rounds", "--callers", "--max-batch",
-                      "--server-binary", "--ort-lib", "--python", "--json")
+                      "--server-binary", "--ort-lib", "--python", "--compare-io-binding", "--json")
 
 
 def test_the_flags_and_settings_the_gpu_check_passes_are_the_binaries(binary: Path) -> None:

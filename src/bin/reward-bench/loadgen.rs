@@ -27,6 +27,7 @@ use serde::Serialize;
 
 use reward_server::batcher::BatchModel;
 use reward_server::device::{Device, Provider, ProviderOptions};
+use reward_server::io_binding::IoBindingMode;
 use reward_server::model_dir::{ModelDir, Precision};
 use reward_server::preprocess::{ImageData, Preprocessor};
 use reward_server::proto::reward_service_client::RewardServiceClient;
@@ -61,6 +62,10 @@ pub struct BenchConfig {
     pub device: Device,
     /// Settings of the device's provider (raw session and server).
     pub provider_options: ProviderOptions,
+    /// The server's `--io-binding`.
+    pub io_binding: IoBindingMode,
+    /// Also run raw vision through I/O binding beside the plain session, in the same rounds.
+    pub compare_io_binding: bool,
     /// Rounds of interleaved windows.
     pub rounds: usize,
     /// Python interpreter with onnxruntime for the plain reference (`None`: skip it).
@@ -105,6 +110,10 @@ pub struct Report {
     /// provider other than the CPU.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub device_vs_cpu: Option<DeviceRatio>,
+    /// The bound raw vision session against the plain one on the same provider, with
+    /// `--compare-io-binding`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub io_binding_vs_plain: Option<BindingRatio>,
     /// The plain Python onnxruntime session at vision batch 32, median over rounds.
     pub python_batch32: Option<Run>,
     /// Server runs, one per caller count, medians over rounds.
@@ -224,12 +233,27 @@ fn median_ms(n: usize, mut f: impl FnMut()) -> f64 {
 }
 
 /// Runs the whole benchmark, printing progress to stderr.
+/// A bound raw vision session's throughput over the plain one's, on the same provider.
+#[derive(Debug, Clone, Serialize)]
+pub struct BindingRatio {
+    /// The provider both sessions ran on.
+    pub provider: String,
+    /// Where the bound buffers lived ("page-locked" or "ordinary").
+    pub memory: String,
+    /// Median over rounds of bound / plain items per second at batch 1.
+    pub raw_batch1: f64,
+    /// Median over rounds of bound / plain items per second at batch 32.
+    pub raw_batch32: f64,
+}
+
 pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
     let model = ModelDir::open(&config.model, config.precision)?;
     let env = reward_server::runtime::environment(config.ort_lib.as_deref())?;
     let pre = Preprocessor::new(model.image.clone(), u64::MAX);
+    // Raw sessions measure plain Session::run; the bound one (--compare-io-binding) is beside it.
     let options = SessionOptions {
         spinning: config.spinning,
+        io_binding: IoBindingMode::Off,
         ..SessionOptions::cpu(config.threads)
     };
     // The device's session first, so a provider that cannot start ends the run with its one-line
@@ -321,6 +345,31 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
     }
 
     let mut vision = VisionTower::load(&env, &model.vision_onnx, &options, model.image.crop_size)?;
+    // The bound twin of the device's raw session (the CPU provider's when there is none).
+    let mut bound_vision = if config.compare_io_binding {
+        let provider = device_vision
+            .as_ref()
+            .map_or(&Provider::Cpu, |t| t.provider());
+        let bound_options = SessionOptions {
+            device: Device {
+                chain: vec![provider.clone()],
+            },
+            provider_options: config.provider_options.clone(),
+            io_binding: IoBindingMode::On,
+            ..options.clone()
+        };
+        let tower = VisionTower::load(
+            &env,
+            &model.vision_onnx,
+            &bound_options,
+            model.image.crop_size,
+        )?;
+        let memory = tower.io_binding().expect("--io-binding on binds");
+        eprintln!("raw vision also runs bound ({memory} memory) on {provider}");
+        Some((tower, memory))
+    } else {
+        None
+    };
     let tensor = pre.preprocess(&raw64)?;
     let server = serve(config)?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -330,8 +379,12 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
     let rounds = config.rounds.max(1);
     let mut python_ok = config.python.is_some();
     let device_provider = device_vision.as_ref().map(|t| t.provider().to_string());
+    let bound_provider = bound_vision
+        .as_ref()
+        .map(|(t, memory)| (t.provider().to_string(), memory.to_string()));
     let (mut raw_rounds, mut device_rounds, mut python_rounds, mut server_rounds) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut bound_rounds = Vec::new();
     for round in 1..=rounds {
         let mut this_raw = Vec::new();
         for batch in [1usize, 32] {
@@ -351,6 +404,19 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
                 eprintln!("round {round}/{rounds}: {name} ...");
                 let inputs = vec![tensor.clone(); batch];
                 this_device.push(measure(&name, batch, config.seconds, || {
+                    tower.run(&inputs).map(drop)
+                })?);
+            }
+        }
+        let mut this_bound = Vec::new();
+        if let (Some((tower, _)), Some((provider, memory))) =
+            (bound_vision.as_mut(), &bound_provider)
+        {
+            for batch in [1usize, 32] {
+                let name = format!("raw vision batch {batch} on {provider}, bound ({memory})");
+                eprintln!("round {round}/{rounds}: {name} ...");
+                let inputs = vec![tensor.clone(); batch];
+                this_bound.push(measure(&name, batch, config.seconds, || {
                     tower.run(&inputs).map(drop)
                 })?);
             }
@@ -376,6 +442,7 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
         }
         raw_rounds.push(this_raw);
         device_rounds.push(this_device);
+        bound_rounds.push(this_bound);
         python_rounds.push(python);
         server_rounds.push(this_server);
     }
@@ -384,11 +451,13 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
         median_run(&rows.iter().map(|r| r[i].clone()).collect::<Vec<_>>())
     };
     let device_runs = if device_provider.is_some() { 2 } else { 0 };
+    let bound_runs = if bound_provider.is_some() { 2 } else { 0 };
     raw.splice(
         0..0,
         (0..2)
             .map(|i| column(&raw_rounds, i))
-            .chain((0..device_runs).map(|i| column(&device_rounds, i))),
+            .chain((0..device_runs).map(|i| column(&device_rounds, i)))
+            .chain((0..bound_runs).map(|i| column(&bound_rounds, i))),
     );
     // Median over rounds of `f(round)`.
     let over_rounds = |f: &dyn Fn(usize) -> f64| median((0..rounds).map(f).collect());
@@ -398,6 +467,20 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
         raw_batch1: over_rounds(&|r| ips(&device_rounds, r, 0) / ips(&raw_rounds, r, 0)),
         raw_batch32: over_rounds(&|r| ips(&device_rounds, r, 1) / ips(&raw_rounds, r, 1)),
     });
+    // The plain session the bound one is compared with: the device's, or the CPU provider's.
+    let plain_rounds = if device_provider.is_some() {
+        &device_rounds
+    } else {
+        &raw_rounds
+    };
+    let io_binding_vs_plain = bound_provider
+        .as_ref()
+        .map(|(provider, memory)| BindingRatio {
+            provider: provider.clone(),
+            memory: memory.clone(),
+            raw_batch1: over_rounds(&|r| ips(&bound_rounds, r, 0) / ips(plain_rounds, r, 0)),
+            raw_batch32: over_rounds(&|r| ips(&bound_rounds, r, 1) / ips(plain_rounds, r, 1)),
+        });
     let python_batch32 = python_rounds
         .iter()
         .cloned()
@@ -440,6 +523,7 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
         rounds,
         raw,
         device_vs_cpu,
+        io_binding_vs_plain,
         python_batch32,
         server: (0..config.callers.len())
             .map(|i| column(&server_rounds, i))
@@ -515,6 +599,7 @@ pub fn serve(config: &BenchConfig) -> anyhow::Result<Served> {
         .stderr(Stdio::inherit());
     cmd.args(["--precision", config.precision.name()]);
     cmd.arg("--device").arg(config.device.to_string());
+    cmd.arg("--io-binding").arg(config.io_binding.to_string());
     let provider = &config.provider_options;
     if let Some(precision) = provider.openvino_precision {
         cmd.arg("--openvino-precision").arg(precision.to_string());
@@ -658,6 +743,12 @@ pub fn render(report: &Report) -> String {
         out += &format!(
             "{} vs the CPU provider, same library, same rounds: raw batch 1 {:.2}x, raw batch 32 {:.2}x\n",
             d.provider, d.raw_batch1, d.raw_batch32
+        );
+    }
+    if let Some(b) = &report.io_binding_vs_plain {
+        out += &format!(
+            "I/O binding ({} memory) on {} vs plain Session::run, same rounds: raw batch 1 {:.2}x, raw batch 32 {:.2}x\n",
+            b.memory, b.provider, b.raw_batch1, b.raw_batch32
         );
     }
     for r in &report.ratios {

@@ -4,6 +4,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use reward_server::device::{Device, OpenVinoPrecision, ProviderOptions};
+use reward_server::io_binding::IoBindingMode;
 use reward_server::model_dir::Precision;
 #[path = "../../../benches/fixtures/mod.rs"]
 mod fixtures;
@@ -69,6 +70,13 @@ struct Args {
     /// server).
     #[arg(long, env = "REWARD_TRT_ENGINE_CACHE")]
     trt_engine_cache: Option<PathBuf>,
+    /// The server's --io-binding: auto (bind on CUDA and TensorRT), on or off.
+    #[arg(long, env = "REWARD_IO_BINDING", default_value = "auto")]
+    io_binding: IoBindingMode,
+    /// Also run raw vision through I/O binding beside the plain session on the device (the CPU
+    /// provider when --device is cpu), in the same rounds, and print bound / plain.
+    #[arg(long)]
+    compare_io_binding: bool,
     /// Rounds of interleaved windows (raw, Python, server); figures are medians over rounds.
     #[arg(long, default_value_t = 3)]
     rounds: usize,
@@ -120,6 +128,8 @@ fn bench(args: Args) -> anyhow::Result<()> {
             trt_fp16: args.trt_fp16,
             openvino_precision: args.openvino_precision,
         },
+        io_binding: args.io_binding,
+        compare_io_binding: args.compare_io_binding,
         rounds: args.rounds.max(1),
         python: (!args.no_python).then(|| {
             args.python.unwrap_or_else(|| {

@@ -6,6 +6,7 @@ use std::time::Duration;
 use clap::{Parser, Subcommand};
 use reward_server::batcher::BatcherConfig;
 use reward_server::device::{Device, OpenVinoPrecision, Provider};
+use reward_server::io_binding::IoBindingMode;
 use reward_server::model_dir::Precision;
 use reward_server::{EngineConfig, ServerConfig};
 
@@ -59,6 +60,11 @@ pub struct Args {
     /// AVX-512 BF16) or accuracy (the model's own); default OpenVINO's (fp32 on a CPU).
     #[arg(long, env = "REWARD_OPENVINO_PRECISION")]
     openvino_precision: Option<OpenVinoPrecision>,
+    /// Bind the vision tower's input and output buffers (ONNX Runtime I/O binding): auto binds
+    /// on CUDA and TensorRT, where page-locked host memory saves a staging copy each way; on
+    /// binds on every provider (it saves nothing on the CPU); off never binds.
+    #[arg(long, env = "REWARD_IO_BINDING", default_value = "auto")]
+    io_binding: IoBindingMode,
     /// Longest a job waits for company that is already on its way, e.g. "5ms".
     #[arg(long, env = "REWARD_MAX_DELAY", default_value = "5ms", value_parser = humantime::parse_duration)]
     max_delay: Duration,
@@ -297,6 +303,7 @@ impl Args {
         );
         warn_slow_bf16(&self.device, self.openvino_precision);
         engine.session.device = self.device;
+        engine.session.io_binding = self.io_binding;
         // Without --max-batch, a GPU gets bigger batches once it is known to be the one in use.
         engine.gpu_max_batch = self.max_batch.is_none().then_some(128);
         engine.session.provider_options = reward_server::device::ProviderOptions {
