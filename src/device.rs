@@ -8,8 +8,9 @@
 //! silently. A fallback is asked for by listing it: `--device cuda,cpu`.
 
 use std::fmt;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::str::FromStr;
+use std::sync::Once;
 
 use ort::ep::{self, ArbitrarilyConfigurableExecutionProvider, ExecutionProvider};
 use ort::session::builder::SessionBuilder;
@@ -122,6 +123,9 @@ impl Provider {
                         ov = ov.with_arbitrary_config("load_config", config);
                     }
                     Some(precision) => ov = ov.with_precision(precision.ort_value()),
+                }
+                if let Some(dir) = &options.openvino_cache_dir {
+                    ov = ov.with_cache_dir(dir.display());
                 }
                 ov.build()
             }
@@ -238,6 +242,105 @@ pub struct ProviderOptions {
     pub trt_fp16: bool,
     /// OpenVINO's inference precision (its own default when `None`: f32 on a CPU).
     pub openvino_precision: Option<OpenVinoPrecision>,
+    /// Where OpenVINO keeps its compiled models (one `.blob` per tower) so that restarts can skip
+    /// compiling, where its libraries can read them back ([`prepare_cache_dir`] makes it ready).
+    pub openvino_cache_dir: Option<PathBuf>,
+}
+
+/// Why the folder of `--openvino-cache-dir` cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum CacheDirError {
+    /// Something other than a folder is at the path.
+    #[error("--openvino-cache-dir {}: not a folder", path.display())]
+    NotAFolder {
+        /// The path as given.
+        path: PathBuf,
+    },
+    /// The folder does not exist and cannot be made.
+    #[error("--openvino-cache-dir {}: cannot create the folder: {source}", path.display())]
+    Create {
+        /// The path as given.
+        path: PathBuf,
+        /// What the file system said.
+        source: std::io::Error,
+    },
+    /// The folder exists but no file can be written in it.
+    #[error("--openvino-cache-dir {}: cannot write in the folder: {source}", path.display())]
+    NotWritable {
+        /// The path as given.
+        path: PathBuf,
+        /// What the file system said.
+        source: std::io::Error,
+    },
+}
+
+/// Makes `dir` ready for OpenVINO's model cache: creates it (and its parents) when missing, and
+/// checks that a file can be written there. OpenVINO itself would create a missing folder, but on
+/// a path it cannot use (a file, a read-only folder) it fails the model's compilation with a
+/// multi-line exception that names neither the flag nor the folder.
+pub fn prepare_cache_dir(dir: &Path) -> Result<(), CacheDirError> {
+    let path = || dir.to_path_buf();
+    if std::fs::metadata(dir).is_ok_and(|m| !m.is_dir()) {
+        return Err(CacheDirError::NotAFolder { path: path() });
+    }
+    std::fs::create_dir_all(dir).map_err(|source| CacheDirError::Create {
+        path: path(),
+        source,
+    })?;
+    // Another server sharing the folder may remove a probe of the same name (the same process
+    // id in another container): that is no failure to write.
+    let probe = dir.join(format!(".reward-server-write-check-{}", std::process::id()));
+    std::fs::write(&probe, b"")
+        .and_then(|()| match std::fs::remove_file(&probe) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+            removed => removed,
+        })
+        .map_err(|source| CacheDirError::NotWritable {
+            path: path(),
+            source,
+        })
+}
+
+/// Whether the OpenVINO libraries this process loaded can read a cached CPU model back: OpenVINO's
+/// CPU plugin rebuilds a cached model through the IR frontend (`libopenvino_ir_frontend.so`), which
+/// the `onnxruntime-openvino` wheel does not ship; without it every load of a cached model fails,
+/// and OpenVINO silently deletes the blob, compiles again and writes it anew. `None` where that
+/// cannot be told (no `/proc/self/maps`, OpenVINO not loaded).
+fn openvino_reads_cached_cpu_models() -> Option<bool> {
+    let maps = std::fs::read_to_string("/proc/self/maps").ok()?;
+    let lib = maps
+        .lines()
+        .filter_map(|l| l.split_whitespace().nth(5))
+        .map(Path::new)
+        .find(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("libopenvino.so"))
+        })?;
+    let dir = std::fs::read_dir(lib.parent()?).ok()?;
+    Some(dir.flatten().any(|entry| {
+        entry
+            .file_name()
+            .to_str()
+            .is_some_and(|n| n.starts_with("libopenvino_ir_frontend.so"))
+    }))
+}
+
+/// Said once per process: a cache folder on OpenVINO's CPU device whose libraries cannot read the
+/// cached models back.
+fn warn_if_cache_is_write_only(provider: &Provider, options: &ProviderOptions) {
+    static ONCE: Once = Once::new();
+    let on_cpu = matches!(provider, Provider::OpenVino { device_type } if device_type == "CPU");
+    if let Some(dir) = options.openvino_cache_dir.as_deref().filter(|_| on_cpu)
+        && openvino_reads_cached_cpu_models() == Some(false)
+    {
+        ONCE.call_once(|| {
+            tracing::warn!(
+                cache_dir = %dir.display(),
+                "--openvino-cache-dir saves no start-up time on openvino:CPU with these libraries: the loaded libopenvino.so has no IR frontend beside it (libopenvino_ir_frontend.so; the onnxruntime-openvino wheel ships none), which OpenVINO's CPU plugin needs to read a cached model back, so every start compiles the towers again and rewrites their blobs"
+            );
+        });
+    }
 }
 
 /// The arithmetic OpenVINO runs the graphs in (the graphs themselves stay fp32).
@@ -314,13 +417,22 @@ fn flags_have(cpuinfo: &str, flag: &str) -> bool {
 
 /// Registers the first provider of `device` that the library and machine can run; returns the
 /// builder and the provider in use. A provider that fails is logged when another follows it,
-/// and is the start-up error when it was the last.
+/// and is the start-up error when it was the last. An OpenVINO cache folder is made ready first
+/// when the chain has OpenVINO, and one that cannot be used stops start-up whatever follows.
 pub fn apply(
     mut builder: SessionBuilder,
     device: &Device,
     options: &ProviderOptions,
     threads: usize,
 ) -> Result<(SessionBuilder, Provider), StartupError> {
+    if let Some(dir) = &options.openvino_cache_dir
+        && device
+            .chain
+            .iter()
+            .any(|p| matches!(p, Provider::OpenVino { .. }))
+    {
+        prepare_cache_dir(dir).map_err(|e| StartupError::Runtime(e.to_string()))?;
+    }
     let mut failures = Vec::new();
     for (i, provider) in device.chain.iter().enumerate() {
         let why = if !provider.is_available() {
@@ -344,7 +456,10 @@ pub fn apply(
             )
         } else {
             match provider.register(builder, options, threads) {
-                Ok(registered) => return Ok((registered, provider.clone())),
+                Ok(registered) => {
+                    warn_if_cache_is_write_only(provider, options);
+                    return Ok((registered, provider.clone()));
+                }
                 Err(failed) => {
                     let (recovered, message) = *failed;
                     builder = recovered;
@@ -396,6 +511,55 @@ mod tests {
         assert!(!flags_have(ice_lake, "amx_bf16"));
         assert!(!flags_have(ice_lake, "avx512_bf16"));
         assert!(!flags_have("", "amx_bf16"));
+    }
+
+    #[test]
+    fn a_cache_dir_is_created_and_a_file_or_a_path_below_one_is_refused() {
+        let root = tempfile::tempdir().unwrap();
+        let nested = root.path().join("a/b");
+        prepare_cache_dir(&nested).unwrap();
+        assert!(nested.is_dir());
+        assert_eq!(
+            std::fs::read_dir(&nested).unwrap().count(),
+            0,
+            "the write check leaves nothing"
+        );
+        prepare_cache_dir(&nested).expect("an existing folder is fine");
+
+        let file = root.path().join("file");
+        std::fs::write(&file, "x").unwrap();
+        let error = prepare_cache_dir(&file).unwrap_err();
+        assert!(matches!(error, CacheDirError::NotAFolder { .. }), "{error}");
+        assert_eq!(
+            error.to_string(),
+            format!("--openvino-cache-dir {}: not a folder", file.display())
+        );
+        let below = file.join("cache");
+        let error = prepare_cache_dir(&below).unwrap_err();
+        assert!(matches!(error, CacheDirError::Create { .. }), "{error}");
+        assert!(
+            error.to_string().starts_with(&format!(
+                "--openvino-cache-dir {}: cannot create the folder: ",
+                below.display()
+            )),
+            "{error}"
+        );
+
+        // A read-only folder (only where permissions bind: not for root).
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let read_only = root.path().join("read-only");
+            std::fs::create_dir(&read_only).unwrap();
+            std::fs::set_permissions(&read_only, std::fs::Permissions::from_mode(0o555)).unwrap();
+            if std::fs::write(read_only.join("probe"), "").is_err() {
+                let error = prepare_cache_dir(&read_only).unwrap_err();
+                assert!(
+                    matches!(error, CacheDirError::NotWritable { .. }),
+                    "{error}"
+                );
+            }
+        }
     }
 
     #[test]

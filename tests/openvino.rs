@@ -1,14 +1,19 @@
 //! `--device openvino` with the `onnxruntime-openvino` wheel's library (`make openvino-venv`):
 //! the real binary serving snake-clip on OpenVINO, at its default f32 and with bf16 inference,
-//! against the same model on ONNX Runtime's CPU provider; and the start-up of a device OpenVINO
-//! does not have. Without that library (a bare `cargo test` on a fresh clone) the OpenVINO tests
-//! say they are skipped; `make test` installs it and always runs them.
+//! against the same model on ONNX Runtime's CPU provider; the start-up of a device OpenVINO
+//! does not have; and `--openvino-cache-dir`. Without that library (a bare `cargo test` on a
+//! fresh clone) the OpenVINO tests say they are skipped; `make test` installs it and always runs
+//! them.
 
 mod common;
 
+use std::collections::BTreeMap;
 use std::path::Path;
+use std::time::SystemTime;
 
-use common::{TestServer, cosine, encoded, last_line, openvino_lib, repo, run_to_exit as run};
+use common::{
+    TestServer, cosine, encoded, frame, last_line, openvino_lib, repo, run_to_exit as run,
+};
 use reward_server::proto::{EmbedRequest, InfoRequest};
 
 /// Least cosine of an OpenVINO f32 row to the CPU provider's (the same arithmetic, other kernels).
@@ -217,5 +222,198 @@ fn openvino_precision_without_openvino_is_ignored_with_a_warning() {
             .any(|l| l.contains("--openvino-precision only applies to --device openvino")),
         "{:?}",
         server.stderr()
+    );
+}
+
+/// The files in `dir`, by name, with their modification times.
+fn cache_files(dir: &Path) -> BTreeMap<String, SystemTime> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|entry| {
+            let entry = entry.unwrap();
+            let modified = entry.metadata().unwrap().modified().unwrap();
+            (entry.file_name().into_string().unwrap(), modified)
+        })
+        .collect()
+}
+
+/// OpenVINO on snake-clip with `dir` as its model cache, the text cache off (every text runs).
+fn start_cached(lib: &Path, dir: &Path) -> TestServer {
+    let dir = dir.to_str().unwrap();
+    start_openvino(lib, &["--openvino-cache-dir", dir, "--text-cache", "0"])
+}
+
+#[tokio::test]
+async fn openvino_caches_each_tower_once_not_once_per_input_shape() {
+    let Some(lib) = openvino_lib() else { return };
+    let root = tempfile::tempdir().unwrap();
+    // Not there yet: the server makes it.
+    let dir = root.path().join("openvino-cache");
+    let server = start_cached(&lib, &dir);
+    let filled = cache_files(&dir);
+    assert_eq!(
+        filled.len(),
+        2,
+        "one compiled model per tower after start-up: {filled:?}"
+    );
+    assert!(
+        filled.keys().all(|name| name.ends_with(".blob")),
+        "{filled:?}"
+    );
+
+    // Texts of 45 shapes (1 to 9 rows of up to 1 to 70 words: the text tower pads each batch to
+    // its longest row) and images at 8 batch sizes (1 to 40, over --max-batch 32).
+    let words = [
+        "a", "snake", "eats", "the", "red", "apple", "near", "green", "wall",
+    ];
+    let mut client = server.client().await;
+    let mut shapes = 0;
+    for rows in 1..=9usize {
+        for longest in [1, 4, 11, 30, 70] {
+            let texts: Vec<String> = (0..rows)
+                .map(|r| {
+                    let n = if r == 0 {
+                        longest
+                    } else {
+                        1 + (r * 7) % longest
+                    };
+                    (0..n)
+                        .map(|w| words[(w + r) % words.len()])
+                        .collect::<Vec<_>>()
+                        .join(" ")
+                })
+                .collect();
+            let r = client
+                .embed(EmbedRequest {
+                    images: vec![],
+                    texts,
+                })
+                .await
+                .unwrap()
+                .into_inner();
+            assert_eq!(r.texts.len(), rows);
+            shapes += 1;
+        }
+    }
+    assert_eq!(shapes, 45);
+    for batch in [1u32, 2, 3, 5, 8, 13, 32, 40] {
+        let r = client
+            .embed(EmbedRequest {
+                images: (0..batch).map(|i| frame(48 + i, 40, i)).collect(),
+                texts: vec![],
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(r.images.len(), batch as usize);
+    }
+    let after = cache_files(&dir);
+    assert_eq!(
+        after, filled,
+        "serving new input shapes changed the cache: OpenVINO compiled again"
+    );
+}
+
+#[tokio::test]
+async fn a_warm_openvino_cache_serves_the_same_embeddings() {
+    let Some(lib) = openvino_lib() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let cold = start_cached(&lib, dir.path());
+    let (images, texts, _) = embed(&cold).await;
+    drop(cold);
+    let filled = cache_files(dir.path());
+    assert_eq!(filled.len(), 2, "{filled:?}");
+
+    let warm = start_cached(&lib, dir.path());
+    let (warm_images, warm_texts, device) = embed(&warm).await;
+    assert_eq!(device, "openvino:CPU");
+    for (kind, a, b) in [
+        ("image", &warm_images, &images),
+        ("text", &warm_texts, &texts),
+    ] {
+        assert_eq!(a.len(), b.len());
+        let least = a
+            .iter()
+            .zip(b)
+            .map(|(a, b)| cosine(a, b))
+            .fold(f32::INFINITY, f32::min);
+        assert!(
+            least >= 0.99999,
+            "a {kind} row at cosine {least} to the cold start's"
+        );
+    }
+    let after = cache_files(dir.path());
+    assert_eq!(
+        after.keys().collect::<Vec<_>>(),
+        filled.keys().collect::<Vec<_>>(),
+        "a warm start added or removed cache files"
+    );
+    // The start-up warning says whether this wheel's OpenVINO can read its cache back; what it did
+    // agrees: blobs rewritten when it cannot, left as they were when it can.
+    let warned = warm
+        .stderr()
+        .iter()
+        .any(|l| l.contains("--openvino-cache-dir") && l.contains("no IR frontend"));
+    let rewritten = after.iter().any(|(name, time)| filled[name] != *time);
+    eprintln!(
+        "warm start: warned the cache cannot be read back: {warned}; blobs rewritten: {rewritten}"
+    );
+    assert_eq!(
+        warned, rewritten,
+        "the warning about the missing IR frontend is {warned}, yet the blobs were rewritten: {rewritten}"
+    );
+}
+
+#[test]
+fn a_bad_openvino_cache_dir_stops_startup_in_one_line() {
+    // The folder is checked before the provider is looked for: this runs on any library.
+    let root = tempfile::tempdir().unwrap();
+    let file = root.path().join("a-file");
+    std::fs::write(&file, "not a folder").unwrap();
+    let below_file = file.join("cache");
+    let model = snake_clip();
+    for (path, problem) in [
+        (&file, "not a folder".to_string()),
+        (&below_file, "cannot create the folder: ".to_string()),
+    ] {
+        let path = path.to_str().unwrap();
+        let (ok, code, stderr) = run(
+            &[
+                "--model",
+                model.to_str().unwrap(),
+                "--device",
+                "openvino",
+                "--openvino-cache-dir",
+                path,
+            ],
+            &[],
+        );
+        assert!(!ok && code == Some(1), "{stderr}");
+        let line = last_line(&stderr);
+        let expected = format!("reward-server: --openvino-cache-dir {path}: {problem}");
+        assert!(line.starts_with(&expected), "{line:?}, not {expected:?}");
+        assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+    }
+    assert!(file.is_file(), "the file is left alone");
+}
+
+#[test]
+fn an_openvino_cache_dir_without_openvino_is_ignored_with_a_warning() {
+    let root = tempfile::tempdir().unwrap();
+    let dir = root.path().join("never-made");
+    let server = TestServer::start_with_model(
+        &snake_clip(),
+        &["--openvino-cache-dir", dir.to_str().unwrap()],
+    );
+    let logged = server.stderr();
+    assert!(
+        logged
+            .iter()
+            .any(|l| l.contains("--openvino-cache-dir only applies to --device openvino: ignored")),
+        "{logged:?}"
+    );
+    assert!(
+        !dir.exists(),
+        "the CPU provider made an OpenVINO cache folder"
     );
 }

@@ -17,6 +17,10 @@
 # (4 Gi: ViT-B/32 on OpenVINO peaked at 2.4 GB, against 1.0 GB on the CPU provider), and the node
 # affinity. The CPU request and limit, REWARD_THREADS (OpenVINO's own thread count here), the
 # probes and everything else are the base's, so it stacks with ../secure in either order.
+#
+# No volume for REWARD_OPENVINO_CACHE_DIR: the image's OpenVINO (the wheel's libraries) cannot read
+# its CPU model cache back, so a cache would save no start-up time (README, "OpenVINO's model
+# cache").
 apiVersion: kustomize.config.k8s.io/v1alpha1
 kind: Component
 images:

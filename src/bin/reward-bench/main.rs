@@ -127,6 +127,7 @@ fn bench(args: Args) -> anyhow::Result<()> {
             trt_engine_cache: args.trt_engine_cache,
             trt_fp16: args.trt_fp16,
             openvino_precision: args.openvino_precision,
+            openvino_cache_dir: None,
         },
         io_binding: args.io_binding,
         compare_io_binding: args.compare_io_binding,

@@ -60,6 +60,11 @@ pub struct Args {
     /// AVX-512 BF16) or accuracy (the model's own); default OpenVINO's (fp32 on a CPU).
     #[arg(long, env = "REWARD_OPENVINO_PRECISION")]
     openvino_precision: Option<OpenVinoPrecision>,
+    /// OpenVINO: keep compiled models in this folder (created if missing; one .blob per tower),
+    /// so restarts can skip compiling (README: on the CPU the onnxruntime-openvino wheel cannot
+    /// read them back).
+    #[arg(long, env = "REWARD_OPENVINO_CACHE_DIR")]
+    openvino_cache_dir: Option<PathBuf>,
     /// Bind the vision tower's input and output buffers (ONNX Runtime I/O binding): auto binds
     /// on CUDA and TensorRT, where page-locked host memory saves a staging copy each way; on
     /// binds on every provider (it saves nothing on the CPU); off never binds.
@@ -226,13 +231,19 @@ fn positive(s: &str) -> Result<usize, String> {
 
 /// A provider's flags without that provider in `--device` do nothing: said once at start-up (a
 /// warning, not a refusal: deployments set these through the environment for every device).
-fn warn_unused_provider_flags(device: &Device, trt: bool, openvino: bool) {
+/// `openvino` names the OpenVINO flags given.
+fn warn_unused_provider_flags(device: &Device, trt: bool, openvino: &[&str]) {
     let has = |f: fn(&Provider) -> bool| device.chain.iter().any(f);
     if trt && !has(|p| matches!(p, Provider::TensorRt { .. })) {
         tracing::warn!(%device, "--trt-engine-cache and --trt-fp16 only apply to --device tensorrt: ignored");
     }
-    if openvino && !has(|p| matches!(p, Provider::OpenVino { .. })) {
-        tracing::warn!(%device, "--openvino-precision only applies to --device openvino: ignored");
+    if !openvino.is_empty() && !has(|p| matches!(p, Provider::OpenVino { .. })) {
+        let verb = if openvino.len() == 1 {
+            "applies"
+        } else {
+            "apply"
+        };
+        tracing::warn!(%device, "{} only {verb} to --device openvino: ignored", openvino.join(" and "));
     }
 }
 
@@ -299,7 +310,13 @@ impl Args {
         warn_unused_provider_flags(
             &self.device,
             self.trt_engine_cache.is_some() || self.trt_fp16,
-            self.openvino_precision.is_some(),
+            &[
+                ("--openvino-precision", self.openvino_precision.is_some()),
+                ("--openvino-cache-dir", self.openvino_cache_dir.is_some()),
+            ]
+            .iter()
+            .filter_map(|(flag, given)| given.then_some(*flag))
+            .collect::<Vec<_>>(),
         );
         warn_slow_bf16(&self.device, self.openvino_precision);
         engine.session.device = self.device;
@@ -310,6 +327,7 @@ impl Args {
             trt_engine_cache: self.trt_engine_cache,
             trt_fp16: self.trt_fp16,
             openvino_precision: self.openvino_precision,
+            openvino_cache_dir: self.openvino_cache_dir,
         };
         engine.vision = batcher;
         engine.text = batcher;
