@@ -189,15 +189,16 @@ async fn a_busy_connection_is_never_idle() {
     let idle = Duration::from_millis(300);
     let server = TestServer::start(&["--idle-timeout", "300ms", "--max-batch", "1"]);
     // One request that runs longer than the idle timeout, on a fresh connection (an idle one
-    // would rightly be closed while the frames are made).
+    // would rightly be closed while the frames are made). 48 frames took 0.57 s on an idle
+    // machine, under the 0.6 s this needs; 128 leave a margin.
     let request = EmbedRequest {
-        images: (0..48).map(|i| frame(320, 240, i)).collect(),
+        images: (0..128).map(|i| frame(320, 240, i)).collect(),
         texts: vec![],
     };
     let mut client = server.client().await;
     let started = Instant::now();
     let response = client.embed(request).await.unwrap().into_inner();
-    assert_eq!(response.images.len(), 48);
+    assert_eq!(response.images.len(), 128);
     let took = started.elapsed();
     assert!(
         took > 2 * idle,
