@@ -331,16 +331,18 @@ fn openvino_reads_cached_cpu_models() -> Option<bool> {
 fn warn_if_cache_is_write_only(provider: &Provider, options: &ProviderOptions) {
     static ONCE: Once = Once::new();
     let on_cpu = matches!(provider, Provider::OpenVino { device_type } if device_type == "CPU");
-    if let Some(dir) = options.openvino_cache_dir.as_deref().filter(|_| on_cpu)
-        && openvino_reads_cached_cpu_models() == Some(false)
-    {
-        ONCE.call_once(|| {
+    let Some(dir) = options.openvino_cache_dir.as_deref().filter(|_| on_cpu) else {
+        return;
+    };
+    // Looked at once (both towers register the same provider with the same folder).
+    ONCE.call_once(|| {
+        if openvino_reads_cached_cpu_models() == Some(false) {
             tracing::warn!(
                 cache_dir = %dir.display(),
                 "--openvino-cache-dir saves no start-up time on openvino:CPU with these libraries: the loaded libopenvino.so has no IR frontend beside it (libopenvino_ir_frontend.so; the onnxruntime-openvino wheel ships none), which OpenVINO's CPU plugin needs to read a cached model back, so every start compiles the towers again and rewrites their blobs"
             );
-        });
-    }
+        }
+    });
 }
 
 /// The arithmetic OpenVINO runs the graphs in (the graphs themselves stay fp32).

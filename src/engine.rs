@@ -236,24 +236,18 @@ impl Engine {
         let io_binding = vision
             .io_binding()
             .map_or_else(|| "off".to_string(), |memory| memory.to_string());
-        match (
-            &provider,
-            config.session.provider_options.openvino_precision,
-        ) {
-            (Provider::OpenVino { .. }, Some(inference)) => tracing::info!(
-                device = %provider,
-                precision = %model.precision,
-                inference = %inference,
-                %io_binding,
-                "execution provider"
-            ),
-            _ => tracing::info!(
-                device = %provider,
-                precision = %model.precision,
-                %io_binding,
-                "execution provider"
-            ),
-        }
+        // OpenVINO's inference precision, when one was asked for (a field left out otherwise).
+        let inference = match provider {
+            Provider::OpenVino { .. } => config.session.provider_options.openvino_precision,
+            _ => None,
+        };
+        tracing::info!(
+            device = %provider,
+            precision = %model.precision,
+            inference = inference.map(tracing::field::display),
+            %io_binding,
+            "execution provider"
+        );
         if model.random_weights {
             tracing::warn!(
                 model = %model.root.display(),

@@ -151,8 +151,9 @@ impl BoundIo {
         self.memory
     }
 
-    /// Runs `rows` (each `shape[1..]` floats) as one batch of shape `shape` and hands the
-    /// output's shape and values to `read`.
+    /// Runs `rows` as one batch of shape `shape` and hands the output's shape and values to
+    /// `read`. There must be `shape[0]` rows of `shape[1..]` floats each (the tower checks them
+    /// before it calls this).
     pub fn run<R>(
         &mut self,
         session: &mut Session,
@@ -164,13 +165,6 @@ impl BoundIo {
         let mut tensor = Tensor::<f32>::new(&self.allocator, shape).map_err(text)?;
         let (_, buffer) = tensor.try_extract_tensor_mut::<f32>().map_err(text)?;
         let len = shape[1..].iter().product::<usize>();
-        if buffer.len() != rows.len() * len {
-            return Err(format!(
-                "a bound input of shape {shape:?} holds {} floats, not {} rows of {len}",
-                buffer.len(),
-                rows.len()
-            ));
-        }
         for (slot, row) in buffer.chunks_exact_mut(len).zip(rows) {
             slot.copy_from_slice(row);
         }

@@ -2,7 +2,7 @@
 //! `onnxruntime-openvino` wheel's library, which has the CPU provider too) the report has raw
 //! vision on the device beside the CPU provider's, the ratios between them, and the server serving
 //! on the device; `--device cpu` reports none of that; a device the library lacks ends the run
-//! with its one start-up line, not a panic.
+//! with its one start-up line, not a panic; `--compare-io-binding` reports bound / plain.
 
 mod common;
 
@@ -27,6 +27,7 @@ fn bench(extra: &[&str]) -> (bool, String, String) {
         .env_remove("REWARD_OPENVINO_PRECISION")
         .env_remove("REWARD_TRT_FP16")
         .env_remove("REWARD_TRT_ENGINE_CACHE")
+        .env_remove("REWARD_IO_BINDING")
         .env_remove("REWARD_PRECISION")
         .env("RUST_LOG", "warn,reward_server::engine=info")
         .env("RUST_BACKTRACE", "1")
@@ -151,4 +152,36 @@ fn a_device_the_library_lacks_ends_the_run_with_its_start_up_line() {
     );
     assert!(!stderr.to_lowercase().contains("backtrace"), "{stderr}");
     assert!(stdout.is_empty(), "measured before failing: {stdout}");
+}
+
+#[test]
+fn reward_bench_compares_bound_and_plain_in_the_same_rounds() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("bench.json");
+    let (ok, stdout, stderr) = bench(&[
+        "--compare-io-binding",
+        "--io-binding",
+        "on",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(ok, "reward-bench failed: {stderr}");
+    let r = report(&json);
+    let ratio = &r["io_binding_vs_plain"];
+    assert_eq!(ratio["provider"], "cpu", "{r}");
+    assert_eq!(ratio["memory"], "ordinary");
+    for key in ["raw_batch1", "raw_batch32"] {
+        let x = ratio[key].as_f64().unwrap();
+        assert!(x > 0.0 && x.is_finite(), "{key} = {x}");
+    }
+    assert!(
+        items_per_second(&r, "raw vision batch 32 on cpu, bound (ordinary)") > 0.0,
+        "{r}"
+    );
+    assert!(
+        stdout.contains("I/O binding (ordinary memory) on cpu vs plain Session::run"),
+        "{stdout}"
+    );
+    // The server it started was bound too.
+    assert!(stderr.contains("io_binding=ordinary"), "{stderr}");
 }

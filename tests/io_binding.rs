@@ -1,18 +1,13 @@
 //! `--io-binding`: the vision tower run through ONNX Runtime's I/O binding gives the rows plain
 //! `Session::run` gives, at every batch size, in process and through the real binary (on the CPU
 //! provider, and on OpenVINO when its library is installed); `auto` binds nothing on the CPU; the
-//! start log says what is bound; a bad mode is refused by name; `reward-bench
-//! --compare-io-binding` measures both paths in the same rounds. The page-locked memory that
-//! CUDA and TensorRT bind to needs an NVIDIA GPU: `scripts/gpu-check.sh` runs that path.
+//! start log says what is bound; a bad mode is refused by name (`reward-bench
+//! --compare-io-binding` is in `tests/bench_device.rs`). The page-locked memory that CUDA and
+//! TensorRT bind to needs an NVIDIA GPU: `scripts/gpu-check.sh` runs that path.
 
 mod common;
 
-use std::process::Command;
-
-use common::{
-    TestServer, frame, last_line, max_diff, openvino_lib, repo, run_to_exit, server_binary,
-    tiny_clip,
-};
+use common::{TestServer, frame, last_line, max_diff, openvino_lib, repo, run_to_exit, tiny_clip};
 use reward_server::batcher::BatchModel;
 use reward_server::io_binding::{HostMemory, IoBindingMode};
 use reward_server::model_dir::{ModelDir, Precision};
@@ -89,15 +84,6 @@ async fn served_rows(server: &TestServer, count: u32) -> Vec<Vec<f32>> {
         .collect()
 }
 
-fn execution_provider_line(server: &TestServer) -> String {
-    let lines = server.stderr();
-    lines
-        .iter()
-        .find(|l| l.contains("execution provider"))
-        .unwrap_or_else(|| panic!("no execution provider line: {lines:?}"))
-        .clone()
-}
-
 #[tokio::test]
 async fn the_bound_server_serves_the_plain_servers_rows_and_logs_what_it_binds() {
     let bound = TestServer::start(&["--io-binding", "on", "--max-batch", "8"]);
@@ -107,10 +93,14 @@ async fn the_bound_server_serves_the_plain_servers_rows_and_logs_what_it_binds()
     for (i, (x, y)) in a.iter().zip(&b).enumerate() {
         assert!(max_diff(x, y) <= 1e-6, "frame {i}: bound and plain differ");
     }
-    assert!(execution_provider_line(&bound).contains("io_binding=ordinary"));
-    assert!(execution_provider_line(&plain).contains("io_binding=off"));
     assert!(
-        execution_provider_line(&auto).contains("io_binding=off"),
+        bound
+            .execution_provider_line()
+            .contains("io_binding=ordinary")
+    );
+    assert!(plain.execution_provider_line().contains("io_binding=off"));
+    assert!(
+        auto.execution_provider_line().contains("io_binding=off"),
         "auto binds nothing on the CPU"
     );
 }
@@ -150,7 +140,11 @@ async fn openvino_bound_serves_openvinos_plain_rows() {
             "picture {i}: OpenVINO bound and plain differ"
         );
     }
-    assert!(execution_provider_line(&bound).contains("io_binding=ordinary"));
+    assert!(
+        bound
+            .execution_provider_line()
+            .contains("io_binding=ordinary")
+    );
 }
 
 #[test]
@@ -168,52 +162,4 @@ fn a_bad_mode_is_refused_by_name() {
         &[("REWARD_IO_BINDING", "sometimes")],
     );
     assert!(!ok && code == Some(2), "{}", last_line(&stderr));
-}
-
-#[test]
-fn reward_bench_compares_bound_and_plain_in_the_same_rounds() {
-    let dir = tempfile::tempdir().unwrap();
-    let json = dir.path().join("bench.json");
-    let out = Command::new(env!("CARGO_BIN_EXE_reward-bench"))
-        .arg("--model")
-        .arg(tiny_clip())
-        .arg("--server-binary")
-        .arg(server_binary())
-        .args(["--seconds", "0.5", "--rounds", "2", "--callers", "1"])
-        .args(["--no-python", "--threads", "1", "--compare-io-binding"])
-        .args(["--io-binding", "on"])
-        .arg("--json")
-        .arg(&json)
-        .current_dir(repo())
-        .env_remove("REWARD_DEVICE")
-        .env_remove("REWARD_IO_BINDING")
-        .env("RUST_LOG", "warn")
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "reward-bench failed: {stderr}");
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
-    let ratio = &report["io_binding_vs_plain"];
-    assert_eq!(ratio["provider"], "cpu", "{report}");
-    assert_eq!(ratio["memory"], "ordinary");
-    for key in ["raw_batch1", "raw_batch32"] {
-        let x = ratio[key].as_f64().unwrap();
-        assert!(x > 0.0 && x.is_finite(), "{key} = {x}");
-    }
-    let names: Vec<&str> = report["raw"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|r| r["name"].as_str().unwrap())
-        .collect();
-    assert!(
-        names.contains(&"raw vision batch 32 on cpu, bound (ordinary)"),
-        "{names:?}"
-    );
-    assert!(
-        stdout.contains("I/O binding (ordinary memory) on cpu vs plain Session::run"),
-        "{stdout}"
-    );
 }

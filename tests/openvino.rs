@@ -147,12 +147,10 @@ async fn openvino_serves_the_cpu_providers_embeddings_and_zero_shot_picks() {
         moved > 1e-4,
         "bf16 rows within {moved} of f32's: was the hint applied?"
     );
-    let logged = bf16.stderr();
+    let logged = bf16.execution_provider_line();
     assert!(
-        logged
-            .iter()
-            .any(|l| l.contains("execution provider") && l.contains("inference=bf16")),
-        "the start log names the inference precision: {logged:?}"
+        logged.contains("inference=bf16"),
+        "the start log names the inference precision: {logged}"
     );
 }
 

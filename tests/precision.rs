@@ -87,12 +87,10 @@ async fn fp16_twins_serve_the_fp32_embeddings_within_cosine_0_999() {
             "{kind} embeddings are bit-identical: fp32 graphs served?"
         );
     }
-    let logged = fp16.stderr();
+    let logged = fp16.execution_provider_line();
     assert!(
-        logged
-            .iter()
-            .any(|l| l.contains("execution provider") && l.contains("precision=fp16")),
-        "the start log names the precision: {logged:?}"
+        logged.contains("precision=fp16"),
+        "the start log names the precision: {logged}"
     );
 }
 

@@ -211,6 +211,17 @@ impl TestServer {
         self.stderr.lock().unwrap().try_iter().collect()
     }
 
+    /// The start log's `execution provider` line (device, precision, I/O binding), taken from
+    /// what [`TestServer::stderr`] has not handed out yet; panics, showing those lines, without it.
+    pub fn execution_provider_line(&self) -> String {
+        let lines = self.stderr();
+        lines
+            .iter()
+            .find(|l| l.contains("execution provider"))
+            .unwrap_or_else(|| panic!("no execution provider line: {lines:?}"))
+            .clone()
+    }
+
     /// The process id.
     pub fn pid(&self) -> u32 {
         self.child.as_ref().unwrap().id()

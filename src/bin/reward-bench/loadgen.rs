@@ -152,6 +152,19 @@ pub struct DeviceRatio {
     pub raw_batch32: f64,
 }
 
+/// A bound raw vision session's throughput over the plain one's, on the same provider.
+#[derive(Debug, Clone, Serialize)]
+pub struct BindingRatio {
+    /// The provider both sessions ran on.
+    pub provider: String,
+    /// Where the bound buffers lived ("page-locked" or "ordinary").
+    pub memory: String,
+    /// Median over rounds of bound / plain items per second at batch 1.
+    pub raw_batch1: f64,
+    /// Median over rounds of bound / plain items per second at batch 32.
+    pub raw_batch32: f64,
+}
+
 fn median(mut values: Vec<f64>) -> f64 {
     values.sort_by(f64::total_cmp);
     values[values.len() / 2]
@@ -204,6 +217,26 @@ fn measure(
     Ok(summarize(name, &h, calls * batch as u64, started.elapsed()))
 }
 
+/// One round's raw vision windows on `tower` at batch 1 and 32, named "raw vision batch N"
+/// followed by `suffix` (which provider, how it is bound).
+fn raw_vision(
+    tower: &mut VisionTower,
+    tensor: &[f32],
+    seconds: f64,
+    round: &str,
+    suffix: &str,
+) -> anyhow::Result<Vec<Run>> {
+    [1usize, 32]
+        .into_iter()
+        .map(|batch| {
+            let name = format!("raw vision batch {batch}{suffix}");
+            eprintln!("{round}: {name} ...");
+            let inputs = vec![tensor.to_vec(); batch];
+            measure(&name, batch, seconds, || tower.run(&inputs).map(drop))
+        })
+        .collect()
+}
+
 /// A 64x64 frame like the Snake's renderer produces; `seed` varies the pixels.
 pub fn snake_frame(seed: u32) -> (u32, u32, Vec<u8>) {
     let rgb = (0..64u32 * 64)
@@ -233,19 +266,6 @@ fn median_ms(n: usize, mut f: impl FnMut()) -> f64 {
 }
 
 /// Runs the whole benchmark, printing progress to stderr.
-/// A bound raw vision session's throughput over the plain one's, on the same provider.
-#[derive(Debug, Clone, Serialize)]
-pub struct BindingRatio {
-    /// The provider both sessions ran on.
-    pub provider: String,
-    /// Where the bound buffers lived ("page-locked" or "ordinary").
-    pub memory: String,
-    /// Median over rounds of bound / plain items per second at batch 1.
-    pub raw_batch1: f64,
-    /// Median over rounds of bound / plain items per second at batch 32.
-    pub raw_batch32: f64,
-}
-
 pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
     let model = ModelDir::open(&config.model, config.precision)?;
     let env = reward_server::runtime::environment(config.ort_lib.as_deref())?;
@@ -386,41 +406,28 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut bound_rounds = Vec::new();
     for round in 1..=rounds {
-        let mut this_raw = Vec::new();
-        for batch in [1usize, 32] {
-            eprintln!("round {round}/{rounds}: raw vision batch {batch} ...");
-            let inputs = vec![tensor.clone(); batch];
-            this_raw.push(measure(
-                &format!("raw vision batch {batch}"),
-                batch,
+        let label = format!("round {round}/{rounds}");
+        let this_raw = raw_vision(&mut vision, &tensor, config.seconds, &label, "")?;
+        let this_device = match (device_vision.as_mut(), &device_provider) {
+            (Some(tower), Some(provider)) => raw_vision(
+                tower,
+                &tensor,
                 config.seconds,
-                || vision.run(&inputs).map(drop),
-            )?);
-        }
-        let mut this_device = Vec::new();
-        if let (Some(tower), Some(provider)) = (device_vision.as_mut(), &device_provider) {
-            for batch in [1usize, 32] {
-                let name = format!("raw vision batch {batch} on {provider}");
-                eprintln!("round {round}/{rounds}: {name} ...");
-                let inputs = vec![tensor.clone(); batch];
-                this_device.push(measure(&name, batch, config.seconds, || {
-                    tower.run(&inputs).map(drop)
-                })?);
-            }
-        }
-        let mut this_bound = Vec::new();
-        if let (Some((tower, _)), Some((provider, memory))) =
-            (bound_vision.as_mut(), &bound_provider)
-        {
-            for batch in [1usize, 32] {
-                let name = format!("raw vision batch {batch} on {provider}, bound ({memory})");
-                eprintln!("round {round}/{rounds}: {name} ...");
-                let inputs = vec![tensor.clone(); batch];
-                this_bound.push(measure(&name, batch, config.seconds, || {
-                    tower.run(&inputs).map(drop)
-                })?);
-            }
-        }
+                &label,
+                &format!(" on {provider}"),
+            )?,
+            _ => Vec::new(),
+        };
+        let this_bound = match (bound_vision.as_mut(), &bound_provider) {
+            (Some((tower, _)), Some((provider, memory))) => raw_vision(
+                tower,
+                &tensor,
+                config.seconds,
+                &label,
+                &format!(" on {provider}, bound ({memory})"),
+            )?,
+            _ => Vec::new(),
+        };
         let python = match (&config.python, python_ok) {
             (Some(python), true) => {
                 eprintln!("round {round}/{rounds}: Python onnxruntime batch 32 ...");
