@@ -12,7 +12,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     tonic_prost_build::configure()
         .build_client(true)
         .build_server(true)
-        .codec_path("crate::codec::RequestCodec")
+        .codec_path("crate::api::codec::RequestCodec")
         .compile_fds(fds)?;
     Ok(())
 }

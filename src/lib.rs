@@ -5,58 +5,48 @@
 //! similarities and scaled rewards. The transport-free core ([`engine`]) is what tests call
 //! in-process; [`service`] is the thin gRPC layer over it and [`server::run`] wires everything.
 //!
-//! The modules in reading order, from the wire inwards:
-//! - [`server`] wires it all and owns shutdown; [`connection`] accepts sockets and puts
-//!   deadlines on them; [`tls`] serves TLS with reloadable certificates;
-//!   [`requests`] accounts for every request (admission, deadlines, status metrics) and
-//!   [`auth`] checks API keys; [`service`] turns proto messages into engine calls after
-//!   [`validate`] has checked each request once;
-//!   [`codec`] explains undecodable messages; [`error`] maps failures to gRPC codes.
-//! - [`engine`] is the request pipeline; [`decode_pool`] preprocesses images under the memory
-//!   budget; [`preprocess`] and [`resize`] are OpenAI's image transform; [`tokenize`] and
-//!   [`templates`] turn text into prompts and tokens; [`text_cache`] remembers their embeddings.
-//! - [`batcher`] batches jobs for one model thread; [`tower`] holds the two ONNX sessions;
-//!   [`runtime`] finds and loads ONNX Runtime; [`model_dir`] reads a model directory.
-//! - [`similarity`] is the CLIP Snake reward math; [`trajectory`], [`head`] and
+//! The layers, one folder each, from the wire inwards:
+//! - [`server`] wires it all and owns shutdown; [`metrics`] serves Prometheus.
+//! - `transport/`: [`connection`] accepts sockets and puts deadlines on them; [`tls`] serves TLS
+//!   with reloadable certificates; `requests` accounts for every request (admission, deadlines,
+//!   status metrics) and `auth` checks API keys.
+//! - `api/`: `service` turns proto messages into engine calls after `validate` has checked each
+//!   request once; `codec` explains undecodable messages; `error` (at the root) maps failures to gRPC codes.
+//! - `engine/`: [`Engine`] is the request pipeline; [`batcher`] batches jobs for one model
+//!   thread; `decode_pool` preprocesses images under the memory budget; `text_cache` remembers
+//!   text embeddings.
+//! - `input/`: [`preprocess`] and [`resize`] are OpenAI's image transform; [`tokenize`] and
+//!   [`templates`] turn text into prompts and tokens.
+//! - `onnx/`: [`clip_model`] holds the two ONNX sessions; [`device`] picks execution providers;
+//!   [`io_binding`] binds a tower's buffers; [`runtime`] finds and loads ONNX Runtime;
+//!   [`model_dir`] reads a model directory.
+//! - `recipe/`: [`similarity`] is the CLIP Snake reward math; [`trajectory`], [`head`] and
 //!   [`head_registry`] are the RoboReward recipe (shared with the `reward-train` crate, with
-//!   [`f32_tensors`] and [`atomic`] for its files); [`metrics`] serves Prometheus.
+//!   [`f32_tensors`] and [`atomic_file`] for its files); [`prompts`] serves learned prompts and
+//!   [`registry`] reloads named files.
 //! - [`client`] is the other side: how the Rust client tools (`reward-server health`,
 //!   `snake-ppo`, `reward-head`) dial a server, with TLS and API keys.
 
 #![warn(missing_docs)]
 
-pub mod atomic;
-mod auth;
-pub mod batcher;
+mod api;
 pub mod client;
-mod codec;
-pub mod connection;
-mod decode_pool;
-pub mod device;
 mod engine;
 mod error;
-pub mod f32_tensors;
-pub mod head;
-pub mod head_registry;
-pub mod io_binding;
+mod input;
 mod metrics;
-pub mod model_dir;
-pub mod preprocess;
-pub mod prompts;
-pub mod registry;
-mod requests;
-pub mod resize;
-pub mod runtime;
+mod onnx;
+mod recipe;
 mod server;
-mod service;
-pub mod similarity;
-pub mod templates;
-mod text_cache;
-pub mod tls;
-pub mod tokenize;
-pub mod tower;
-pub mod trajectory;
-mod validate;
+mod transport;
+
+pub use engine::batcher;
+pub use input::{preprocess, resize, templates, tokenize};
+pub use onnx::{clip_model, device, io_binding, model_dir, runtime};
+pub use recipe::{
+    atomic_file, f32_tensors, head, head_registry, prompts, registry, similarity, trajectory,
+};
+pub use transport::{connection, tls};
 
 /// Generated gRPC types and stubs of `proto/reward/v1/reward.proto`.
 #[allow(missing_docs)]

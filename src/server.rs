@@ -14,14 +14,14 @@ use tokio::sync::watch;
 use tonic::codec::CompressionEncoding;
 use tonic::transport::Server;
 
-use crate::auth::ApiKeys;
-use crate::connection::ConnectionLimits;
+use crate::api::service::RewardApi;
 use crate::engine::{Engine, EngineConfig};
 use crate::error::StartupError;
 use crate::proto::reward_service_server::RewardServiceServer;
-use crate::requests::{InFlight, RequestLimits, RequestsLayer};
-use crate::service::RewardApi;
-use crate::tls::{Tls, TlsFiles};
+use crate::transport::auth::ApiKeys;
+use crate::transport::connection::ConnectionLimits;
+use crate::transport::requests::{InFlight, RequestLimits, RequestsLayer};
+use crate::transport::tls::{Tls, TlsFiles};
 
 /// Everything `run` needs.
 #[derive(Debug, Clone)]
@@ -220,7 +220,7 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         .add_service(reflection_v1alpha)
         .add_service(reward)
         .serve_with_incoming_shutdown(
-            crate::connection::incoming(listener, config.connections, tls.clone()),
+            crate::transport::connection::incoming(listener, config.connections, tls.clone()),
             shutdown,
         );
     tokio::pin!(served);

@@ -9,10 +9,10 @@ mod common;
 
 use common::{TestServer, frame, last_line, max_diff, openvino_lib, repo, run_to_exit, tiny_clip};
 use reward_server::batcher::BatchModel;
+use reward_server::clip_model::{SessionOptions, VisionTower};
 use reward_server::io_binding::{HostMemory, IoBindingMode};
 use reward_server::model_dir::{ModelDir, Precision};
 use reward_server::proto::{EmbedRequest, Embedding, Image};
-use reward_server::tower::{SessionOptions, VisionTower};
 
 /// Pseudo-random pixels in CLIP's normalised range, different for every `seed`.
 fn pixels(len: usize, seed: u64) -> Vec<f32> {

@@ -26,6 +26,7 @@ use hdrhistogram::Histogram;
 use serde::Serialize;
 
 use reward_server::batcher::BatchModel;
+use reward_server::clip_model::{SessionOptions, TextTower, VisionTower};
 use reward_server::device::{Device, Provider, ProviderOptions};
 use reward_server::io_binding::IoBindingMode;
 use reward_server::model_dir::{ModelDir, Precision};
@@ -33,7 +34,6 @@ use reward_server::preprocess::{ImageData, Preprocessor};
 use reward_server::proto::reward_service_client::RewardServiceClient;
 use reward_server::proto::{Image, RawImage, SimilarityRequest, image::Data};
 use reward_server::tokenize::ClipTokenizer;
-use reward_server::tower::{SessionOptions, TextTower, VisionTower};
 
 /// What to measure.
 #[derive(Debug, Clone)]

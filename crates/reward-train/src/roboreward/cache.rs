@@ -118,7 +118,7 @@ impl CacheMeta {
     pub fn write(&self, dir: &Path) -> Result<(), CacheError> {
         let path = dir.join("cache.json");
         let json = serde_json::to_vec_pretty(self).expect("meta serialises");
-        reward_server::atomic::write(&path, &json).map_err(io(&path))
+        reward_server::atomic_file::write(&path, &json).map_err(io(&path))
     }
 }
 
@@ -208,7 +208,7 @@ pub fn write_chunk(dir: &Path, k: usize, items: &[CachedTrajectory]) -> Result<(
     )
     .expect("a chunk serialises");
     let path = chunk_path(dir, k);
-    reward_server::atomic::write(&path, &bytes).map_err(io(&path))
+    reward_server::atomic_file::write(&path, &bytes).map_err(io(&path))
 }
 
 /// Reads chunk file `path`.

@@ -387,7 +387,7 @@ pub fn write(
     }
     lines.sort_by_key(|l| l.0);
     let manifest = out.join("manifest.jsonl");
-    reward_server::atomic::write_with(&manifest, |w| {
+    reward_server::atomic_file::write_with(&manifest, |w| {
         for l in &lines {
             writeln!(w, "{}", l.1)?;
         }

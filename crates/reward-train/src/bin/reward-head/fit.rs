@@ -440,7 +440,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         warnings: warning.iter().cloned().collect(),
         head_sha256: sha,
     };
-    reward_server::atomic::write(
+    reward_server::atomic_file::write(
         &args.out.join("report.json"),
         &serde_json::to_vec_pretty(&report)?,
     )?;
@@ -506,7 +506,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         shout(&w);
     }
     if let Some(path) = &args.predictions {
-        reward_server::atomic::write_with(path, |w| {
+        reward_server::atomic_file::write_with(path, |w| {
             for p in &predictions {
                 writeln!(w, "{}", serde_json::to_string::<Prediction>(p)?)?;
             }
@@ -515,7 +515,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     }
     if let Some(path) = &args.json {
         let map: HashMap<&str, &Metrics> = figures.iter().map(|(k, m)| (k.as_str(), m)).collect();
-        reward_server::atomic::write(path, &serde_json::to_vec_pretty(&map)?)?;
+        reward_server::atomic_file::write(path, &serde_json::to_vec_pretty(&map)?)?;
     }
     Ok(())
 }
@@ -652,8 +652,8 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
     if let Some(w) = &warning {
         shout(w);
     }
-    reward_server::atomic::write(&args.out.join("ablation.md"), md.as_bytes())?;
-    reward_server::atomic::write(
+    reward_server::atomic_file::write(&args.out.join("ablation.md"), md.as_bytes())?;
+    reward_server::atomic_file::write(
         &args.out.join("ablation.json"),
         &serde_json::to_vec_pretty(&rows)?,
     )?;

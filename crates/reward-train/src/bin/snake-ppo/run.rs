@@ -229,7 +229,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
     bar.finish();
     let seconds = started.elapsed().as_secs_f64();
     // CleanRL's per-update diagnostics, one JSON object a line.
-    reward_server::atomic::write_with(&args.out.join("updates.jsonl"), |w| {
+    reward_server::atomic_file::write_with(&args.out.join("updates.jsonl"), |w| {
         for u in &updates {
             writeln!(w, "{}", serde_json::to_string(u)?)?;
         }
@@ -237,7 +237,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
     })?;
 
     // Every episode's end step and return, one JSON object a line (what the curves are drawn from).
-    reward_server::atomic::write_with(&args.out.join("episodes.jsonl"), |w| {
+    reward_server::atomic_file::write_with(&args.out.join("episodes.jsonl"), |w| {
         for e in &episodes {
             writeln!(w, "{}", serde_json::to_string(e)?)?;
         }

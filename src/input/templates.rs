@@ -7,7 +7,7 @@
 use crate::error::ServiceError;
 
 /// The 80 prompt templates CLIP used for ImageNet zero-shot classification, one `{}` each.
-pub const IMAGENET80: &str = include_str!("../data/imagenet80_templates.txt");
+pub const IMAGENET80: &str = include_str!("../../data/imagenet80_templates.txt");
 
 /// The single template of CLIP's paper for most data sets.
 pub const PHOTO: &str = "a photo of a {}.";

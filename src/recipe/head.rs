@@ -14,7 +14,7 @@ use safetensors::SafeTensors;
 use sha2::{Digest, Sha256};
 use thiserror::Error;
 
-use crate::f32_tensors::{read, to_le_bytes, view};
+use crate::recipe::f32_tensors::{read, to_le_bytes, view};
 
 /// The `format` metadata value of head files this version reads and writes.
 pub const FORMAT: &str = "reward-head/1";
@@ -61,7 +61,7 @@ pub struct HeadMeta {
     pub reward_std: f32,
     /// Size of one CLIP embedding (the head reads twice this).
     pub embedding_dim: usize,
-    /// Fingerprint of the CLIP the head was trained on ([`crate::model_dir::ModelDir::fingerprint`]).
+    /// Fingerprint of the CLIP the head was trained on ([`crate::onnx::model_dir::ModelDir::fingerprint`]).
     pub clip_fingerprint: String,
     /// Free-form provenance (training data, seed, epochs), kept in the file as is.
     pub extra: HashMap<String, String>,
@@ -90,7 +90,7 @@ impl RewardHead {
         2 * self.meta.embedding_dim
     }
 
-    /// The normalised reward predicted for one feature vector ([`crate::trajectory::features`]).
+    /// The normalised reward predicted for one feature vector ([`crate::recipe::trajectory::features`]).
     pub fn forward(&self, z: &[f32]) -> f32 {
         assert_eq!(z.len(), self.input_dim(), "head input has the wrong size");
         let mut out = self.b2 as f64;
@@ -170,7 +170,7 @@ impl RewardHead {
 
     /// Writes the head to `path` atomically (a temporary file renamed over it).
     pub fn save(&self, path: &Path) -> Result<(), HeadError> {
-        crate::atomic::write(path, &self.to_bytes()).map_err(|source| HeadError::Io {
+        crate::recipe::atomic_file::write(path, &self.to_bytes()).map_err(|source| HeadError::Io {
             path: path.display().to_string(),
             source,
         })

@@ -9,23 +9,23 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use crate::batcher::{BatchModel, Batcher, BatcherConfig};
-use crate::decode_pool::DecodePool;
-use crate::device::Provider;
+use crate::api::validate::{Goal, Limits, Scale, ValidEmbed, ValidSimilarity, ValidTrajectories};
+use crate::engine::batcher::{BatchModel, Batcher, BatcherConfig};
+use crate::engine::decode_pool::DecodePool;
+use crate::engine::text_cache::TextCache;
 use crate::error::{ServiceError, StartupError};
-use crate::head_registry::{Heads, LoadedHead};
-use crate::model_dir::{ModelDir, Precision};
-use crate::preprocess::{ImageData, Preprocessor};
-use crate::prompts::Prompts;
-use crate::similarity::{GoalBaseline, dot, ensemble, scaled_reward};
-use crate::templates::Templates;
-use crate::text_cache::TextCache;
-use crate::tokenize::ClipTokenizer;
-use crate::tower::{SessionOptions, TextTower, VisionTower};
+use crate::input::preprocess::{ImageData, Preprocessor};
+use crate::input::templates::Templates;
+use crate::input::tokenize::ClipTokenizer;
+use crate::onnx::clip_model::{SessionOptions, TextTower, VisionTower};
+use crate::onnx::device::Provider;
+use crate::onnx::model_dir::{ModelDir, Precision};
+use crate::recipe::head_registry::{Heads, LoadedHead};
+use crate::recipe::prompts::Prompts;
+use crate::recipe::similarity::{GoalBaseline, dot, ensemble, scaled_reward};
 #[cfg(doc)]
-use crate::trajectory::sample_indices;
-use crate::trajectory::{FramePlan, features};
-use crate::validate::{Goal, Limits, Scale, ValidEmbed, ValidSimilarity, ValidTrajectories};
+use crate::recipe::trajectory::sample_indices;
+use crate::recipe::trajectory::{FramePlan, features};
 
 /// Everything needed to load an engine.
 #[derive(Debug, Clone)]
@@ -161,7 +161,7 @@ impl Engine {
     /// Loads the model directory, starts both towers and checks that they run.
     pub fn load(config: &EngineConfig) -> Result<Self, StartupError> {
         let model = ModelDir::open(&config.model_dir, config.precision)?;
-        let env = crate::runtime::environment(config.ort_lib.as_deref())?;
+        let env = crate::onnx::runtime::environment(config.ort_lib.as_deref())?;
         let tokenizer = Arc::new(ClipTokenizer::from_file(
             &model.tokenizer,
             model.context_length,
@@ -317,7 +317,7 @@ impl Engine {
         &self.info
     }
 
-    /// The per-request limits requests are validated against ([`crate::validate`]).
+    /// The per-request limits requests are validated against ([`crate::api::validate`]).
     pub fn limits(&self) -> &Limits {
         &self.limits
     }
@@ -333,7 +333,7 @@ impl Engine {
         )
     }
 
-    /// Normalised embeddings of `images` (checked by [`crate::validate`]), in order.
+    /// Normalised embeddings of `images` (checked by [`crate::api::validate`]), in order.
     async fn embed_images(&self, images: Vec<ImageData>) -> Result<Vec<Vec<f32>>, ServiceError> {
         self.decoder
             .embed(&self.vision, images, |i| format!("images[{i}]"))
@@ -622,8 +622,8 @@ mod tests {
     use std::sync::Mutex;
 
     use super::*;
+    use crate::api::validate;
     use crate::proto::{self, EmbedRequest, ScoreTrajectoryRequest, SimilarityRequest};
-    use crate::validate;
 
     const DIM: usize = 32;
 
@@ -796,7 +796,7 @@ mod tests {
             )
             .unwrap();
             let (rows, text) = engine.embed(v).await.unwrap();
-            let sampled = crate::trajectory::sample_indices(lengths[t], 8);
+            let sampled = crate::recipe::trajectory::sample_indices(lengths[t], 8);
             let z = features(sampled.iter().map(|&f| &rows[f][..]), &text[0]).unwrap();
             let expected = loaded.head.forward(&z);
             assert!(

@@ -5,7 +5,7 @@
 //! and the `reward-head` trainer both build a head's input with [`features`] over frames chosen by
 //! [`sample_indices`]; nothing else computes it.
 
-use crate::similarity::{ensemble, l2_normalize};
+use crate::recipe::similarity::{ensemble, l2_normalize};
 
 /// Frames sampled from each trajectory when nothing else is said (the study's N).
 pub const DEFAULT_FRAMES: usize = 8;
@@ -124,7 +124,7 @@ pub fn features<'a>(
 /// The zero-shot "CLIP baseline" score of a trajectory: cos(z_v, z_l) of its [`features`].
 pub fn zero_shot(features: &[f32]) -> f32 {
     let d = features.len() / 2;
-    crate::similarity::dot(&features[..d], &features[d..])
+    crate::recipe::similarity::dot(&features[..d], &features[d..])
 }
 
 #[cfg(test)]

@@ -11,9 +11,9 @@ use std::path::{Path, PathBuf};
 
 use safetensors::SafeTensors;
 
-use crate::f32_tensors::read;
-use crate::head::hex_sha256;
-use crate::registry::{Entry, Registry};
+use crate::recipe::f32_tensors::read;
+use crate::recipe::head::hex_sha256;
+use crate::recipe::registry::{Entry, Registry};
 
 /// The `format` metadata value of learned-prompt files this version reads.
 pub const FORMAT: &str = "reward-server learned prompt v1";
@@ -120,7 +120,7 @@ pub type Prompts = Registry<LearnedPrompt>;
 
 /// Parses a `--prompt NAME=PATH` argument.
 pub fn parse_spec(spec: &str) -> Result<(String, PathBuf), String> {
-    crate::registry::parse_spec("--prompt", spec)
+    crate::recipe::registry::parse_spec("--prompt", spec)
 }
 
 /// The bytes of a learned-prompt file: what `tools/tune_prompt.py` writes (tests and tools).
@@ -131,7 +131,7 @@ pub fn to_bytes(
     references: usize,
     clip_fingerprint: &str,
 ) -> Vec<u8> {
-    use crate::f32_tensors::{to_le_bytes, view};
+    use crate::recipe::f32_tensors::{to_le_bytes, view};
     let (values, m) = context;
     let (e, c) = (to_le_bytes(embedding), to_le_bytes(values));
     let width = values.len().checked_div(m).unwrap_or(0);

@@ -15,7 +15,7 @@ use std::io::Cursor;
 use image::{DynamicImage, ImageDecoder, ImageFormat, ImageReader};
 use thiserror::Error;
 
-use crate::resize::CropPlan;
+use crate::input::resize::CropPlan;
 
 /// One frame as a caller sends it.
 #[derive(Debug, Clone, PartialEq)]

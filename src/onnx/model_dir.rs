@@ -15,7 +15,7 @@ use serde_json::Value;
 use sha2::{Digest, Sha256};
 
 use crate::error::StartupError;
-use crate::preprocess::ImageConfig;
+use crate::input::preprocess::ImageConfig;
 
 /// Which twin of the two ONNX graphs is served (`--precision`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]

@@ -3,9 +3,9 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::head::RewardHead;
-use crate::registry::Entry;
-pub use crate::registry::Registry;
+use crate::recipe::head::RewardHead;
+use crate::recipe::registry::Entry;
+pub use crate::recipe::registry::Registry;
 
 /// A head as loaded from its file.
 #[derive(Debug, Clone)]
@@ -39,14 +39,14 @@ pub type Heads = Registry<LoadedHead>;
 
 /// Parses a `--head NAME=PATH` argument.
 pub fn parse_spec(spec: &str) -> Result<(String, PathBuf), String> {
-    crate::registry::parse_spec("--head", spec)
+    crate::recipe::registry::parse_spec("--head", spec)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::error::ServiceError;
-    use crate::head::HeadMeta;
+    use crate::recipe::head::HeadMeta;
 
     fn head(b2: f32, fingerprint: &str) -> RewardHead {
         RewardHead {

@@ -6,18 +6,18 @@
 //! is decoded, tokenized or queued, and becomes a `Valid*` value that only this module can build
 //! (text-embeddings-inference's `ValidEncoding` is the model). The engine takes only those and
 //! re-checks nothing. What needs an image's bytes (header, size, pixel format) is checked once by
-//! [`crate::preprocess::Preprocessor::inspect`] on the blocking pool, the one place that reads
+//! [`crate::input::preprocess::Preprocessor::inspect`] on the blocking pool, the one place that reads
 //! them; what needs the loaded head (its frame count) is checked where the head is resolved.
 
 use crate::engine::EngineInfo;
 use crate::error::ServiceError;
-use crate::preprocess::ImageData;
+use crate::input::preprocess::ImageData;
+use crate::input::templates::Templates;
 use crate::proto::{
     self, EmbedRequest, ScoreTrajectoryRequest, SimilarityRequest, TemplateSet, image::Data,
 };
-use crate::similarity::{DEFAULT_HIGH, DEFAULT_LOW};
-use crate::templates::Templates;
-use crate::trajectory::FrameCount;
+use crate::recipe::similarity::{DEFAULT_HIGH, DEFAULT_LOW};
+use crate::recipe::trajectory::FrameCount;
 
 /// Longest text accepted, in bytes (CLIP sees at most 77 tokens of it anyway).
 pub const MAX_TEXT_BYTES: usize = 16 * 1024;

@@ -17,9 +17,9 @@ use std::time::Instant;
 use futures_util::future::try_join_all;
 use tokio::sync::Semaphore;
 
-use crate::batcher::Batcher;
+use crate::engine::batcher::Batcher;
 use crate::error::ServiceError;
-use crate::preprocess::{ImageData, PreprocessError, Preprocessor};
+use crate::input::preprocess::{ImageData, PreprocessError, Preprocessor};
 
 /// Budget accounting unit: permits are KiB, so the budget can exceed `u32` bytes.
 const UNIT: u64 = 1024;

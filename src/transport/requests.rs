@@ -19,7 +19,7 @@
 //!   after decompression) are the caller's mistake: they become INVALID_ARGUMENT, so
 //!   RESOURCE_EXHAUSTED only ever means "full now, retry later".
 //! - **Authentication.** With `--api-key-file`, every RPC but `grpc.health.v1` must carry a valid
-//!   `authorization: Bearer` key ([`crate::auth`]); refusals are UNAUTHENTICATED and counted.
+//!   `authorization: Bearer` key ([`crate::transport::auth`]); refusals are UNAUTHENTICATED and counted.
 //! - **Drain.** Requests in flight (until their response body is sent) are counted, so shutdown
 //!   waits for exactly those and not for idle connections.
 
@@ -92,7 +92,7 @@ pub struct RequestLimits {
     /// Deadline of a request whose caller sets none (or a later one).
     pub request_timeout: Option<Duration>,
     /// The API keys every RPC but health must carry; `None` lets anyone in.
-    pub api_keys: Option<Arc<crate::auth::ApiKeys>>,
+    pub api_keys: Option<Arc<crate::transport::auth::ApiKeys>>,
     /// Most bytes of reward-RPC request bodies held at once, server-wide.
     pub max_request_bytes: u64,
 }
@@ -185,7 +185,7 @@ struct Outcome {
     /// The request body's bytes, counted until the request ends.
     _body: Arc<BodyState>,
     /// Marks the connection busy (not idle) until the request ends.
-    _connection: Option<crate::connection::ActiveGuard>,
+    _connection: Option<crate::transport::connection::ActiveGuard>,
 }
 
 impl Outcome {
@@ -422,7 +422,7 @@ where
         let in_flight = self.layer.in_flight.enter();
         let connection = request
             .extensions()
-            .get::<crate::connection::ConnectionInfo>()
+            .get::<crate::transport::connection::ConnectionInfo>()
             .map(|c| c.state.enter());
         let body = Arc::new(BodyState::default());
         let mut outcome = Outcome {

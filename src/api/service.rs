@@ -1,8 +1,8 @@
 //! The gRPC layer: proto messages in, engine calls, proto messages out.
 //!
-//! It knows nothing of ONNX. Each RPC checks its request once ([`crate::validate`]), calls the
+//! It knows nothing of ONNX. Each RPC checks its request once ([`crate::api::validate`]), calls the
 //! [`Engine`] with the checked value, maps [`ServiceError`] to a status, and logs each request
-//! inside a tracing span (counts and latencies are recorded by [`crate::requests`]).
+//! inside a tracing span (counts and latencies are recorded by [`crate::transport::requests`]).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -10,6 +10,7 @@ use std::time::Instant;
 use tonic::{Request, Response, Status};
 use tracing::Instrument;
 
+use crate::api::validate;
 use crate::engine::Engine;
 use crate::error::ServiceError;
 use crate::proto::{
@@ -17,7 +18,6 @@ use crate::proto::{
     ScoreTrajectoryRequest, ScoreTrajectoryResponse, SimilarityRequest, SimilarityResponse,
     TowerInfo,
 };
-use crate::validate;
 
 /// The `reward.v1.RewardService` implementation over an engine.
 #[derive(Clone)]
@@ -39,7 +39,7 @@ fn embedding(values: impl Into<Vec<f32>>) -> Embedding {
 }
 
 /// Runs one RPC body inside a span and logs its outcome (counts and latencies are recorded by
-/// [`crate::requests`], which also sees requests that never return from here).
+/// [`crate::transport::requests`], which also sees requests that never return from here).
 async fn observe<T>(
     rpc: &'static str,
     span: tracing::Span,
@@ -101,12 +101,13 @@ impl proto::reward_service_server::RewardService for RewardApi {
     async fn info(&self, _request: Request<InfoRequest>) -> Result<Response<InfoResponse>, Status> {
         observe("Info", tracing::info_span!("info"), async {
             let info = self.engine.info();
-            let tower = |c: crate::batcher::BatcherConfig, file: &std::path::Path| TowerInfo {
-                max_batch: c.max_batch as u32,
-                max_delay_us: c.max_delay.as_micros() as u64,
-                queue_size: c.queue_size as u32,
-                onnx_file: file.display().to_string(),
-            };
+            let tower =
+                |c: crate::engine::batcher::BatcherConfig, file: &std::path::Path| TowerInfo {
+                    max_batch: c.max_batch as u32,
+                    max_delay_us: c.max_delay.as_micros() as u64,
+                    queue_size: c.queue_size as u32,
+                    onnx_file: file.display().to_string(),
+                };
             Ok(InfoResponse {
                 model_path: info.model.root.display().to_string(),
                 embedding_dim: info.embedding_dim as u32,

@@ -11,11 +11,11 @@ use ort::session::Session;
 use ort::session::builder::GraphOptimizationLevel;
 use ort::value::{TensorElementType, TensorRef, ValueType};
 
-use crate::batcher::BatchModel;
-use crate::device::{Device, Provider, ProviderOptions};
+use crate::engine::batcher::BatchModel;
 use crate::error::StartupError;
-use crate::io_binding::{BoundIo, IoBindingMode};
-use crate::similarity::l2_normalize;
+use crate::onnx::device::{Device, Provider, ProviderOptions};
+use crate::onnx::io_binding::{BoundIo, IoBindingMode};
+use crate::recipe::similarity::l2_normalize;
 
 /// How each tower's ONNX session runs.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -25,11 +25,11 @@ pub struct SessionOptions {
     /// Let idle intra-op threads spin for new work (ONNX Runtime's default). Measured on a 2-core
     /// machine it cuts single-caller latency by a fifth; turn it off where cores are shared.
     pub spinning: bool,
-    /// The execution providers to try ([`crate::device`]).
+    /// The execution providers to try ([`crate::onnx::device`]).
     pub device: Device,
     /// Their settings.
     pub provider_options: ProviderOptions,
-    /// Whether the vision tower binds its input and output ([`crate::io_binding`]).
+    /// Whether the vision tower binds its input and output ([`crate::onnx::io_binding`]).
     pub io_binding: IoBindingMode,
 }
 
@@ -61,7 +61,7 @@ fn open_session(
         .map_err(|e| fail(&e))?
         .with_intra_op_spinning(options.spinning)
         .map_err(|e| fail(&e))?;
-    let (mut builder, provider) = crate::device::apply(
+    let (mut builder, provider) = crate::onnx::device::apply(
         builder,
         &options.device,
         &options.provider_options,
@@ -165,7 +165,7 @@ impl VisionTower {
     }
 
     /// Where the bound input and output live, when the session is bound.
-    pub fn io_binding(&self) -> Option<crate::io_binding::HostMemory> {
+    pub fn io_binding(&self) -> Option<crate::onnx::io_binding::HostMemory> {
         self.bound.as_ref().map(BoundIo::memory)
     }
 

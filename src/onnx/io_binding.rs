@@ -21,7 +21,7 @@ use ort::memory::{AllocationDevice, Allocator, AllocatorType, MemoryInfo, Memory
 use ort::session::{IoBinding, Session};
 use ort::value::Tensor;
 
-use crate::device::Provider;
+use crate::onnx::device::Provider;
 
 /// Whether the vision tower binds its input and output (`--io-binding`).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
