@@ -97,9 +97,25 @@ test-deploy: $(PY_STAMP) server-debug
 		echo "WARNING: Debian's prometheus package is not installed: the dashboard and alert tests will be SKIPPED (apt-get install prometheus)"
 	REWARD_SERVER_BIN=$(TEST_SERVER) $(PYTEST) deploy/tests
 
-lint:
+# The Python client's checks, configured in its pyproject.toml (ruff: lint and format; mypy
+# --strict), with the pinned tools of requirements-lint.txt in .venv beside the client and its
+# test dependencies (mypy reads them).
+PY_LINT_REQUIREMENTS := $(PY_CLIENT)/requirements-lint.txt
+PY_LINT_STAMP := $(VENV)/.python-lint
+PY_TOOLS := $(abspath $(VENV))/bin
+
+$(PY_LINT_STAMP): $(PY_STAMP) $(PY_LINT_REQUIREMENTS)
+	$(PIP) install -r $(PY_LINT_REQUIREMENTS)
+	$(VENV)/bin/pip check
+	touch $@
+
+## lint: cargo fmt and clippy; ruff (lint and format) and mypy --strict on the Python client
+lint: $(PY_LINT_STAMP)
 	$(CARGO) fmt --all --check
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
+	cd $(PY_CLIENT) && $(PY_TOOLS)/ruff check .
+	cd $(PY_CLIENT) && $(PY_TOOLS)/ruff format --check .
+	cd $(PY_CLIENT) && $(PY_TOOLS)/mypy
 
 fmt:
 	$(CARGO) fmt --all

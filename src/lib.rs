@@ -38,6 +38,7 @@ mod metrics;
 mod onnx;
 mod recipe;
 mod server;
+mod tenancy;
 mod transport;
 
 pub use engine::batcher;

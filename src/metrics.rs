@@ -176,6 +176,85 @@ fn describe() {
     for reason in ["missing", "invalid"] {
         metrics::counter!("reward_auth_refused_total", "reason" => reason).increment(0);
     }
+    describe_counter!(
+        "reward_tenant_requests_total",
+        "reward RPCs by tenant, rpc and status code"
+    );
+    describe_counter!(
+        "reward_tenant_refused_total",
+        "refused reward RPCs by tenant and google.rpc.ErrorInfo reason"
+    );
+    describe_counter!("reward_tenant_images_total", "images embedded per tenant");
+    describe_counter!("reward_tenant_texts_total", "texts embedded per tenant");
+    describe_histogram!(
+        "reward_tenant_queue_wait_seconds",
+        Unit::Seconds,
+        "time a tenant's jobs waited in a batcher queue"
+    );
+    describe_gauge!(
+        "reward_tenant_share",
+        "a tenant's weighted fair share (0 to 1) of the vision queue, at its last request"
+    );
+    describe_counter!(
+        "reward_deadline_estimate_misses_total",
+        "admitted requests whose deadline passed although the estimated wait fit it"
+    );
+    metrics::counter!("reward_deadline_estimate_misses_total").increment(0);
+    metrics::counter!("reward_text_cache_hits_total").increment(0);
+}
+
+/// The refusal reasons a tenant's series start with, so dashboards see 0 rather than no data.
+const TENANT_REASONS: [&str; 6] = [
+    "SERVER_BUSY",
+    "QUEUE_FULL",
+    "INFLIGHT_BYTES_FULL",
+    "TENANT_OVER_SHARE",
+    "QUOTA_EXCEEDED",
+    "DEADLINE_TOO_SHORT",
+];
+
+/// Exports a known tenant's (the API key file's) series at 0.
+pub fn tenant_series_at_zero(label: &str) {
+    let tenant = label.to_string();
+    metrics::counter!("reward_tenant_images_total", "tenant" => tenant.clone()).increment(0);
+    metrics::counter!("reward_tenant_texts_total", "tenant" => tenant.clone()).increment(0);
+    for reason in TENANT_REASONS {
+        metrics::counter!("reward_tenant_refused_total", "tenant" => tenant.clone(), "reason" => reason)
+            .increment(0);
+    }
+}
+
+/// Records how long one of a tenant's jobs waited in a queue.
+pub fn tenant_queue_wait(label: &str, seconds: f64) {
+    metrics::histogram!("reward_tenant_queue_wait_seconds", "tenant" => label.to_string())
+        .record(seconds);
+}
+
+/// Records one finished reward RPC of a tenant, and its refusal reason if it was refused.
+pub fn tenant_request(label: &str, rpc: &'static str, status: &'static str, refused: Option<&str>) {
+    metrics::counter!("reward_tenant_requests_total", "tenant" => label.to_string(), "rpc" => rpc, "status" => status)
+        .increment(1);
+    if let Some(reason) = refused {
+        metrics::counter!("reward_tenant_refused_total", "tenant" => label.to_string(), "reason" => reason.to_string())
+            .increment(1);
+    }
+}
+
+/// Records the images and texts a tenant had embedded.
+pub fn tenant_items(label: &str, images: usize, texts: usize) {
+    if images > 0 {
+        metrics::counter!("reward_tenant_images_total", "tenant" => label.to_string())
+            .increment(images as u64);
+    }
+    if texts > 0 {
+        metrics::counter!("reward_tenant_texts_total", "tenant" => label.to_string())
+            .increment(texts as u64);
+    }
+}
+
+/// Records a tenant's current fair share.
+pub fn tenant_share(label: &str, share: f64) {
+    metrics::gauge!("reward_tenant_share", "tenant" => label.to_string()).set(share);
 }
 
 /// Drains the recorder's histogram samples into their buckets every 5 s, forever.

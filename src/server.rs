@@ -18,6 +18,7 @@ use crate::api::service::RewardApi;
 use crate::engine::{Engine, EngineConfig};
 use crate::error::StartupError;
 use crate::proto::reward_service_server::RewardServiceServer;
+use crate::tenancy::tenant::TenantBook;
 use crate::transport::auth::ApiKeys;
 use crate::transport::connection::ConnectionLimits;
 use crate::transport::requests::{InFlight, RequestLimits, RequestsLayer};
@@ -57,6 +58,13 @@ pub struct ServerConfig {
     pub connections: ConnectionLimits,
     /// Serve TLS (and mutual TLS) from these files; `None` serves plaintext.
     pub tls: Option<TlsFiles>,
+    /// The part of each bounded pool (requests, request bytes, queue slots), 0 to 1, kept for
+    /// tenants within their fair share.
+    pub fair_reserve: f64,
+    /// Name tenants by the client certificate's subject common name (needs mutual TLS).
+    pub tenant_from_client_cert: bool,
+    /// Tenants outside the API key file given their own metric label; later ones are `other`.
+    pub max_tenant_labels: usize,
     /// The model and batching settings.
     pub engine: EngineConfig,
 }
@@ -129,10 +137,16 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         None => None,
     };
 
+    let tenants = Arc::new(TenantBook::new(
+        config.max_tenant_labels,
+        config.engine.max_images_per_request,
+    ));
     let api_keys = match &config.api_key_file {
         Some(path) => {
             let keys = Arc::new(ApiKeys::load(path)?);
-            tracing::info!(file = %path.display(), keys = keys.len(), "API keys required");
+            let policies = keys.policies();
+            tenants.set_policies(&policies);
+            tracing::info!(file = %path.display(), keys = keys.len(), tenants = policies.len(), "API keys required");
             Some(keys)
         }
         None => None,
@@ -145,8 +159,19 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         }
         None => None,
     };
-    let key_task = (api_keys.is_some() || tls.is_some())
-        .then(|| tokio::spawn(watch_files(api_keys.clone(), tls.clone(), stopped())));
+    if config.tenant_from_client_cert && !tls.as_ref().is_some_and(|t| t.mutual()) {
+        return Err(StartupError::Serve(
+            "--tenant-from-client-cert needs mutual TLS: set --tls-cert, --tls-key and --tls-client-ca".into(),
+        ));
+    }
+    let key_task = (api_keys.is_some() || tls.is_some()).then(|| {
+        tokio::spawn(watch_files(
+            api_keys.clone(),
+            tenants.clone(),
+            tls.clone(),
+            stopped(),
+        ))
+    });
     let listener = tokio::net::TcpListener::bind(config.listen)
         .await
         .map_err(|e| StartupError::Serve(format!("cannot listen on {}: {e}", config.listen)))?;
@@ -212,6 +237,10 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         max_request_bytes: config.max_inflight_request_bytes,
         request_timeout: config.request_timeout,
         api_keys: api_keys.clone(),
+        max_message_bytes: config.max_message_bytes,
+        fair_reserve: config.fair_reserve,
+        tenant_from_client_cert: config.tenant_from_client_cert,
+        tenants: tenants.clone(),
     };
     let served = builder
         .layer(RequestsLayer::new(limits, in_flight.clone()))
@@ -298,12 +327,15 @@ async fn every_until(
 /// Re-reads the API key file and the TLS files once a second until `stop` completes.
 async fn watch_files(
     keys: Option<Arc<ApiKeys>>,
+    tenants: Arc<TenantBook>,
     tls: Option<Arc<Tls>>,
     stop: impl Future<Output = ()>,
 ) {
     every_until(Duration::from_secs(1), stop, move || {
-        if let Some(keys) = &keys {
-            keys.reload_if_changed();
+        if let Some(keys) = &keys
+            && keys.reload_if_changed()
+        {
+            tenants.set_policies(&keys.policies());
         }
         if let Some(tls) = &tls {
             tls.reload_if_changed();

@@ -22,13 +22,15 @@ PROTO_ROOT = HERE.parent.parent / "proto"
 PROTO_FILE = "reward/v1/reward.proto"
 PACKAGE_DIR = HERE / "src" / "reward_client" / "_proto"
 GENERATED = ("reward_pb2.py", "reward_pb2.pyi", "reward_pb2_grpc.py")
-# protoc writes an absolute import of the proto's own module path; inside the package it is a sibling.
+# protoc writes an absolute import of the proto's own module path; inside the package it is a
+# sibling.
 ABSOLUTE_IMPORT = "from reward.v1 import reward_pb2 as"
 RELATIVE_IMPORT = "from . import reward_pb2 as"
 
 
 def generate(out_dir: Path, proto_root: Path = PROTO_ROOT) -> list[Path]:
-    """Writes the stub files for proto_root/reward/v1/reward.proto into out_dir; returns their paths."""
+    """Writes the stub files for proto_root/reward/v1/reward.proto into out_dir; returns their
+    paths."""
     from grpc_tools import protoc  # imported here: only this script and its test need grpcio-tools
 
     out_dir.mkdir(parents=True, exist_ok=True)

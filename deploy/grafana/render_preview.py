@@ -1,11 +1,11 @@
 """Draws deploy/grafana/reward-server.png, the README's picture of the dashboard, from real data.
 
 There is no Grafana here, so this runs what the dashboard would show: a real reward-server under
-a minute of changing load (1 to 6 callers and back, bursts that overflow a small queue, bad
-input), scraped by a real Prometheus every second. It then evaluates every panel's PromQL over
-the run through Prometheus' query API and plots the panels in the dashboard's layout with
-matplotlib. Run by hand from the repository root (matplotlib is a dev tool, not a test
-dependency):
+a minute of changing load (1 to 6 callers and back, from two tenants; bursts that overflow a
+small queue, bad input), scraped by a real Prometheus every second. It then evaluates every
+panel's PromQL over the run through Prometheus' query API and plots the panels in the
+dashboard's layout with matplotlib, stacking the series of stacked panels. Run by hand from
+the repository root (matplotlib is a dev tool, not a test dependency):
 
     .venv/bin/pip install matplotlib==3.11.2
     cargo build --release --bin reward-server
@@ -65,16 +65,46 @@ def legend(template: str, labels: dict[str, str]) -> str:
     return text
 
 
+def stack_group(panel: dict, ref_id: str) -> str | None:
+    """The stack the series of target `ref_id` join, None when they are not stacked: Grafana's
+    custom.stacking of the panel's defaults, or of an override matching the target's refId."""
+    field = panel.get("fieldConfig", {})
+    stacking = field.get("defaults", {}).get("custom", {}).get("stacking", {})
+    for override in field.get("overrides", []):
+        if override["matcher"] == {"id": "byFrameRefID", "options": ref_id}:
+            for prop in override["properties"]:
+                if prop["id"] == "custom.stacking":
+                    stacking = prop["value"]
+    return stacking.get("group", "A") if stacking.get("mode") == "normal" else None
+
+
 def draw_timeseries(ax, panel: dict, prometheus: Prometheus, start: float, end: float) -> None:
-    """One timeseries panel."""
+    """One timeseries panel; stacked series are drawn as areas on top of each other."""
     unit = panel.get("fieldConfig", {}).get("defaults", {}).get("unit", "short")
+    tops: dict[str, dict[float, float]] = {}
+    drawn = 0
     for target in panel["targets"]:
+        group = stack_group(panel, target["refId"])
         for labels, times, values in series(prometheus, target["expr"], start, end):
             if unit == "percentunit":
                 values = [100 * v for v in values]
-            ax.plot(times, values, linewidth=1.2, label=legend(target["legendFormat"], labels))
+            label = legend(target["legendFormat"], labels)
+            drawn += 1
+            if group is None:
+                ax.plot(times, values, linewidth=1.2, label=label)
+                continue
+            top = tops.setdefault(group, {})
+            lower = [top.get(t, 0.0) for t in times]
+            values = [0.0 if math.isnan(v) else v for v in values]
+            upper = [lo + v for lo, v in zip(lower, values, strict=True)]
+            (line,) = ax.plot(times, upper, linewidth=1.2, label=label)
+            ax.fill_between(times, lower, upper, color=line.get_color(), alpha=0.3, linewidth=0)
+            top.update(zip(times, upper, strict=True))
     ax.set_ylabel("%" if unit == "percentunit" else UNITS.get(unit, unit), fontsize=7)
-    ax.legend(fontsize=6, loc="upper left", ncol=2, frameon=False)
+    if drawn:
+        ax.legend(fontsize=6, loc="upper left", ncol=2, frameon=False)
+    else:
+        ax.text(0.5, 0.5, "no data", transform=ax.transAxes, ha="center", va="center", alpha=0.5)
 
 
 def draw_heatmap(ax, panel: dict, prometheus: Prometheus, start: float, end: float) -> None:

@@ -15,7 +15,7 @@ groups:
         labels:
           severity: warning
         annotations:
-          runbook_url: "README.md#runbook-rewardserverhigherrorrate"
+          runbook_url: "docs/runbooks.md#rewardserverhigherrorrate"
           summary: "reward-server {{ $labels.rpc }}: {{ $value | humanizePercentage }} of requests fail"
           description: >-
             More than 5% of {{ $labels.rpc }} requests failed on the server side for 10 minutes
@@ -29,7 +29,7 @@ groups:
         labels:
           severity: warning
         annotations:
-          runbook_url: "README.md#runbook-rewardserverhighlatencyp99"
+          runbook_url: "docs/runbooks.md#rewardserverhighlatencyp99"
           summary: "reward-server {{ $labels.rpc }}: p99 latency {{ $value | humanizeDuration }}"
           description: >-
             The 99th percentile of successful {{ $labels.rpc }} requests stayed above 2.5 s for 10
@@ -45,7 +45,7 @@ groups:
         labels:
           severity: critical
         annotations:
-          runbook_url: "README.md#runbook-rewardserverqueuefull"
+          runbook_url: "docs/runbooks.md#rewardserverqueuefull"
           summary: "reward-server {{ $labels.tower }} queue is full"
           description: >-
             The {{ $labels.tower }} tower has refused jobs with RESOURCE_EXHAUSTED for 5 minutes:
@@ -61,8 +61,27 @@ groups:
         labels:
           severity: critical
         annotations:
-          runbook_url: "README.md#runbook-rewardservertargetdown"
+          runbook_url: "docs/runbooks.md#rewardservertargetdown"
           summary: "reward-server target {{ $labels.instance }} is down"
           description: >-
             Prometheus has not scraped {{ $labels.instance }} for 2 minutes: the pod crashed, was
             OOM-killed, is wedged, or its metrics port is unreachable.
+
+      # One tenant refused (over its fair share or quota, a full server, a deadline too short
+      # for the queue) on more than 5% of its reward calls. Refusals carry google.rpc RetryInfo:
+      # a tenant that honours it backs off; one that does not keeps being refused.
+      - alert: RewardServerTenantRefused
+        expr: |
+          sum by (tenant) (rate(reward_tenant_refused_total[5m]))
+            / sum by (tenant) (rate(reward_tenant_requests_total[5m]))
+            > 0.05
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          runbook_url: "docs/runbooks.md#rewardservertenantrefused"
+          summary: "reward-server tenant {{ $labels.tenant }}: {{ $value | humanizePercentage }} of calls refused"
+          description: >-
+            More than 5% of tenant {{ $labels.tenant }}'s reward calls were refused for 10 minutes
+            (over its fair share or quota, or a full server). See the "Refusals by tenant and
+            reason" panel of the Tenants row.

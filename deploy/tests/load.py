@@ -6,6 +6,10 @@ repeated prompts (text-cache hits) and new ones (misses and text-tower runs), ba
 counted as queue rejections, whenever other callers hold a slot), from several threads so that
 batches form. Run the server with --queue-size 8, the burst's size: a larger request could never
 fit and would be invalid_argument.
+
+Every call names a tenant in the x-reward-tenant header, so the per-tenant series exist for two
+tenants: the Similarity callers alternate between "sweep" and "eval", and the mixed caller, whose
+bursts are refused, is "sweep".
 """
 
 from __future__ import annotations
@@ -16,9 +20,17 @@ from collections import Counter
 from collections.abc import Callable
 
 import numpy as np
-from reward_client import InvalidArgument, ResourceExhausted, RewardClient
+from reward_client import InvalidArgument, ResourceExhausted, Retry, RewardClient
 
 PROMPTS = ("a pole standing upright", "a cart on a track", "a green snake", "a robot arm")
+TENANTS = ("sweep", "eval")
+"""The load's tenants: Similarity caller i is TENANTS[i % 2]; the mixed caller is TENANTS[0]."""
+
+
+def tenant_client(address: str, tenant: str) -> RewardClient:
+    """A client whose every call names `tenant` in the x-reward-tenant header, and which raises
+    every refusal at once (no RetryInfo retries), so the load's counts are the server's."""
+    return RewardClient(address, timeout=30, tenant=tenant, retry=Retry(retry_info=False))
 
 
 def _frames(rng: np.random.Generator, n: int, side: int = 64) -> np.ndarray:
@@ -44,13 +56,16 @@ def run_load(
             return True
         return index < callers(min((time.monotonic() - started) / seconds, 1.0))
 
-    def count(outcome: str) -> None:
+    def count(outcome: str, tenant: str) -> None:
+        """Counts `outcome` ("<call> <status>") and, per tenant, "tenant <tenant> <status>"."""
         with lock:
             outcomes[outcome] += 1
+            outcomes[f"tenant {tenant} {outcome.rsplit(' ', 1)[1]}"] += 1
 
     def similarity_caller(index: int) -> None:
         rng = np.random.default_rng(seed + index)
-        with RewardClient(address, timeout=30) as client:
+        tenant = TENANTS[index % len(TENANTS)]
+        with tenant_client(address, tenant) as client:
             while time.monotonic() < deadline:
                 if not active(index):
                     time.sleep(0.05)
@@ -60,13 +75,14 @@ def run_load(
                         _frames(rng, int(rng.integers(1, 3))),
                         PROMPTS[int(rng.integers(len(PROMPTS)))],
                     )
-                    count("similarity ok")
+                    count("similarity ok", tenant)
                 except ResourceExhausted:
-                    count("similarity resource_exhausted")
+                    count("similarity resource_exhausted", tenant)
 
     def mixed_caller() -> None:
         rng = np.random.default_rng(seed + 1000)
-        with RewardClient(address, timeout=30) as client:
+        tenant = TENANTS[0]
+        with tenant_client(address, tenant) as client:
             i = 0
             while time.monotonic() < deadline:
                 i += 1
@@ -81,11 +97,11 @@ def run_load(
                 for name, call, args, kwargs in calls:
                     try:
                         call(*args, **kwargs)
-                        count(f"{name} ok")
+                        count(f"{name} ok", tenant)
                     except InvalidArgument:
-                        count(f"{name} invalid_argument")
+                        count(f"{name} invalid_argument", tenant)
                     except ResourceExhausted:
-                        count(f"{name} resource_exhausted")
+                        count(f"{name} resource_exhausted", tenant)
                 time.sleep(0.1)
 
     threads = [threading.Thread(target=similarity_caller, args=(i,)) for i in range(max_callers)]

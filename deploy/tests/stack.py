@@ -2,7 +2,7 @@
 the dashboard and the alert rules.
 
 The dashboard and the rules are only worth something if their expressions are valid and find the
-series the server really exports, so the tests (and render_preview.py, which draws the README's
+series the server really exports, so the tests (and render_preview.py, which draws docs/deployment.md's
 picture) run Debian's `prometheus` against the real binary and ask its query API. Prometheus
 gets a throwaway config, data directory and port; it scrapes every second.
 """

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import re
 
-from stack import DASHBOARD, REPO, dashboard_queries
+from stack import DASHBOARD, REPO, alert_rules, dashboard_queries, split_threshold
 
 REQUIRED_PANELS = {
     "Request rate by RPC": ["reward_requests_total"],
@@ -31,6 +31,37 @@ REQUIRED_PANELS = {
         "reward_head_reloads_total",
         "reward_prompt_reloads_total",
     ],
+    "Throughput by tenant": ["reward_tenant_images_total", "reward_tenant_texts_total"],
+    "Share of throughput by tenant": ["reward_tenant_images_total", "group_left"],
+    "Weighted fair share by tenant": ["reward_tenant_share"],
+    "Queue wait p50 / p99 by tenant": [
+        "histogram_quantile(0.5, sum by (tenant, le) (rate(reward_tenant_queue_wait_seconds_bucket",
+        "histogram_quantile(0.99, sum by (tenant, le) (rate(reward_tenant_queue_wait_seconds_bucket",
+    ],
+    "Refusals by tenant and reason": ["sum by (tenant, reason) (rate(reward_tenant_refused_total"],
+    "Refused share of calls by tenant": [
+        "reward_tenant_refused_total",
+        "reward_tenant_requests_total",
+    ],
+}
+
+TENANT_SERIES = (
+    "reward_tenant_requests_total",
+    "reward_tenant_refused_total",
+    "reward_tenant_images_total",
+    "reward_tenant_texts_total",
+    "reward_tenant_queue_wait_seconds_bucket",
+    "reward_tenant_share",
+)
+"""The server's per-tenant series (label `tenant`)."""
+
+TENANT_UNITS = {
+    "Throughput by tenant": "short",
+    "Share of throughput by tenant": "percentunit",
+    "Weighted fair share by tenant": "percentunit",
+    "Queue wait p50 / p99 by tenant": "s",
+    "Refusals by tenant and reason": "reqps",
+    "Refused share of calls by tenant": "percentunit",
 }
 
 
@@ -90,9 +121,67 @@ def test_every_query_is_scoped_by_the_instance_and_pod_variables() -> None:
 
 def test_every_metric_the_server_documents_is_on_the_dashboard() -> None:
     exprs = " ".join(q.expr for q in dashboard_queries())
-    readme = (REPO / "README.md").read_text()
-    table = readme[readme.index("## Metrics") : readme.index("## Performance")]
-    documented = {name for name in table.replace("`", " ").split() if name.startswith("reward_")}
-    assert documented, "the README's metrics table lists the series"
+    # The first column of each row of docs/metrics.md's table of series.
+    metrics = (REPO / "docs" / "metrics.md").read_text()
+    section = metrics[metrics.index("## Series") : metrics.index("## Semantics")]
+    first_cells = [line.split("|")[1] for line in section.splitlines() if line.startswith("|")]
+    names = " ".join(first_cells).replace("`", " ").replace(",", " ").split()
+    documented = {name for name in names if name.startswith("reward_")}
+    assert documented, "docs/metrics.md's table lists the series"
     missing = sorted(n for n in documented if n not in exprs)
     assert not missing, f"documented series not on the dashboard: {missing}"
+
+
+def rows(dashboard: dict) -> dict[str, list[dict]]:
+    """Each row's title and the panels under it, top to bottom (Grafana's placement by gridPos)."""
+    out: dict[str, list[dict]] = {}
+    current = ""
+    for panel in sorted(dashboard["panels"], key=lambda p: (p["gridPos"]["y"], p["gridPos"]["x"])):
+        if panel["type"] == "row":
+            current = panel["title"]
+            out[current] = []
+        else:
+            out.setdefault(current, []).append(panel)
+    return out
+
+
+def test_tenants_row_has_every_per_tenant_series_by_tenant() -> None:
+    tenants = {p["title"]: p for p in rows(load())["Tenants"]}
+    assert set(tenants) == set(TENANT_UNITS), sorted(tenants)
+    for title, unit in TENANT_UNITS.items():
+        assert tenants[title]["fieldConfig"]["defaults"]["unit"] == unit, title
+        for target in tenants[title]["targets"]:
+            assert "by (tenant" in target["expr"], (title, target["expr"])
+            assert "{{tenant}}" in target["legendFormat"], (title, target["legendFormat"])
+    exprs = " ".join(t["expr"] for p in tenants.values() for t in p["targets"])
+    missing = [name for name in TENANT_SERIES if name not in exprs]
+    assert not missing, f"per-tenant series not in the Tenants row: {missing}"
+
+
+def test_tenant_throughput_is_stacked_and_shares_stay_in_0_1() -> None:
+    tenants = {p["title"]: p for p in rows(load())["Tenants"]}
+    for title in ("Throughput by tenant", "Share of throughput by tenant"):
+        custom = tenants[title]["fieldConfig"]["defaults"]["custom"]
+        assert custom["stacking"]["mode"] == "normal", title
+    # Images and texts are different things: each has its own stack.
+    throughput = tenants["Throughput by tenant"]["fieldConfig"]
+    groups = {throughput["defaults"]["custom"]["stacking"]["group"]}
+    for override in throughput["overrides"]:
+        assert override["matcher"]["id"] == "byFrameRefID"
+        for prop in override["properties"]:
+            if prop["id"] == "custom.stacking":
+                groups.add(prop["value"]["group"])
+    assert len(groups) == 2, groups
+    for title in ("Share of throughput by tenant", "Weighted fair share by tenant"):
+        defaults = tenants[title]["fieldConfig"]["defaults"]
+        assert (defaults["min"], defaults["max"]) == (0, 1), title
+
+
+def test_refused_share_panel_is_the_tenant_alert_signal() -> None:
+    # The panel shows what RewardServerTenantRefused alerts on, over the dashboard's window.
+    (rule,) = [r for r in alert_rules() if r["alert"] == "RewardServerTenantRefused"]
+    signal, _ = split_threshold(rule["expr"])
+    tenants = {p["title"]: p for p in rows(load())["Tenants"]}
+    (target,) = tenants["Refused share of calls by tenant"]["targets"]
+    unscoped = target["expr"].replace('{instance=~"$instance", pod=~"$pod"}', "")
+    assert " ".join(unscoped.replace("$__rate_interval", "5m").split()) == " ".join(signal.split())

@@ -342,7 +342,7 @@ def quantity(value: str) -> float:
 
 
 def test_the_worst_case_memory_fits_the_limit() -> None:
-    # README, "Resource bounds", with the overlay's settings and gpu.yaml's host estimate.
+    # docs/resource-bounds.md, "Peak memory", with the overlay's settings and gpu.yaml's host estimate.
     deployment = gpu_deployment()
     values = {k: int(str(v)) for k, v in env(deployment).items()
               if k in ("REWARD_MAX_BATCH", "REWARD_QUEUE_SIZE", "REWARD_MAX_INFLIGHT_REQUEST_BYTES",

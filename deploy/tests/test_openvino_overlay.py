@@ -222,7 +222,7 @@ def test_the_pods_need_amx_or_no_avx512_and_prefer_amx() -> None:
 
 
 def test_the_worst_case_memory_fits_the_limit_and_the_cores_are_the_bases() -> None:
-    # README, "Resource bounds", with OpenVINO's M_model in place of the CPU provider's.
+    # docs/resource-bounds.md, "Peak memory", with OpenVINO's M_model in place of the CPU provider's.
     deployment, base = openvino_deployment(), base_deployment()
     values = {k: int(str(v)) for k, v in env(deployment).items()
               if k in ("REWARD_MAX_BATCH", "REWARD_QUEUE_SIZE", "REWARD_MAX_INFLIGHT_REQUEST_BYTES",
@@ -376,7 +376,7 @@ def test_vit_b32_on_openvino_fits_the_components_memory_figure(
     # (`tools/make_bench_model.py`): the overlay's settings on ViT-B/32, full batches and the text tower,
     # then the peak RSS; and the start-up inside the base's startup budget.
     if not (VIT_B32 / "onnx" / "vision_model.onnx").is_file():
-        pytest.skip(f"no {VIT_B32.relative_to(REPO)} (tools/make_bench_model.py, README: Performance)")
+        pytest.skip(f"no {VIT_B32.relative_to(REPO)} (tools/make_bench_model.py, docs/performance.md)")
     if "release" not in binary.parts:
         # A debug build spends 15 s of its start-up on the 580 MB model (the CPU provider's too).
         pytest.skip("a release build only: REWARD_SERVER_BIN=target/release/reward-server")

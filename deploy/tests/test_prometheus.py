@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from load import run_load
+from load import TENANTS, run_load
 from stack import (
     ALERTS,
     ALERTS_TEST,
@@ -68,6 +68,7 @@ def run(binary: Path) -> Iterator[Run]:
         outcomes = run_load(server.address, LOAD_SECONDS)
         end = time.time()
         assert outcomes["similarity ok"] > 0 and outcomes["burst resource_exhausted"] > 0, outcomes
+        assert all(outcomes[f"tenant {t} ok"] > 0 for t in TENANTS), outcomes
         assert prometheus.wait_for_scrape_after(end), prometheus.log()[-2000:]
         yield Run(prometheus, start, end)
     finally:
@@ -96,6 +97,41 @@ def test_alert_signal_returns_series_and_expression_is_valid(run: Run, rule: dic
     # The whole expression (signal and threshold) parses and evaluates; healthy, it is empty.
     answer = run.prometheus.query(rule["expr"], at=run.end)
     assert answer["status"] == "success", f"{rule['alert']}: {answer.get('error')}"
+
+
+def series_by(run: Run, expr: str, label: str) -> dict[str, float]:
+    """`expr`'s values at the end of the load, by the value of `label`."""
+    answer = run.prometheus.query(expr, at=run.end)
+    assert answer["status"] == "success", f"{expr}: {answer.get('error')}"
+    return {r["metric"].get(label, ""): float(r["value"][1]) for r in answer["data"]["result"]}
+
+
+def test_per_tenant_series_exist_for_both_tenants(run: Run) -> None:
+    # The load names two tenants in x-reward-tenant; each gets its own series, and the one whose
+    # bursts were refused ("sweep") has refusals, each with its reason.
+    sweep = TENANTS[0]
+    requests = series_by(run, "sum by (tenant) (reward_tenant_requests_total)", "tenant")
+    images = series_by(run, "sum by (tenant) (reward_tenant_images_total)", "tenant")
+    for tenant in TENANTS:
+        assert requests.get(tenant, 0) > 0, requests
+        assert images.get(tenant, 0) > 0, images
+    refused = series_by(
+        run, 'sum by (tenant) (reward_tenant_requests_total{status="resource_exhausted"})', "tenant"
+    )
+    assert refused.get(sweep, 0) > 0, refused
+    reasons = series_by(
+        run, f'sum by (reason) (reward_tenant_refused_total{{tenant="{sweep}"}})', "reason"
+    )
+    assert reasons and all(r and r == r.upper() for r in reasons), reasons
+    # Refusals are reward calls too: never more of them than calls.
+    assert sum(reasons.values()) <= requests[sweep], (reasons, requests)
+    # sweep's Embed calls send texts; both tenants' images wait in the vision queue.
+    texts = series_by(run, "sum by (tenant) (reward_tenant_texts_total)", "tenant")
+    assert texts.get(sweep, 0) > 0, texts
+    waits = series_by(run, "sum by (tenant) (reward_tenant_queue_wait_seconds_count)", "tenant")
+    assert all(waits.get(t, 0) > 0 for t in TENANTS), waits
+    shares = series_by(run, "max by (tenant) (reward_tenant_share)", "tenant")
+    assert shares and all(0 <= v <= 1 for v in shares.values()), shares
 
 
 def test_rules_load_and_evaluate_in_prometheus(run: Run) -> None:

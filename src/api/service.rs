@@ -18,6 +18,7 @@ use crate::proto::{
     ScoreTrajectoryRequest, ScoreTrajectoryResponse, SimilarityRequest, SimilarityResponse,
     TowerInfo,
 };
+use crate::tenancy::Caller;
 
 /// The `reward.v1.RewardService` implementation over an engine.
 #[derive(Clone)]
@@ -30,6 +31,15 @@ impl RewardApi {
     pub fn new(engine: Arc<Engine>) -> Self {
         Self { engine }
     }
+}
+
+/// The caller the request layer resolved; an anonymous one for a request that bypassed it.
+fn caller<T>(request: &Request<T>) -> Caller {
+    request
+        .extensions()
+        .get::<Caller>()
+        .cloned()
+        .unwrap_or_else(Caller::anonymous)
 }
 
 fn embedding(values: impl Into<Vec<f32>>) -> Embedding {
@@ -63,11 +73,12 @@ impl proto::reward_service_server::RewardService for RewardApi {
         &self,
         request: Request<EmbedRequest>,
     ) -> Result<Response<EmbedResponse>, Status> {
+        let caller = caller(&request);
         let req = request.into_inner();
         let span = tracing::info_span!("embed", images = req.images.len(), texts = req.texts.len());
         observe("Embed", span, async {
             let request = validate::embed(req, self.engine.limits())?;
-            let (images, texts) = self.engine.embed(request).await?;
+            let (images, texts) = self.engine.embed(&caller, request).await?;
             Ok(EmbedResponse {
                 images: images.into_iter().map(embedding).collect(),
                 texts: texts.iter().map(|t| embedding(t.to_vec())).collect(),
@@ -80,6 +91,7 @@ impl proto::reward_service_server::RewardService for RewardApi {
         &self,
         request: Request<SimilarityRequest>,
     ) -> Result<Response<SimilarityResponse>, Status> {
+        let caller = caller(&request);
         let req = request.into_inner();
         let span = tracing::info_span!(
             "similarity",
@@ -89,7 +101,7 @@ impl proto::reward_service_server::RewardService for RewardApi {
         );
         observe("Similarity", span, async {
             let query = validate::similarity(req, self.engine.limits())?;
-            let result = self.engine.similarity(query).await?;
+            let result = self.engine.similarity(&caller, query).await?;
             Ok(SimilarityResponse {
                 similarities: result.similarities,
                 rewards: result.rewards,
@@ -166,6 +178,7 @@ impl proto::reward_service_server::RewardService for RewardApi {
         &self,
         request: Request<ScoreTrajectoryRequest>,
     ) -> Result<Response<ScoreTrajectoryResponse>, Status> {
+        let caller = caller(&request);
         let req = request.into_inner();
         let span = tracing::info_span!(
             "score_trajectory",
@@ -174,7 +187,7 @@ impl proto::reward_service_server::RewardService for RewardApi {
         );
         observe("ScoreTrajectory", span, async {
             let query = validate::score_trajectory(req)?;
-            let scores = self.engine.score_trajectories(query).await?;
+            let scores = self.engine.score_trajectories(&caller, query).await?;
             Ok(ScoreTrajectoryResponse {
                 rewards: scores.rewards,
                 normalized: scores.normalized,

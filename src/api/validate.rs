@@ -300,11 +300,19 @@ fn text(field: &str, text: &str) -> Result<(), ServiceError> {
     Ok(())
 }
 
-fn count(field: &str, n: usize, limit: usize, flag: &str) -> Result<(), ServiceError> {
+fn count(field: &str, n: usize, limit: usize, flag: &'static str) -> Result<(), ServiceError> {
     if n > limit {
-        return Err(ServiceError::invalid(format!(
-            "{field} has {n} items, more than the limit of {limit} per request ({flag})"
-        )));
+        let reason = match field {
+            "images" => "TOO_MANY_IMAGES",
+            "texts" => "TOO_MANY_TEXTS",
+            _ => "TOO_MANY_ITEMS",
+        };
+        return Err(ServiceError::invalid_field(
+            reason,
+            Some(field.to_string()),
+            format!("{field} has {n} items, more than the limit of {limit} per request ({flag})"),
+        )
+        .with_metadata(&[("flag", flag.to_string()), ("limit", limit.to_string())]));
     }
     Ok(())
 }
@@ -446,7 +454,7 @@ mod tests {
 
     fn refused(r: Result<impl std::fmt::Debug, ServiceError>) -> String {
         match r {
-            Err(ServiceError::InvalidArgument(m)) => m,
+            Err(ServiceError::InvalidArgument { message, .. }) => message,
             other => panic!("expected INVALID_ARGUMENT, got {other:?}"),
         }
     }

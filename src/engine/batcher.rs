@@ -1,29 +1,34 @@
-//! Dynamic batching: many callers, one ONNX run.
+//! Dynamic batching: many callers, one ONNX run, shared fairly between tenants.
 //!
 //! ONNX Runtime on a CPU does far more work per second on a batch than on single items, and a
 //! `Session::run` takes `&mut self`. So each tower gets one OS thread that owns its model and a
-//! bounded queue in front of it. The thread takes whatever is queued (up to `max_batch`), waits at
-//! most `max_delay` for company, drops jobs whose caller has gone away (cancelled or past its
-//! deadline: tonic drops the request future, and with it the reply channel), runs the model once
-//! and hands each caller its own row.
+//! bounded queue in front of it. The thread takes what is queued (up to `max_batch`) in weighted
+//! fair order across tenants ([`crate::engine::fair_queue`]), waits at most `max_delay` for
+//! company, drops jobs whose caller has gone away (cancelled or past its deadline: tonic drops
+//! the request future, and with it the reply channel), runs the model once and hands each caller
+//! its own row.
 //!
-//! It only waits for company that is known to be coming: callers announce work they are still
-//! preparing (decoding an image) with [`Batcher::announce`]. A lone caller therefore never pays
-//! the delay, while a crowd of callers fills big batches. A full queue refuses at once
-//! ([`ServiceError::Overloaded`]); submitting never blocks the async runtime.
+//! It only waits for company that is known to be coming: a [`Reservation`] announces work its
+//! caller is still preparing (decoding an image). A lone caller therefore never pays the delay,
+//! while a crowd of callers fills big batches. Queue slots are a [`FairPool`]: a full queue, or a
+//! tenant over its fair share of it, is refused at once ([`ServiceError::Overloaded`],
+//! [`ServiceError::OverShare`]) with a retry delay estimated from the recent batch time; a
+//! request whose deadline is shorter than its estimated wait is refused before it is queued
+//! ([`ServiceError::DeadlineTooShort`]). Submitting never blocks the async runtime.
 //!
 //! This module knows nothing of gRPC or ONNX: the model is any [`BatchModel`].
 
-use std::collections::VecDeque;
 use std::panic::{AssertUnwindSafe, catch_unwind};
-use std::sync::Arc;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TryRecvError, TrySendError};
 use tokio::sync::oneshot;
 
+use crate::engine::fair_queue::FairQueue;
 use crate::error::ServiceError;
+use crate::tenancy::Caller;
+use crate::tenancy::fair_pool::{FairPool, PoolPermit, PoolRefusal};
 
 /// A model that maps a batch of inputs to one output row each.
 pub trait BatchModel: Send + 'static {
@@ -34,7 +39,7 @@ pub trait BatchModel: Send + 'static {
 }
 
 /// Limits of one batcher.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BatcherConfig {
     /// Most items in one model run.
     pub max_batch: usize,
@@ -42,6 +47,8 @@ pub struct BatcherConfig {
     pub max_delay: Duration,
     /// Most jobs waiting in the queue; more are refused with RESOURCE_EXHAUSTED.
     pub queue_size: usize,
+    /// The part of the queue (0 to 1) kept for tenants within their fair share.
+    pub fair_reserve: f64,
 }
 
 impl Default for BatcherConfig {
@@ -50,6 +57,7 @@ impl Default for BatcherConfig {
             max_batch: 32,
             max_delay: Duration::from_millis(5),
             queue_size: 1024,
+            fair_reserve: 0.25,
         }
     }
 }
@@ -61,72 +69,86 @@ struct Job<I> {
     input: I,
     reply: oneshot::Sender<Reply>,
     enqueued: Instant,
+    /// The tenant's metric label.
+    label: Arc<str>,
+    /// The job's queue slot, given back when it leaves the queue.
+    _slot: PoolPermit,
 }
 
 /// A cheap, cloneable handle to one tower's batching thread.
 pub struct Batcher<I> {
-    /// Groups of jobs: one request's items travel together.
-    tx: Sender<Vec<Job<I>>>,
-    shared: Arc<Shared>,
+    shared: Arc<Shared<I>>,
+    /// Counts the handles: the thread stops when the last one is gone.
+    _handle: Arc<HandleCount<I>>,
     name: &'static str,
     config: BatcherConfig,
 }
 
-/// Counters shared by the handles and the thread.
-struct Shared {
+/// Ends the thread when the last handle is dropped.
+struct HandleCount<I>(Arc<Shared<I>>);
+
+impl<I> Drop for HandleCount<I> {
+    fn drop(&mut self) {
+        self.0.lock().closed = true;
+        self.0.ready.notify_all();
+    }
+}
+
+struct Queue<I> {
+    jobs: FairQueue<Job<I>>,
+    closed: bool,
+}
+
+/// State shared by the handles and the thread.
+struct Shared<I> {
     /// Items announced (reserved) and not yet queued: a forming batch waits for them.
     incoming: AtomicUsize,
-    /// Queue slots in use: reserved plus queued. Never above `queue_size`.
-    occupied: AtomicUsize,
-    /// Jobs submitted and not yet in a batch.
-    queued: AtomicUsize,
+    /// Queue slots: reserved plus queued, per tenant.
+    slots: FairPool,
+    queue: Mutex<Queue<I>>,
+    ready: Condvar,
+    /// Recent model run time per batch (an exponential average), in microseconds; 0 before
+    /// the first batch.
+    batch_micros: AtomicU64,
+}
+
+impl<I> Shared<I> {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Queue<I>> {
+        self.queue.lock().unwrap_or_else(|p| p.into_inner())
+    }
 }
 
 impl<I> Clone for Batcher<I> {
     fn clone(&self) -> Self {
         Self {
-            tx: self.tx.clone(),
             shared: self.shared.clone(),
+            _handle: self._handle.clone(),
             name: self.name,
             config: self.config,
         }
     }
 }
 
-/// Work a caller has announced and not yet submitted; dropping it withdraws the announcement.
-pub struct Announcement {
-    shared: Arc<Shared>,
-    count: usize,
-}
-
-impl Drop for Announcement {
-    fn drop(&mut self) {
-        self.shared.incoming.fetch_sub(self.count, Ordering::SeqCst);
-    }
-}
-
 /// Queue slots held for one request's items, taken before any of them is prepared.
 ///
-/// Each [`Reservation::submit`] turns one slot into a queued job; slots never used go back to
+/// Each [`Reservation::submit_all`] turns slots into queued jobs; slots never used go back to
 /// the queue when the reservation is dropped. While held, the slots are announced work, so a
 /// forming batch waits (at most `max_delay`) for the items still being prepared.
 pub struct Reservation<I> {
     batcher: Batcher<I>,
-    remaining: usize,
-}
-
-impl<I> Reservation<I> {
-    /// Slots not yet used.
-    pub fn remaining(&self) -> usize {
-        self.remaining
-    }
+    tenant: Arc<str>,
+    label: Arc<str>,
+    weight: u32,
+    slots: PoolPermit,
 }
 
 impl<I> Drop for Reservation<I> {
     fn drop(&mut self) {
-        let shared = &self.batcher.shared;
-        shared.incoming.fetch_sub(self.remaining, Ordering::SeqCst);
-        shared.occupied.fetch_sub(self.remaining, Ordering::SeqCst);
+        let left = self.slots.units() as usize;
+        self.batcher
+            .shared
+            .incoming
+            .fetch_sub(left, Ordering::SeqCst);
     }
 }
 
@@ -138,7 +160,10 @@ impl<I: Send + 'static> Reservation<I> {
         inputs: Vec<I>,
     ) -> Result<Vec<oneshot::Receiver<Reply>>, ServiceError> {
         let n = inputs.len();
-        assert!(n <= self.remaining, "more items submitted than reserved");
+        assert!(
+            n as u64 <= self.slots.units(),
+            "more items submitted than reserved"
+        );
         if n == 0 {
             return Ok(Vec::new());
         }
@@ -147,42 +172,37 @@ impl<I: Send + 'static> Reservation<I> {
             .into_iter()
             .map(|input| {
                 let (reply, rx) = oneshot::channel();
-                (
-                    Job {
-                        input,
-                        reply,
-                        enqueued,
-                    },
-                    rx,
-                )
+                let job = Job {
+                    input,
+                    reply,
+                    enqueued,
+                    label: self.label.clone(),
+                    _slot: self.slots.split(1),
+                };
+                (job, rx)
             })
             .unzip();
-        // The slots stay occupied (the thread frees them when it batches the jobs); only the
-        // announcement ends here, and only once the jobs are in the queue, so a forming batch
-        // never sees "nothing announced, nothing queued" between the two.
-        self.remaining -= n;
+        // The slots stay taken (each job gives its own back when the thread batches it); the
+        // announcement ends only once the jobs are in the queue, so a forming batch never sees
+        // "nothing announced, nothing queued" between the two.
         let b = &self.batcher;
-        b.shared.queued.fetch_add(n, Ordering::SeqCst);
-        let sent = b.tx.try_send(group);
-        b.shared.incoming.fetch_sub(n, Ordering::SeqCst);
-        match sent {
-            Ok(()) => {
-                metrics::gauge!("reward_queue_depth", "tower" => b.name)
-                    .set(b.shared.queued.load(Ordering::SeqCst) as f64);
-                Ok(receivers)
+        let depth = {
+            let mut queue = b.shared.lock();
+            if queue.closed {
+                drop(queue);
+                b.shared.incoming.fetch_sub(n, Ordering::SeqCst);
+                return Err(ServiceError::Unavailable(format!(
+                    "the {} tower has stopped",
+                    b.name
+                )));
             }
-            Err(e) => {
-                b.shared.queued.fetch_sub(n, Ordering::SeqCst);
-                b.shared.occupied.fetch_sub(n, Ordering::SeqCst);
-                Err(match e {
-                    // Unreachable while the slot accounting holds; answered as overload anyway.
-                    TrySendError::Full(_) => b.overloaded(),
-                    TrySendError::Disconnected(_) => {
-                        ServiceError::Unavailable(format!("the {} tower has stopped", b.name))
-                    }
-                })
-            }
-        }
+            queue.jobs.push(&self.tenant, self.weight, group);
+            b.shared.incoming.fetch_sub(n, Ordering::SeqCst);
+            queue.jobs.len()
+        };
+        b.shared.ready.notify_one();
+        metrics::gauge!("reward_queue_depth", "tower" => b.name).set(depth as f64);
+        Ok(receivers)
     }
 }
 
@@ -196,86 +216,155 @@ impl<I: Send + 'static> Batcher<I> {
         // Exported from the start, so dashboards see 0 rather than no data.
         metrics::counter!("reward_jobs_dropped_total", "tower" => name).increment(0);
         metrics::counter!("reward_queue_rejected_total", "tower" => name).increment(0);
-        let (tx, rx) = crossbeam_channel::bounded(config.queue_size);
         let shared = Arc::new(Shared {
             incoming: AtomicUsize::new(0),
-            occupied: AtomicUsize::new(0),
-            queued: AtomicUsize::new(0),
+            slots: FairPool::new(config.queue_size as u64, config.fair_reserve),
+            queue: Mutex::new(Queue {
+                jobs: FairQueue::default(),
+                closed: false,
+            }),
+            ready: Condvar::new(),
+            batch_micros: AtomicU64::new(0),
         });
         let worker = Worker {
             model,
-            rx,
             shared: shared.clone(),
             name,
             config,
         };
-        // Detached: the thread ends when the last handle (and so the last sender) is gone.
+        // Detached: the thread ends when the last handle is gone.
         std::thread::Builder::new()
             .name(format!("{name}-batcher"))
             .spawn(move || worker.run())?;
         Ok(Self {
-            tx,
+            _handle: Arc::new(HandleCount(shared.clone())),
             shared,
             name,
             config,
         })
     }
 
+    /// The recent model time of one batch, once a batch has run.
+    pub fn batch_time(&self) -> Option<Duration> {
+        match self.shared.batch_micros.load(Ordering::Relaxed) {
+            0 => None,
+            us => Some(Duration::from_micros(us)),
+        }
+    }
+
+    /// How long `count` more items of `caller`'s tenant would wait for their rows: the batches
+    /// ahead of them in fair order (the tenant's own backlog, scaled by its share, at most the
+    /// whole queue), plus their own.
+    pub fn estimated_wait(&self, caller: &Caller, count: usize) -> Option<Duration> {
+        let batch = self.batch_time()?;
+        let (own, total, weights) = {
+            let queue = self.shared.lock();
+            let t = &caller.tenant;
+            (
+                queue.jobs.len_of(t.name()),
+                queue.jobs.len(),
+                queue.jobs.weights_with(t.name(), t.weight()),
+            )
+        };
+        let scaled = ((own + count) as u64 * weights / u64::from(caller.tenant.weight())) as usize;
+        let ahead = scaled.min(total + count);
+        let batches = ahead.div_ceil(self.config.max_batch).max(1) as u32;
+        Some(batch * batches)
+    }
+
+    /// The retry delay to give a refused caller: its estimated wait, at least 10 ms.
+    fn retry_after(&self, caller: &Caller, count: usize) -> Duration {
+        self.estimated_wait(caller, count)
+            .unwrap_or(Duration::from_millis(100))
+            .max(Duration::from_millis(10))
+    }
+
     /// Announces `count` items that will be submitted soon, so a forming batch waits for them.
-    pub fn announce(&self, count: usize) -> Announcement {
+    #[cfg(test)]
+    fn announce(&self, count: usize) -> impl Drop {
+        struct Announced<I>(Arc<Shared<I>>, usize);
+        impl<I> Drop for Announced<I> {
+            fn drop(&mut self) {
+                self.0.incoming.fetch_sub(self.1, Ordering::SeqCst);
+            }
+        }
         self.shared.incoming.fetch_add(count, Ordering::SeqCst);
-        Announcement {
-            shared: self.shared.clone(),
-            count,
-        }
+        Announced(self.shared.clone(), count)
     }
 
-    fn overloaded(&self) -> ServiceError {
-        metrics::counter!("reward_queue_rejected_total", "tower" => self.name).increment(1);
-        ServiceError::Overloaded {
-            tower: self.name,
-            capacity: self.config.queue_size,
-        }
-    }
-
-    /// Takes `count` queue slots at once, before the items exist.
+    /// Takes `count` queue slots for `caller` at once, before the items exist.
     ///
     /// More items than the queue holds can never be served: INVALID_ARGUMENT naming the limit.
-    /// Too few free slots now: RESOURCE_EXHAUSTED at once, so overload is shed before any work.
-    pub fn reserve(&self, count: usize) -> Result<Reservation<I>, ServiceError> {
+    /// A deadline shorter than the estimated wait: DEADLINE_EXCEEDED at once. Too few free
+    /// slots now, or the tenant over its share: RESOURCE_EXHAUSTED at once, so overload is shed
+    /// before any work.
+    pub fn reserve(&self, caller: &Caller, count: usize) -> Result<Reservation<I>, ServiceError> {
         let capacity = self.config.queue_size;
         if count > capacity {
-            return Err(ServiceError::invalid(format!(
-                "the request needs {count} {} jobs but the queue holds at most {capacity} (--queue-size); send fewer items per request",
-                self.name
-            )));
+            return Err(ServiceError::invalid_field(
+                "TOO_MANY_ITEMS",
+                None,
+                format!(
+                    "the request needs {count} {} jobs but the queue holds at most {capacity} (--queue-size); send fewer items per request",
+                    self.name
+                ),
+            ));
         }
-        let occupied = &self.shared.occupied;
-        let mut now = occupied.load(Ordering::SeqCst);
-        loop {
-            if now + count > capacity {
-                return Err(self.overloaded());
-            }
-            match occupied.compare_exchange_weak(
-                now,
-                now + count,
-                Ordering::SeqCst,
-                Ordering::SeqCst,
-            ) {
-                Ok(_) => break,
-                Err(actual) => now = actual,
+        if let Some(deadline) = caller.deadline
+            && let Some(wait) = self.estimated_wait(caller, count)
+        {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left < wait {
+                return Err(ServiceError::DeadlineTooShort {
+                    tower: self.name,
+                    left,
+                    wait,
+                });
             }
         }
+        let tenant = &caller.tenant;
+        let slots = self
+            .shared
+            .slots
+            .try_acquire(tenant.key(), tenant.weight(), None, count as u64)
+            .map_err(|refusal| {
+                metrics::counter!("reward_queue_rejected_total", "tower" => self.name).increment(1);
+                let retry_after = self.retry_after(caller, count);
+                match refusal {
+                    PoolRefusal::OverShare { held, share } => ServiceError::OverShare {
+                        pool: crate::error::Pool::Queue(self.name),
+                        tenant: tenant.name().to_string(),
+                        held,
+                        share,
+                        capacity: capacity as u64,
+                        retry_after,
+                    },
+                    PoolRefusal::Full { .. } | PoolRefusal::Quota { .. } => {
+                        ServiceError::Overloaded {
+                            tower: self.name,
+                            capacity,
+                            retry_after,
+                        }
+                    }
+                }
+            })?;
         self.shared.incoming.fetch_add(count, Ordering::SeqCst);
         Ok(Reservation {
             batcher: self.clone(),
-            remaining: count,
+            tenant: tenant.key().clone(),
+            label: tenant.label_arc().clone(),
+            weight: tenant.weight(),
+            slots,
         })
     }
 
     /// Queues one item; the receiver yields its row. Refuses at once when the queue is full.
-    pub fn submit(&self, input: I) -> Result<oneshot::Receiver<Reply>, ServiceError> {
-        let mut pending = self.reserve(1)?.submit_all(vec![input])?;
+    pub fn submit(
+        &self,
+        caller: &Caller,
+        input: I,
+    ) -> Result<oneshot::Receiver<Reply>, ServiceError> {
+        let mut pending = self.reserve(caller, 1)?.submit_all(vec![input])?;
         Ok(pending.pop().expect("one job, one receiver"))
     }
 
@@ -283,8 +372,12 @@ impl<I: Send + 'static> Batcher<I> {
     ///
     /// The slots for all of them are reserved first, so either every input is queued or none
     /// is (RESOURCE_EXHAUSTED, nothing queued).
-    pub async fn run_all(&self, inputs: Vec<I>) -> Result<Vec<Vec<f32>>, ServiceError> {
-        let pending = self.reserve(inputs.len())?.submit_all(inputs)?;
+    pub async fn run_all(
+        &self,
+        caller: &Caller,
+        inputs: Vec<I>,
+    ) -> Result<Vec<Vec<f32>>, ServiceError> {
+        let pending = self.reserve(caller, inputs.len())?.submit_all(inputs)?;
         self.wait_all(pending).await
     }
 
@@ -310,80 +403,69 @@ impl<I: Send + 'static> Batcher<I> {
 
 struct Worker<M: BatchModel> {
     model: M,
-    rx: Receiver<Vec<Job<M::Input>>>,
-    shared: Arc<Shared>,
+    shared: Arc<Shared<M::Input>>,
     name: &'static str,
     config: BatcherConfig,
 }
+
+/// The jobs of one batch, with their tenants.
+type Batch<I> = Vec<(Arc<str>, Job<I>)>;
 
 /// How often a forming batch re-checks whether announced work is still on its way.
 const POLL: Duration = Duration::from_micros(200);
 
 impl<M: BatchModel> Worker<M> {
     fn run(mut self) {
-        // Jobs taken from the queue but not yet batched: the rest of a group larger than what
-        // the current batch had room for.
-        let mut carry: VecDeque<Job<M::Input>> = VecDeque::new();
-        loop {
-            if carry.is_empty() {
-                match self.rx.recv() {
-                    Ok(group) => carry.extend(group),
-                    Err(_) => break,
-                }
-            }
-            let jobs = self.gather(&mut carry);
-            // The batched jobs leave the queue: their slots are free for new requests.
-            self.shared.occupied.fetch_sub(jobs.len(), Ordering::SeqCst);
-            self.shared.queued.fetch_sub(jobs.len(), Ordering::SeqCst);
-            metrics::gauge!("reward_queue_depth", "tower" => self.name)
-                .set(self.shared.queued.load(Ordering::SeqCst) as f64);
+        while let Some(jobs) = self.gather() {
+            let depth = self.shared.lock().jobs.len();
+            metrics::gauge!("reward_queue_depth", "tower" => self.name).set(depth as f64);
             self.execute(jobs);
         }
         tracing::debug!(tower = self.name, "batcher stopped");
     }
 
-    /// Collects a batch from `carry` and the queue: all that is queued, plus what arrives
-    /// within `max_delay` of the first job's arrival while more work is announced. Groups are
-    /// kept whole when they fit; a group that does not fit leaves its rest in `carry`.
-    fn gather(&self, carry: &mut VecDeque<Job<M::Input>>) -> Vec<Job<M::Input>> {
+    /// Waits for work, then collects a batch in fair order: all that is queued, plus what
+    /// arrives within `max_delay` of the first job's arrival while more work is announced.
+    /// `None` once every handle is gone and the queue is empty.
+    fn gather(&self) -> Option<Batch<M::Input>> {
         let max = self.config.max_batch;
+        let mut queue = self.shared.lock();
+        while queue.jobs.is_empty() {
+            if queue.closed {
+                return None;
+            }
+            queue = self
+                .shared
+                .ready
+                .wait(queue)
+                .unwrap_or_else(|p| p.into_inner());
+        }
+        let mut jobs = Vec::with_capacity(max.min(queue.jobs.len()));
+        queue.jobs.pop(max, &mut jobs);
         let window_end =
-            carry.front().map_or_else(Instant::now, |j| j.enqueued) + self.config.max_delay;
-        let mut jobs = Vec::with_capacity(max.min(carry.len()));
-        loop {
-            while jobs.len() < max {
-                match carry.pop_front() {
-                    Some(job) => jobs.push(job),
-                    None => break,
-                }
-            }
-            if jobs.len() >= max {
-                break;
-            }
-            match self.rx.try_recv() {
-                Ok(group) => {
-                    carry.extend(group);
-                    continue;
-                }
-                Err(TryRecvError::Disconnected) => break,
-                Err(TryRecvError::Empty) => {}
-            }
+            jobs.first().map_or_else(Instant::now, |(_, j)| j.enqueued) + self.config.max_delay;
+        while jobs.len() < max && !queue.closed {
             let now = Instant::now();
             if now >= window_end || self.shared.incoming.load(Ordering::SeqCst) == 0 {
                 break;
             }
-            match self.rx.recv_timeout(POLL.min(window_end - now)) {
-                Ok(group) => carry.extend(group),
-                Err(RecvTimeoutError::Timeout) => {}
-                Err(RecvTimeoutError::Disconnected) => break,
-            }
+            queue = self
+                .shared
+                .ready
+                .wait_timeout(queue, POLL.min(window_end - now))
+                .unwrap_or_else(|p| p.into_inner())
+                .0;
+            queue.jobs.pop(max - jobs.len(), &mut jobs);
         }
-        jobs
+        Some(jobs)
     }
 
-    fn execute(&mut self, jobs: Vec<Job<M::Input>>) {
+    fn execute(&mut self, jobs: Batch<M::Input>) {
         let before = jobs.len();
-        let jobs: Vec<_> = jobs.into_iter().filter(|j| !j.reply.is_closed()).collect();
+        let jobs: Vec<_> = jobs
+            .into_iter()
+            .filter(|(_, j)| !j.reply.is_closed())
+            .collect();
         if jobs.len() < before {
             metrics::counter!("reward_jobs_dropped_total", "tower" => self.name)
                 .increment((before - jobs.len()) as u64);
@@ -392,18 +474,22 @@ impl<M: BatchModel> Worker<M> {
             return;
         }
         let started = Instant::now();
-        for j in &jobs {
-            metrics::histogram!("reward_queue_time_seconds", "tower" => self.name)
-                .record(started.duration_since(j.enqueued).as_secs_f64());
+        for (_, j) in &jobs {
+            let waited = started.duration_since(j.enqueued).as_secs_f64();
+            metrics::histogram!("reward_queue_time_seconds", "tower" => self.name).record(waited);
+            crate::metrics::tenant_queue_wait(&j.label, waited);
         }
         metrics::histogram!("reward_batch_size", "tower" => self.name).record(jobs.len() as f64);
 
+        // The batched jobs leave the queue: their slots are free for new requests.
         let (inputs, replies): (Vec<_>, Vec<_>) =
-            jobs.into_iter().map(|j| (j.input, j.reply)).unzip();
+            jobs.into_iter().map(|(_, j)| (j.input, j.reply)).unzip();
         let result = self.run_model(&inputs);
+        let elapsed = started.elapsed();
+        self.note_batch_time(elapsed);
         // Recorded before anyone is answered, so a caller that reads the metrics next sees it.
         metrics::histogram!("reward_inference_duration_seconds", "tower" => self.name)
-            .record(started.elapsed().as_secs_f64());
+            .record(elapsed.as_secs_f64());
         match result {
             Ok(rows) => {
                 for (reply, row) in replies.into_iter().zip(rows) {
@@ -426,6 +512,16 @@ impl<M: BatchModel> Worker<M> {
                 }
             }
         }
+    }
+
+    /// Folds one batch's model time into the recent average (weight 1/8).
+    fn note_batch_time(&self, elapsed: Duration) {
+        let us = (elapsed.as_micros() as u64).max(1);
+        let old = self.shared.batch_micros.load(Ordering::Relaxed);
+        let new = if old == 0 { us } else { (old * 7 + us) / 8 };
+        self.shared
+            .batch_micros
+            .store(new.max(1), Ordering::Relaxed);
     }
 
     /// Runs the model, turning a panic or a wrong row count into an error message.
@@ -495,13 +591,18 @@ mod tests {
             max_batch,
             max_delay: Duration::from_millis(max_delay_ms),
             queue_size,
+            fair_reserve: 0.0,
         }
+    }
+
+    fn c() -> Caller {
+        Caller::anonymous()
     }
 
     #[tokio::test]
     async fn each_caller_gets_its_own_row_in_order() {
         let (b, _) = spawn(config(4, 1, 100), Duration::ZERO);
-        let rows = b.run_all((0..10).collect()).await.unwrap();
+        let rows = b.run_all(&c(), (0..10).collect()).await.unwrap();
         let firsts: Vec<f32> = rows.iter().map(|r| r[0]).collect();
         assert_eq!(firsts, (0..10).map(|i| i as f32).collect::<Vec<_>>());
     }
@@ -510,7 +611,7 @@ mod tests {
     async fn queued_jobs_share_a_batch_up_to_max_batch() {
         // A slow model lets jobs pile up behind the first batch.
         let (b, batches) = spawn(config(8, 0, 100), Duration::from_millis(50));
-        let rows = b.run_all((0..20).collect()).await.unwrap();
+        let rows = b.run_all(&c(), (0..20).collect()).await.unwrap();
         assert_eq!(rows.len(), 20);
         let sizes: Vec<usize> = batches.lock().unwrap().iter().map(Vec::len).collect();
         assert!(sizes.iter().all(|&s| s <= 8), "{sizes:?}");
@@ -522,7 +623,7 @@ mod tests {
     async fn a_lone_caller_does_not_wait_for_company() {
         let (b, _) = spawn(config(32, 2000, 100), Duration::ZERO);
         let t = Instant::now();
-        b.run_all(vec![1]).await.unwrap();
+        b.run_all(&c(), vec![1]).await.unwrap();
         assert!(
             t.elapsed() < Duration::from_millis(1000),
             "{:?}",
@@ -534,9 +635,9 @@ mod tests {
     async fn announced_work_is_waited_for_within_max_delay() {
         let (b, batches) = spawn(config(32, 2000, 100), Duration::ZERO);
         let announcement = b.announce(1);
-        let first = b.submit(1).unwrap();
+        let first = b.submit(&c(), 1).unwrap();
         tokio::time::sleep(Duration::from_millis(100)).await;
-        let second = b.submit(2).unwrap();
+        let second = b.submit(&c(), 2).unwrap();
         drop(announcement);
         assert_eq!(first.await.unwrap().unwrap(), vec![1.0, 2.0]);
         assert_eq!(second.await.unwrap().unwrap(), vec![2.0, 2.0]);
@@ -546,7 +647,7 @@ mod tests {
         let (b, _) = spawn(config(32, 100, 100), Duration::ZERO);
         let _never = b.announce(1);
         let t = Instant::now();
-        b.run_all(vec![7]).await.unwrap();
+        b.run_all(&c(), vec![7]).await.unwrap();
         let waited = t.elapsed();
         assert!(
             waited >= Duration::from_millis(90) && waited < Duration::from_millis(1000),
@@ -558,19 +659,20 @@ mod tests {
     async fn full_queue_is_refused_at_once() {
         let (b, _) = spawn(config(1, 0, 2), Duration::from_millis(200));
         // The first job is taken by the thread; two more fill the queue.
-        let r0 = b.submit(0).unwrap();
+        let r0 = b.submit(&c(), 0).unwrap();
         tokio::time::sleep(Duration::from_millis(50)).await;
-        let r1 = b.submit(1).unwrap();
-        let r2 = b.submit(2).unwrap();
+        let r1 = b.submit(&c(), 1).unwrap();
+        let r2 = b.submit(&c(), 2).unwrap();
         let t = Instant::now();
-        let err = b.submit(3).unwrap_err();
+        let err = b.submit(&c(), 3).unwrap_err();
         assert!(t.elapsed() < Duration::from_millis(50));
         assert!(
             matches!(
                 err,
                 ServiceError::Overloaded {
                     tower: "fake",
-                    capacity: 2
+                    capacity: 2,
+                    ..
                 }
             ),
             "{err:?}"
@@ -583,10 +685,10 @@ mod tests {
     #[tokio::test]
     async fn jobs_of_callers_that_went_away_are_skipped() {
         let (b, batches) = spawn(config(8, 0, 100), Duration::from_millis(100));
-        let keep0 = b.submit(0).unwrap();
+        let keep0 = b.submit(&c(), 0).unwrap();
         tokio::time::sleep(Duration::from_millis(20)).await;
-        let gone = b.submit(1).unwrap();
-        let keep2 = b.submit(2).unwrap();
+        let gone = b.submit(&c(), 1).unwrap();
+        let keep2 = b.submit(&c(), 2).unwrap();
         drop(gone);
         keep0.await.unwrap().unwrap();
         keep2.await.unwrap().unwrap();
@@ -597,11 +699,11 @@ mod tests {
     #[tokio::test]
     async fn a_failing_item_does_not_poison_its_batch() {
         let (b, _) = spawn(config(8, 0, 100), Duration::from_millis(30));
-        let first = b.submit(10).unwrap();
+        let first = b.submit(&c(), 10).unwrap();
         tokio::time::sleep(Duration::from_millis(10)).await;
-        let good = b.submit(1).unwrap();
-        let bad = b.submit(-1).unwrap();
-        let good2 = b.submit(2).unwrap();
+        let good = b.submit(&c(), 1).unwrap();
+        let bad = b.submit(&c(), -1).unwrap();
+        let good2 = b.submit(&c(), 2).unwrap();
         first.await.unwrap().unwrap();
         assert_eq!(good.await.unwrap().unwrap()[0], 1.0);
         assert_eq!(good2.await.unwrap().unwrap()[0], 2.0);
@@ -615,33 +717,33 @@ mod tests {
     #[tokio::test]
     async fn a_panicking_model_keeps_the_thread_alive() {
         let (b, _) = spawn(config(1, 0, 100), Duration::ZERO);
-        let err = b.run_all(vec![999]).await.unwrap_err();
+        let err = b.run_all(&c(), vec![999]).await.unwrap_err();
         assert!(err.to_string().contains("panicked"), "{err}");
-        assert_eq!(b.run_all(vec![5]).await.unwrap()[0][0], 5.0);
+        assert_eq!(b.run_all(&c(), vec![5]).await.unwrap()[0][0], 5.0);
     }
 
     #[tokio::test]
     async fn admission_is_all_or_nothing_and_never_fits_is_invalid() {
         let (b, batches) = spawn(config(1, 0, 3), Duration::from_millis(100));
-        let busy = b.submit(0).unwrap();
+        let busy = b.submit(&c(), 0).unwrap();
         tokio::time::sleep(Duration::from_millis(20)).await;
-        let queued = b.submit(1).unwrap();
-        let queued2 = b.submit(11).unwrap();
+        let queued = b.submit(&c(), 1).unwrap();
+        let queued2 = b.submit(&c(), 11).unwrap();
         // One slot is free: a request for two is refused whole, with nothing queued.
-        let err = b.run_all(vec![2, 3]).await.unwrap_err();
+        let err = b.run_all(&c(), vec![2, 3]).await.unwrap_err();
         assert!(matches!(err, ServiceError::Overloaded { .. }), "{err:?}");
         // More items than the queue holds can never fit: the caller must not retry.
-        let err = b.run_all(vec![4, 5, 6, 7]).await.unwrap_err();
+        let err = b.run_all(&c(), vec![4, 5, 6, 7]).await.unwrap_err();
         assert!(
-            matches!(&err, ServiceError::InvalidArgument(m) if m.contains("--queue-size")),
+            matches!(&err, ServiceError::InvalidArgument { message, .. } if message.contains("--queue-size")),
             "{err:?}"
         );
         busy.await.unwrap().unwrap();
         queued.await.unwrap().unwrap();
         queued2.await.unwrap().unwrap();
         // A reservation dropped unused gives its slots back.
-        drop(b.reserve(2).unwrap());
-        b.run_all(vec![8, 9, 10]).await.unwrap();
+        drop(b.reserve(&c(), 2).unwrap());
+        b.run_all(&c(), vec![8, 9, 10]).await.unwrap();
         assert_eq!(batches.lock().unwrap().concat(), vec![0, 1, 11, 8, 9, 10]);
     }
 }

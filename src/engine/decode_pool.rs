@@ -5,7 +5,9 @@
 //! header first ([`Preprocessor::inspect`]), and an image may only be decoded while it holds that
 //! many bytes of one shared budget (`--max-decode-bytes`). An image that could never fit is
 //! refused with INVALID_ARGUMENT; others wait their turn, holding no pixels while they wait.
-//! At most `--decode-threads` images are preprocessed at once, on tokio's blocking pool.
+//! At most `--decode-threads` images are preprocessed at once, on tokio's blocking pool; a free
+//! worker goes to the waiting tenant next in weighted fair order ([`FairSemaphore`]), so a greedy
+//! tenant's backlog cannot hold every worker when preprocessing is the bottleneck.
 //!
 //! Admission comes before work: the request's vision queue slots are reserved before any image is
 //! decoded, so an overloaded server refuses at the cost of reading headers. The finished tensors
@@ -18,8 +20,10 @@ use futures_util::future::try_join_all;
 use tokio::sync::Semaphore;
 
 use crate::engine::batcher::Batcher;
+use crate::engine::fair_semaphore::FairSemaphore;
 use crate::error::ServiceError;
 use crate::input::preprocess::{ImageData, PreprocessError, Preprocessor};
+use crate::tenancy::Caller;
 
 /// Budget accounting unit: permits are KiB, so the budget can exceed `u32` bytes.
 const UNIT: u64 = 1024;
@@ -30,7 +34,7 @@ pub struct DecodePool {
     preprocessor: Preprocessor,
     budget: Arc<Semaphore>,
     budget_bytes: u64,
-    workers: Arc<Semaphore>,
+    workers: Arc<FairSemaphore>,
 }
 
 impl DecodePool {
@@ -42,7 +46,7 @@ impl DecodePool {
             preprocessor,
             budget: Arc::new(Semaphore::new(units)),
             budget_bytes,
-            workers: Arc::new(Semaphore::new(workers.max(1))),
+            workers: FairSemaphore::new(workers),
         }
     }
 
@@ -67,7 +71,9 @@ impl DecodePool {
         })
         .await
         .map_err(|e| ServiceError::Unavailable(format!("preprocessing stopped: {e}")))?
-        .map_err(|(i, e)| ServiceError::invalid(format!("{}: {e}", name(i))))?;
+        .map_err(|(i, e)| {
+            ServiceError::invalid_field("INVALID_IMAGE", Some(name(i)), format!("{}: {e}", name(i)))
+        })?;
         inspected
             .into_iter()
             .enumerate()
@@ -89,6 +95,7 @@ impl DecodePool {
     pub async fn embed(
         &self,
         vision: &Batcher<Vec<f32>>,
+        caller: &Caller,
         images: Vec<ImageData>,
         name: impl Fn(usize) -> String + Sync,
     ) -> Result<Vec<Vec<f32>>, ServiceError> {
@@ -96,8 +103,9 @@ impl DecodePool {
             return Ok(Vec::new());
         }
         let items = self.inspect_all(images, &name).await?;
-        let mut reservation = vision.reserve(items.len())?;
+        let mut reservation = vision.reserve(caller, items.len())?;
         let name = &name;
+        let (tenant, weight) = (caller.tenant.key(), caller.tenant.weight());
         let jobs = items
             .into_iter()
             .enumerate()
@@ -109,7 +117,7 @@ impl DecodePool {
                     .acquire_many_owned(units)
                     .await
                     .map_err(closed)?;
-                let worker = self.workers.clone().acquire_owned().await.map_err(closed)?;
+                let worker = self.workers.acquire(tenant, weight).await;
                 let pre = self.preprocessor.clone();
                 // The permits travel with the work, so memory stays counted until it is freed even
                 // if the caller goes away meanwhile.
@@ -123,7 +131,13 @@ impl DecodePool {
                 })
                 .await
                 .map_err(|e| ServiceError::Unavailable(format!("preprocessing stopped: {e}")))?
-                .map_err(|e| ServiceError::invalid(format!("{}: {e}", name(i))))
+                .map_err(|e| {
+                    ServiceError::invalid_field(
+                        "INVALID_IMAGE",
+                        Some(name(i)),
+                        format!("{}: {e}", name(i)),
+                    )
+                })
             });
         // The request's tensors go to the batcher as one group, so they share a batch. Until then
         // they sit in reserved queue slots: all tensors waiting anywhere number at most

@@ -4,6 +4,8 @@
 
 pub mod batcher;
 pub mod decode_pool;
+mod fair_queue;
+mod fair_semaphore;
 mod pipeline;
 pub mod text_cache;
 

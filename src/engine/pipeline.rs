@@ -26,6 +26,7 @@ use crate::recipe::similarity::{GoalBaseline, dot, ensemble, scaled_reward};
 #[cfg(doc)]
 use crate::recipe::trajectory::sample_indices;
 use crate::recipe::trajectory::{FramePlan, features};
+use crate::tenancy::Caller;
 
 /// Everything needed to load an engine.
 #[derive(Debug, Clone)]
@@ -325,18 +326,39 @@ impl Engine {
     /// Normalised embeddings of a checked Embed request's images and texts, in order.
     pub async fn embed(
         &self,
+        caller: &Caller,
         request: ValidEmbed,
     ) -> Result<(Vec<Vec<f32>>, Vec<Arc<[f32]>>), ServiceError> {
-        tokio::try_join!(
-            self.embed_images(request.images),
-            self.embed_prompts(&request.texts)
-        )
+        self.take_quota(caller, request.images.len())?;
+        let (images, texts) = tokio::try_join!(
+            self.embed_images(caller, request.images),
+            self.embed_prompts(caller, &request.texts)
+        )?;
+        crate::metrics::tenant_items(caller.tenant.label(), images.len(), texts.len());
+        Ok((images, texts))
+    }
+
+    /// Takes `images` from the tenant's images-per-second quota, or refuses with when to retry.
+    fn take_quota(&self, caller: &Caller, images: usize) -> Result<(), ServiceError> {
+        caller
+            .tenant
+            .take_images(images)
+            .map_err(|refusal| ServiceError::QuotaExceeded {
+                tenant: caller.tenant.name().to_string(),
+                quota: "images-per-second",
+                limit: u64::from(refusal.limit),
+                retry_after: refusal.retry_after,
+            })
     }
 
     /// Normalised embeddings of `images` (checked by [`crate::api::validate`]), in order.
-    async fn embed_images(&self, images: Vec<ImageData>) -> Result<Vec<Vec<f32>>, ServiceError> {
+    async fn embed_images(
+        &self,
+        caller: &Caller,
+        images: Vec<ImageData>,
+    ) -> Result<Vec<Vec<f32>>, ServiceError> {
         self.decoder
-            .embed(&self.vision, images, |i| format!("images[{i}]"))
+            .embed(&self.vision, caller, images, |i| format!("images[{i}]"))
             .await
     }
 
@@ -344,7 +366,11 @@ impl Engine {
     ///
     /// Each distinct missing prompt is tokenized (on the blocking pool, after its text-queue
     /// slot is reserved) and run once.
-    async fn embed_prompts(&self, prompts: &[String]) -> Result<Vec<Arc<[f32]>>, ServiceError> {
+    async fn embed_prompts(
+        &self,
+        caller: &Caller,
+        prompts: &[String],
+    ) -> Result<Vec<Arc<[f32]>>, ServiceError> {
         let mut out: Vec<Option<Arc<[f32]>>> = Vec::with_capacity(prompts.len());
         let mut missing: Vec<String> = Vec::new();
         let mut slot_of: HashMap<&str, usize> = HashMap::new();
@@ -366,7 +392,7 @@ impl Engine {
             }
         }
         if !missing.is_empty() {
-            let mut reservation = self.text.reserve(missing.len())?;
+            let mut reservation = self.text.reserve(caller, missing.len())?;
             let tokenizer = self.tokenizer.clone();
             let (missing, ids) = tokio::task::spawn_blocking(move || {
                 let ids = missing
@@ -404,15 +430,19 @@ impl Engine {
     /// distinct goals under the 80 templates still fit; repeated prompts are embedded once.
     async fn text_embeddings(
         &self,
+        caller: &Caller,
         texts: &[&str],
         templates: &Templates,
     ) -> Result<Vec<Vec<f32>>, ServiceError> {
         let per_text = templates.prompts("").len();
-        let group = (self.info.text.queue_size / per_text.max(1)).max(1);
+        // What one tenant may hold of the queue while others use it (the fair reserve aside).
+        let text = &self.info.text;
+        let usable = (text.queue_size as f64 * (1.0 - text.fair_reserve)).floor() as usize;
+        let group = (usable.max(1) / per_text.max(1)).max(1);
         let mut out = Vec::with_capacity(texts.len());
         for chunk in texts.chunks(group) {
             let prompts: Vec<String> = chunk.iter().flat_map(|t| templates.prompts(t)).collect();
-            let rows = self.embed_prompts(&prompts).await?;
+            let rows = self.embed_prompts(caller, &prompts).await?;
             out.extend(rows.chunks(per_text).map(|rows| {
                 ensemble(rows.iter().map(|r| &r[..])).expect("templates give at least one prompt")
             }));
@@ -421,7 +451,12 @@ impl Engine {
     }
 
     /// Cosine similarities and rewards of each image against its goal.
-    pub async fn similarity(&self, q: ValidSimilarity) -> Result<SimilarityResult, ServiceError> {
+    pub async fn similarity(
+        &self,
+        caller: &Caller,
+        q: ValidSimilarity,
+    ) -> Result<SimilarityResult, ServiceError> {
+        self.take_quota(caller, q.images.len())?;
         let ValidSimilarity {
             images,
             goal,
@@ -467,14 +502,16 @@ impl Engine {
             let mut rows = if texts.is_empty() {
                 Vec::new()
             } else {
-                self.text_embeddings(&texts, &templates).await?
+                self.text_embeddings(caller, &texts, &templates).await?
             };
             let baseline = baseline
                 .as_ref()
                 .map(|b| (rows.pop().expect("baseline row"), b.alpha));
             Ok::<_, ServiceError>((rows, baseline))
         };
-        let (images, (rows, baseline)) = tokio::try_join!(self.embed_images(images), texts)?;
+        let (images, (rows, baseline)) =
+            tokio::try_join!(self.embed_images(caller, images), texts)?;
+        crate::metrics::tenant_items(caller.tenant.label(), images.len(), rows.len());
         let goals = match given {
             Some(vector) => vec![vector],
             None => rows,
@@ -533,6 +570,7 @@ impl Engine {
     /// input, as in training.
     pub async fn score_trajectories(
         &self,
+        caller: &Caller,
         q: ValidTrajectories,
     ) -> Result<TrajectoryScores, ServiceError> {
         let (_, loaded) = self.heads.get(&q.head)?;
@@ -545,6 +583,7 @@ impl Engine {
                 self.info.max_images_per_request
             )));
         }
+        self.take_quota(caller, plan.frames.len())?;
         let mut instructions = Vec::with_capacity(q.trajectories.len());
         let mut frames: Vec<Vec<Option<ImageData>>> = Vec::with_capacity(q.trajectories.len());
         for t in q.trajectories {
@@ -557,12 +596,13 @@ impl Engine {
             .map(|&(t, f)| frames[t][f].take().expect("each frame planned once"))
             .collect();
         let (rows, texts) = tokio::try_join!(
-            self.decoder.embed(&self.vision, images, |i| {
+            self.decoder.embed(&self.vision, caller, images, |i| {
                 let (t, f) = plan.frames[i];
                 format!("trajectories[{t}].frames[{f}]")
             }),
-            self.embed_prompts(&instructions)
+            self.embed_prompts(caller, &instructions)
         )?;
+        crate::metrics::tenant_items(caller.tenant.label(), rows.len(), texts.len());
         Ok(score_with(&loaded, &rows, &plan.picks, &texts))
     }
 }
@@ -699,7 +739,11 @@ mod tests {
 
     async fn similarities(engine: &Engine, request: SimilarityRequest) -> Vec<f32> {
         let q = validate::similarity(request, engine.limits()).unwrap();
-        engine.similarity(q).await.unwrap().similarities
+        engine
+            .similarity(&Caller::anonymous(), q)
+            .await
+            .unwrap()
+            .similarities
     }
 
     #[tokio::test]
@@ -733,7 +777,7 @@ mod tests {
 
     #[tokio::test]
     async fn many_ensembled_goals_go_in_groups_that_fit_the_text_queue() {
-        // 160 slots hold two goals' 80 prompts at a time; five goals need three groups.
+        // 160 slots, a quarter kept as the fair reserve, hold one goal's 80 prompts at a time.
         let (engine, batches) = engine(160);
         let goals: Vec<String> = (0..5).map(|i| format!("goal number {i}")).collect();
         let request = SimilarityRequest {
@@ -782,7 +826,10 @@ mod tests {
             num_frames: None,
         })
         .unwrap();
-        let scores = engine.score_trajectories(q).await.unwrap();
+        let scores = engine
+            .score_trajectories(&Caller::anonymous(), q)
+            .await
+            .unwrap();
 
         // By hand: embed every frame and the instruction, sample, pool, run the head.
         let (_, loaded) = engine.heads().get("synth").unwrap();
@@ -795,7 +842,7 @@ mod tests {
                 engine.limits(),
             )
             .unwrap();
-            let (rows, text) = engine.embed(v).await.unwrap();
+            let (rows, text) = engine.embed(&Caller::anonymous(), v).await.unwrap();
             let sampled = crate::recipe::trajectory::sample_indices(lengths[t], 8);
             let z = features(sampled.iter().map(|&f| &rows[f][..]), &text[0]).unwrap();
             let expected = loaded.head.forward(&z);

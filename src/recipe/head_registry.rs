@@ -21,6 +21,7 @@ impl Entry for LoadedHead {
     const NOUN: &'static str = "head";
     const PLURAL: &'static str = "reward heads";
     const RELOADS: &'static str = "reward_head_reloads_total";
+    const NOT_FOUND: &'static str = "UNKNOWN_HEAD";
 
     fn load(path: &Path, fingerprint: &str, embedding_dim: usize) -> Result<Self, String> {
         let (head, sha256) = RewardHead::load(path).map_err(|e| e.to_string())?;
@@ -87,13 +88,16 @@ mod tests {
         assert_eq!(heads.get("").unwrap().0, "a");
         assert_eq!(heads.get("a").unwrap().1.head.b2, 0.5);
         let e = heads.get("b").unwrap_err();
-        assert!(matches!(e, ServiceError::NotFound(_)) && e.to_string().contains("a"));
+        assert!(matches!(e, ServiceError::NotFound { .. }) && e.to_string().contains("a"));
         let two =
             Heads::load(&[("a".into(), p.clone()), ("b".into(), p.clone())], "fp", 1).unwrap();
-        assert!(matches!(two.get(""), Err(ServiceError::InvalidArgument(_))));
+        assert!(matches!(
+            two.get(""),
+            Err(ServiceError::InvalidArgument { .. })
+        ));
         assert!(matches!(
             Heads::load(&[], "fp", 1).unwrap().get(""),
-            Err(ServiceError::NotFound(_))
+            Err(ServiceError::NotFound { .. })
         ));
         let dup = Heads::load(&[("a".into(), p.clone()), ("a".into(), p)], "fp", 1);
         assert!(dup.is_err());

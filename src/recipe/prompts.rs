@@ -87,6 +87,7 @@ impl Entry for LearnedPrompt {
     const NOUN: &'static str = "prompt";
     const PLURAL: &'static str = "learned prompts";
     const RELOADS: &'static str = "reward_prompt_reloads_total";
+    const NOT_FOUND: &'static str = "UNKNOWN_PROMPT";
 
     fn load(path: &Path, fingerprint: &str, embedding_dim: usize) -> Result<Self, String> {
         let bytes =

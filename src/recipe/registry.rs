@@ -24,6 +24,8 @@ pub trait Entry: Send + Sync + Sized + 'static {
     const PLURAL: &'static str;
     /// The reload counter, labelled by [`Entry::NOUN`] and `result`.
     const RELOADS: &'static str;
+    /// The `ErrorInfo` reason of a name that is not served, e.g. `UNKNOWN_HEAD`.
+    const NOT_FOUND: &'static str;
 
     /// Loads `path` and checks it against the served CLIP (fingerprint, embedding size).
     fn load(path: &Path, fingerprint: &str, embedding_dim: usize) -> Result<Self, String>;
@@ -135,7 +137,7 @@ impl<T: Entry> Registry<T> {
         let (name, slot) = if name.is_empty() {
             match self.slots.len() {
                 1 => self.slots.iter().next().expect("one entry"),
-                0 => return Err(ServiceError::NotFound(none())),
+                0 => return Err(ServiceError::not_found(T::NOT_FOUND, none())),
                 _ => {
                     return Err(ServiceError::invalid(format!(
                         "{} is empty but the server has several {}; name one of: {}",
@@ -149,21 +151,27 @@ impl<T: Entry> Registry<T> {
             match self.slots.get_key_value(name) {
                 Some(found) => found,
                 None if self.slots.is_empty() => {
-                    return Err(ServiceError::NotFound(format!(
-                        "no {} named {}: {}",
-                        T::NOUN,
-                        crate::error::quoted(name),
-                        none()
-                    )));
+                    return Err(ServiceError::not_found(
+                        T::NOT_FOUND,
+                        format!(
+                            "no {} named {}: {}",
+                            T::NOUN,
+                            crate::error::quoted(name),
+                            none()
+                        ),
+                    ));
                 }
                 None => {
-                    return Err(ServiceError::NotFound(format!(
-                        "no {} named {}; loaded {}: {}",
-                        T::NOUN,
-                        crate::error::quoted(name),
-                        T::PLURAL,
-                        known()
-                    )));
+                    return Err(ServiceError::not_found(
+                        T::NOT_FOUND,
+                        format!(
+                            "no {} named {}; loaded {}: {}",
+                            T::NOUN,
+                            crate::error::quoted(name),
+                            T::PLURAL,
+                            known()
+                        ),
+                    ));
                 }
             }
         };

@@ -6,6 +6,11 @@
 //! neither the length nor the position of a key leaks through timing. The file is re-read when it
 //! changes (rotation without a restart); a file that cannot be used is logged and the old keys
 //! stay. Keys never appear in logs or error messages.
+//!
+//! Each key belongs to a tenant ([`crate::tenancy`]): a line is
+//! `<key> [tenant=<name>] [weight=<w>] [images-per-second=<r>] [max-concurrent=<n>]`. A bare key
+//! is its own tenant, `key-` and the first 8 hex digits of its SHA-256. Several keys may share a
+//! tenant (rotation), and must then agree on its policy.
 
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, RwLock};
@@ -13,10 +18,11 @@ use std::time::SystemTime;
 
 use http::HeaderMap;
 use sha2::{Digest, Sha256};
-use subtle::ConstantTimeEq;
+use subtle::{ConditionallySelectable, ConstantTimeEq};
 use thiserror::Error;
 
 use crate::error::StartupError;
+use crate::tenancy::tenant::{TenantPolicy, check_name};
 
 /// Why a request was refused.
 #[derive(Debug, Error, Clone, Copy, PartialEq, Eq)]
@@ -39,9 +45,13 @@ impl AuthError {
     }
 }
 
-/// The keys of one read of the key file, as digests.
+/// The keys of one read of the key file, as digests, with their tenants.
 struct KeySet {
     digests: Vec<[u8; 32]>,
+    /// The tenant of each key, by index into `policies`.
+    tenant_of: Vec<usize>,
+    /// Each tenant's name and policy, in file order.
+    policies: Vec<(String, TenantPolicy)>,
     /// Size and modification time of the file when it was read.
     stamp: Option<(u64, SystemTime)>,
 }
@@ -71,28 +81,106 @@ fn stamp(path: &Path) -> Option<(u64, SystemTime)> {
     Some((meta.len(), meta.modified().ok()?))
 }
 
-/// Reads a key file: one key a line, blank lines and `#` comments ignored.
+/// The tenant of a bare key: `key-` and the first 8 hex digits of its SHA-256.
+fn bare_tenant(digest: &[u8; 32]) -> String {
+    let hex: String = digest[..4].iter().map(|b| format!("{b:02x}")).collect();
+    format!("key-{hex}")
+}
+
+/// Reads one line's options into a tenant name (if given) and policy.
+fn read_options<'a>(
+    words: impl Iterator<Item = &'a str>,
+) -> Result<(Option<String>, TenantPolicy), String> {
+    let mut name = None;
+    let mut policy = TenantPolicy::default();
+    for word in words {
+        let (key, value) = word
+            .split_once('=')
+            .ok_or_else(|| format!("{word:?} is not an option of the form name=value"))?;
+        let positive = |what: &str| -> Result<u32, String> {
+            value
+                .parse::<u32>()
+                .ok()
+                .filter(|&n| n > 0)
+                .ok_or_else(|| format!("{what}={value:?} is not a whole number from 1"))
+        };
+        match key {
+            "tenant" => {
+                check_name(value)?;
+                name = Some(value.to_string());
+            }
+            "weight" => {
+                let w = positive("weight")?;
+                if w > 1000 {
+                    return Err(format!("weight={w} is more than 1000"));
+                }
+                policy.weight = w;
+            }
+            "images-per-second" => {
+                policy.images_per_second = std::num::NonZeroU32::new(positive("images-per-second")?)
+            }
+            "max-concurrent" => policy.max_concurrent = Some(positive("max-concurrent")? as usize),
+            other => {
+                return Err(format!(
+                    "unknown option {other:?}; use tenant=, weight=, images-per-second= or max-concurrent="
+                ));
+            }
+        }
+    }
+    Ok((name, policy))
+}
+
+/// Reads a key file: one key a line with its tenant options, blank lines and `#` comments
+/// ignored.
 fn read_keys(path: &Path) -> Result<KeySet, String> {
     let stamp = stamp(path);
     let text = std::fs::read_to_string(path).map_err(|e| e.to_string())?;
     let mut digests = Vec::new();
+    let mut tenant_of = Vec::new();
+    let mut policies: Vec<(String, TenantPolicy)> = Vec::new();
     for (n, line) in text.lines().enumerate() {
-        let key = line.split('#').next().unwrap_or_default().trim();
-        if key.is_empty() {
+        let content = line.split('#').next().unwrap_or_default();
+        let mut words = content.split_whitespace();
+        let Some(key) = words.next() else {
             continue;
-        }
-        if key.chars().any(|c| c.is_whitespace() || c.is_control()) {
+        };
+        if key.chars().any(|c| c.is_control()) {
             return Err(format!(
-                "line {} holds a key with whitespace or control characters",
+                "line {} holds a key with control characters",
                 n + 1
             ));
         }
-        digests.push(digest(key.as_bytes()));
+        let (name, policy) = read_options(words).map_err(|e| format!("line {}: {e}", n + 1))?;
+        let digest = digest(key.as_bytes());
+        if digests.contains(&digest) {
+            return Err(format!("line {} repeats a key of an earlier line", n + 1));
+        }
+        let name = name.unwrap_or_else(|| bare_tenant(&digest));
+        let index = match policies.iter().position(|(t, _)| *t == name) {
+            Some(i) if policies[i].1 != policy => {
+                return Err(format!(
+                    "line {}: tenant {name:?} has another policy on an earlier line",
+                    n + 1
+                ));
+            }
+            Some(i) => i,
+            None => {
+                policies.push((name, policy));
+                policies.len() - 1
+            }
+        };
+        digests.push(digest);
+        tenant_of.push(index);
     }
     if digests.is_empty() {
         return Err("holds no keys".into());
     }
-    Ok(KeySet { digests, stamp })
+    Ok(KeySet {
+        digests,
+        tenant_of,
+        policies,
+        stamp,
+    })
 }
 
 impl ApiKeys {
@@ -113,6 +201,11 @@ impl ApiKeys {
     /// Number of keys in force.
     pub fn len(&self) -> usize {
         self.keys().digests.len()
+    }
+
+    /// The tenants of the keys in force, with their policies.
+    pub fn policies(&self) -> Vec<(String, TenantPolicy)> {
+        self.keys().policies.clone()
     }
 
     fn keys(&self) -> Arc<KeySet> {
@@ -146,8 +239,8 @@ impl ApiKeys {
         }
     }
 
-    /// Checks the request's `authorization` metadata.
-    pub fn check(&self, headers: &HeaderMap) -> Result<(), AuthError> {
+    /// Checks the request's `authorization` metadata; returns the key's tenant.
+    pub fn check(&self, headers: &HeaderMap) -> Result<String, AuthError> {
         let value = headers
             .get(http::header::AUTHORIZATION)
             .ok_or(AuthError::Missing)?;
@@ -156,16 +249,19 @@ impl ApiKeys {
             .strip_prefix(b"Bearer ")
             .ok_or(AuthError::Missing)?;
         let offered = digest(token);
-        // Compare with every key, without stopping at a match.
-        let found = self
-            .keys()
-            .digests
-            .iter()
-            .fold(subtle::Choice::from(0), |acc, known| {
-                acc | known.ct_eq(&offered)
-            });
+        // Compare with every key, without stopping at a match, and pick the match's index
+        // without a branch.
+        let keys = self.keys();
+        let mut found = subtle::Choice::from(0);
+        let mut index = 0u64;
+        for (i, known) in keys.digests.iter().enumerate() {
+            let eq = known.ct_eq(&offered);
+            index = u64::conditional_select(&index, &(i as u64), eq);
+            found |= eq;
+        }
         if bool::from(found) {
-            Ok(())
+            let tenant = keys.tenant_of[index as usize];
+            Ok(keys.policies[tenant].0.clone())
         } else {
             Err(AuthError::Invalid)
         }
@@ -189,8 +285,9 @@ mod tests {
         std::fs::write(&path, "# team A\nalpha-123\n\n  beta-456  # team B\n").unwrap();
         let keys = ApiKeys::load(&path).unwrap();
         assert_eq!(keys.len(), 2);
-        assert_eq!(keys.check(&headers("Bearer alpha-123")), Ok(()));
-        assert_eq!(keys.check(&headers("Bearer beta-456")), Ok(()));
+        let alpha = keys.check(&headers("Bearer alpha-123")).unwrap();
+        assert!(alpha.starts_with("key-") && alpha.len() == 12, "{alpha}");
+        assert_ne!(keys.check(&headers("Bearer beta-456")).unwrap(), alpha);
         assert_eq!(
             keys.check(&headers("Bearer alpha-12")),
             Err(AuthError::Invalid)
@@ -207,14 +304,14 @@ mod tests {
         let keys = ApiKeys::load(&path).unwrap();
         std::fs::write(&path, "new-key-longer\n").unwrap();
         assert!(keys.reload_if_changed());
-        assert_eq!(keys.check(&headers("Bearer new-key-longer")), Ok(()));
+        assert!(keys.check(&headers("Bearer new-key-longer")).is_ok());
         assert_eq!(
             keys.check(&headers("Bearer old-key")),
             Err(AuthError::Invalid)
         );
         std::fs::write(&path, "# none\n").unwrap();
         assert!(!keys.reload_if_changed());
-        assert_eq!(keys.check(&headers("Bearer new-key-longer")), Ok(()));
+        assert!(keys.check(&headers("Bearer new-key-longer")).is_ok());
     }
 
     #[test]
@@ -225,7 +322,41 @@ mod tests {
         std::fs::write(&path, "\n# only comments\n").unwrap();
         let err = ApiKeys::load(&path).err().unwrap().to_string();
         assert!(err.contains("no keys"), "{err}");
-        std::fs::write(&path, "two words\n").unwrap();
-        assert!(ApiKeys::load(&path).is_err());
+        for (bad, expect) in [
+            ("two words\n", "line 1"),
+            ("ok\nk2 weight=0\n", "line 2"),
+            ("k tenant=has\u{1b}esc\n", "tenant name"),
+            ("k colour=red\n", "unknown option"),
+            (
+                "a tenant=t weight=2\nb tenant=t weight=3\n",
+                "another policy",
+            ),
+            ("a\na\n", "repeats a key"),
+        ] {
+            std::fs::write(&path, bad).unwrap();
+            let err = ApiKeys::load(&path).err().unwrap().to_string();
+            assert!(err.contains(expect), "{bad:?}: {err}");
+            assert!(!err.contains('\u{1b}'), "{err}");
+        }
+    }
+
+    #[test]
+    fn key_lines_name_tenants_with_their_policies() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("keys");
+        std::fs::write(
+            &path,
+            "k1 tenant=sweep weight=3 images-per-second=100 max-concurrent=8\nk2 tenant=sweep weight=3 images-per-second=100 max-concurrent=8\nk3 tenant=eval\n",
+        )
+        .unwrap();
+        let keys = ApiKeys::load(&path).unwrap();
+        assert_eq!(keys.check(&headers("Bearer k1")).unwrap(), "sweep");
+        assert_eq!(keys.check(&headers("Bearer k2")).unwrap(), "sweep");
+        assert_eq!(keys.check(&headers("Bearer k3")).unwrap(), "eval");
+        let policies = keys.policies();
+        assert_eq!(policies.len(), 2);
+        assert_eq!(policies[0].1.weight, 3);
+        assert_eq!(policies[0].1.max_concurrent, Some(8));
+        assert_eq!(policies[1].1, TenantPolicy::default());
     }
 }

@@ -87,6 +87,10 @@ impl Drop for ActiveGuard {
 pub struct ConnectionInfo {
     /// The connection's shared state.
     pub state: Arc<ConnectionState>,
+    /// The peer's address, if the socket knows it.
+    pub peer: Option<std::net::SocketAddr>,
+    /// The subject common name of the verified client certificate (mutual TLS), if any.
+    pub client_cn: Option<String>,
 }
 
 /// An accepted TCP connection under [`ConnectionLimits`].
@@ -153,6 +157,8 @@ impl Connected for Watched {
     fn connect_info(&self) -> ConnectionInfo {
         ConnectionInfo {
             state: self.state.clone(),
+            peer: self.stream.peer_addr().ok(),
+            client_cn: None,
         }
     }
 }
@@ -210,6 +216,13 @@ impl AsyncWrite for Watched {
     }
 }
 
+/// The subject common name of a DER certificate, if it has one.
+fn common_name(der: &[u8]) -> Option<String> {
+    let (_, cert) = x509_parser::parse_x509_certificate(der).ok()?;
+    let cn = cert.subject().iter_common_name().next()?;
+    cn.as_str().ok().map(str::to_string)
+}
+
 /// One accepted connection, plain or TLS.
 pub enum Conn {
     /// Plaintext HTTP/2.
@@ -224,7 +237,15 @@ impl Connected for Conn {
     fn connect_info(&self) -> ConnectionInfo {
         match self {
             Self::Plain(w) => w.connect_info(),
-            Self::Tls(t) => t.get_ref().0.connect_info(),
+            Self::Tls(t) => {
+                let (watched, session) = t.get_ref();
+                let mut info = watched.connect_info();
+                info.client_cn = session
+                    .peer_certificates()
+                    .and_then(|chain| chain.first())
+                    .and_then(|cert| common_name(cert.as_ref()));
+                info
+            }
         }
     }
 }

@@ -9,12 +9,20 @@
 //! - **Deadlines.** tonic answers an expired `grpc-timeout` with CANCELLED. This layer ends the
 //!   request itself just before tonic would, with DEADLINE_EXCEEDED; dropping the handler drops
 //!   its queued jobs, which the batchers then skip.
+//! - **Tenants.** Each request is resolved to its tenant ([`crate::tenancy`]): the API key's,
+//!   else the client certificate's common name (`--tenant-from-client-cert`), else the
+//!   `x-reward-tenant` header, else the peer's IP address. The tenant and the deadline travel
+//!   to the handler as a [`Caller`] in the request's extensions.
 //! - **Admission.** At most `--max-concurrent-requests` reward RPCs run at once; one more is
 //!   refused with RESOURCE_EXHAUSTED before its body is read. Request bodies take their bytes
 //!   from one server-wide budget (`--max-inflight-request-bytes`), a whole message at once when
 //!   its gRPC header arrives, and hold them until the request ends; a body that does not fit
-//!   now is refused with RESOURCE_EXHAUSTED.
+//!   now is refused with RESOURCE_EXHAUSTED. Both are [`FairPool`]s: a tenant over its fair
+//!   share is refused before one within it, and a key file's `max-concurrent` is a quota.
 //!   Together these bound the memory that request messages can take.
+//! - **Details.** Every error status leaves with `google.rpc.ErrorInfo` (and `RetryInfo` on
+//!   RESOURCE_EXHAUSTED) in `grpc-status-details-bin`; a status made without them (tonic's
+//!   own) gets an `ErrorInfo` named after its code here.
 //! - **Codes.** tonic's own refusals of oversized messages (OUT_OF_RANGE, or RESOURCE_EXHAUSTED
 //!   after decompression) are the caller's mistake: they become INVALID_ARGUMENT, so
 //!   RESOURCE_EXHAUSTED only ever means "full now, retry later".
@@ -32,11 +40,21 @@ use std::time::{Duration, Instant};
 
 use http::{HeaderMap, Request, Response};
 use http_body::Frame;
-use tokio::sync::{Notify, OwnedSemaphorePermit, Semaphore};
+use tokio::sync::Notify;
 use tonic::body::Body;
 use tonic::{Code, Status};
+use tonic_types::StatusExt;
 
-/// The reward RPCs, as they appear in `/reward.v1.RewardService/<name>` paths.
+use crate::error::{Pool, ServiceError, status_for};
+use crate::tenancy::fair_pool::{FairPool, PoolPermit, PoolRefusal};
+use crate::tenancy::tenant::{TenantBook, check_name};
+use crate::tenancy::{Caller, Tenant};
+
+/// The request header naming a tenant when no API keys are configured (cooperative).
+pub const TENANT_HEADER: &str = "x-reward-tenant";
+
+/// The reward RPCs, as they appear in `/reward.v1.RewardService/<name>` paths; a test checks
+/// that this is every method of the proto's service.
 const RPCS: [&str; 4] = ["Embed", "Similarity", "Info", "ScoreTrajectory"];
 
 /// How much earlier than the caller's deadline the layer answers, so it beats tonic's timer.
@@ -95,6 +113,14 @@ pub struct RequestLimits {
     pub api_keys: Option<Arc<crate::transport::auth::ApiKeys>>,
     /// Most bytes of reward-RPC request bodies held at once, server-wide.
     pub max_request_bytes: u64,
+    /// Largest request message, in bytes (`--max-message-bytes`), named in refusals.
+    pub max_message_bytes: usize,
+    /// The part of each pool (0 to 1) kept for tenants within their fair share.
+    pub fair_reserve: f64,
+    /// Name tenants by their client certificate's common name (mutual TLS).
+    pub tenant_from_client_cert: bool,
+    /// The tenants known, and the label set.
+    pub tenants: Arc<TenantBook>,
 }
 
 /// Adds [`Requests`] accounting to a service.
@@ -102,21 +128,115 @@ pub struct RequestLimits {
 pub struct RequestsLayer {
     limits: RequestLimits,
     in_flight: Arc<InFlight>,
-    running: Arc<AtomicUsize>,
-    body_bytes: Arc<Semaphore>,
+    running: FairPool,
+    body_bytes: FairPool,
+    /// Recent duration of a successful reward RPC (an exponential average), in microseconds:
+    /// the retry delay of a refusal for a full pool.
+    recent_micros: Arc<std::sync::atomic::AtomicU64>,
 }
 
 impl RequestsLayer {
     /// A layer enforcing `limits`, counting requests in `in_flight`.
     pub fn new(limits: RequestLimits, in_flight: Arc<InFlight>) -> Self {
-        let bytes = (limits.max_request_bytes as usize).clamp(1, Semaphore::MAX_PERMITS);
         Self {
+            running: FairPool::new(limits.max_concurrent as u64, limits.fair_reserve),
+            body_bytes: FairPool::new(limits.max_request_bytes, limits.fair_reserve),
             limits,
             in_flight,
-            running: Arc::new(AtomicUsize::new(0)),
-            body_bytes: Arc::new(Semaphore::new(bytes)),
+            recent_micros: Arc::new(std::sync::atomic::AtomicU64::new(0)),
         }
     }
+
+    /// The retry delay for a pool that is full now: about one recent request, 10 ms to 5 s.
+    fn retry_after(&self) -> Duration {
+        let us = self.recent_micros.load(Ordering::Relaxed);
+        Duration::from_micros(us).clamp(Duration::from_millis(10), Duration::from_secs(5))
+    }
+
+    /// The tenant of a request, or why it names none that can be used.
+    fn tenant(&self, request: &Request<Body>, keyed: Option<String>) -> Result<Tenant, Status> {
+        let book = &self.limits.tenants;
+        if let Some(name) = keyed {
+            return Ok(book.resolve(&name));
+        }
+        let info = request
+            .extensions()
+            .get::<crate::transport::connection::ConnectionInfo>();
+        if self.limits.tenant_from_client_cert
+            && let Some(cn) = info.and_then(|i| i.client_cn.as_deref())
+        {
+            // A common name may hold spaces and more: only its safe characters name the tenant.
+            let name: String = cn
+                .chars()
+                .map(|c| {
+                    if c.is_ascii_alphanumeric() || "._:@-".contains(c) {
+                        c
+                    } else {
+                        '_'
+                    }
+                })
+                .take(crate::tenancy::tenant::MAX_TENANT_NAME)
+                .collect();
+            if !name.is_empty() {
+                return Ok(book.resolve(&name));
+            }
+        }
+        if let Some(value) = request.headers().get(TENANT_HEADER) {
+            let name = value.to_str().map_err(|_| {
+                status_for(
+                    Code::InvalidArgument,
+                    "INVALID_TENANT",
+                    format!("the {TENANT_HEADER} header is not printable ASCII"),
+                    &[("field", TENANT_HEADER.into())],
+                )
+            })?;
+            check_name(name).map_err(|e| {
+                status_for(
+                    Code::InvalidArgument,
+                    "INVALID_TENANT",
+                    format!("the {TENANT_HEADER} header is unusable: {e}"),
+                    &[("field", TENANT_HEADER.into())],
+                )
+            })?;
+            return Ok(book.resolve(name));
+        }
+        let ip = info
+            .and_then(|i| i.peer)
+            .map_or_else(|| "unknown".to_string(), |p| p.ip().to_string());
+        Ok(book.resolve(&ip))
+    }
+}
+
+/// The status of a refusal by a [`FairPool`].
+fn pool_refusal(
+    pool: Pool,
+    capacity: u64,
+    tenant: &Tenant,
+    refusal: PoolRefusal,
+    retry_after: Duration,
+) -> Status {
+    let error = match refusal {
+        PoolRefusal::Full { .. } => ServiceError::Busy {
+            pool,
+            capacity,
+            retry_after,
+        },
+        PoolRefusal::OverShare { held, share } => ServiceError::OverShare {
+            pool,
+            tenant: tenant.name().to_string(),
+            held,
+            share,
+            capacity,
+            retry_after,
+        },
+        PoolRefusal::Quota { limit } => ServiceError::QuotaExceeded {
+            tenant: tenant.name().to_string(),
+            quota: "max-concurrent",
+            limit,
+            retry_after,
+        },
+    };
+    error.into()
 }
 
 impl<S> tower::Layer<S> for RequestsLayer {
@@ -181,7 +301,10 @@ struct Outcome {
     rpc: Option<&'static str>,
     started: Instant,
     _in_flight: InFlightGuard,
-    _running: Option<RunningGuard>,
+    _running: Option<PoolPermit>,
+    /// The tenant's metric label, once known.
+    tenant: Option<Arc<str>>,
+    recent_micros: Arc<std::sync::atomic::AtomicU64>,
     /// The request body's bytes, counted until the request ends.
     _body: Arc<BodyState>,
     /// Marks the connection busy (not idle) until the request ends.
@@ -189,28 +312,90 @@ struct Outcome {
 }
 
 impl Outcome {
-    fn record(self, code: Code) {
+    /// Records the request's end with `code` and, for a refusal, its reason.
+    fn record(self, code: Code, reason: Option<&str>) {
         if let Some(rpc) = self.rpc {
             let status = code_label(code);
+            let elapsed = self.started.elapsed();
             metrics::counter!("reward_requests_total", "rpc" => rpc, "status" => status)
                 .increment(1);
             metrics::histogram!("reward_request_duration_seconds", "rpc" => rpc, "status" => status)
-                .record(self.started.elapsed().as_secs_f64());
+                .record(elapsed.as_secs_f64());
+            if let Some(label) = &self.tenant {
+                let refused = reason.filter(|_| {
+                    code == Code::ResourceExhausted || reason == Some("DEADLINE_TOO_SHORT")
+                });
+                crate::metrics::tenant_request(label, rpc, status, refused);
+            }
+            if code == Code::Ok {
+                let us = elapsed.as_micros() as u64;
+                let old = self.recent_micros.load(Ordering::Relaxed);
+                let new = if old == 0 { us } else { (old * 15 + us) / 16 };
+                self.recent_micros.store(new, Ordering::Relaxed);
+            }
         }
     }
 }
 
-struct RunningGuard(Arc<AtomicUsize>);
+/// The `ErrorInfo` reason a status carries, if any.
+fn reason_of(status: &Status) -> Option<String> {
+    status
+        .get_error_details()
+        .error_info()
+        .map(|info| info.reason.clone())
+}
 
-impl Drop for RunningGuard {
-    fn drop(&mut self) {
-        self.0.fetch_sub(1, Ordering::SeqCst);
+/// The reason given to a status that left without details: its code, upper case.
+fn code_reason(code: Code) -> &'static str {
+    match code {
+        Code::InvalidArgument => "INVALID_REQUEST",
+        Code::OutOfRange => "MESSAGE_TOO_LARGE",
+        Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
+        Code::NotFound => "NOT_FOUND",
+        Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
+        Code::Unimplemented => "UNIMPLEMENTED",
+        Code::Unavailable => "UNAVAILABLE",
+        Code::Unauthenticated => "UNAUTHENTICATED",
+        Code::Cancelled => "CANCELLED",
+        Code::Internal => "INTERNAL",
+        _ => "UNKNOWN",
     }
 }
 
-/// Rewrites tonic's own size refusals to INVALID_ARGUMENT; returns the final code, if the
-/// response carries its status in the headers (a trailers-only response).
-fn fix_status(response: &mut Response<Body>) -> Option<Code> {
+/// Writes `status` (its code, message and details) into `headers`.
+fn write_status(status: &Status, headers: &mut HeaderMap) {
+    let mut fresh = HeaderMap::new();
+    if status.add_header(&mut fresh).is_ok() {
+        for (name, value) in fresh {
+            if let Some(name) = name {
+                headers.insert(name, value);
+            }
+        }
+    }
+}
+
+/// Gives a non-OK status in `headers` an `ErrorInfo` if it has none; returns the code and reason.
+fn ensure_details(headers: &mut HeaderMap) -> Option<(Code, Option<String>)> {
+    let status = Status::from_header_map(headers)?;
+    if status.code() == Code::Ok {
+        return Some((Code::Ok, None));
+    }
+    if let Some(reason) = reason_of(&status) {
+        return Some((status.code(), Some(reason)));
+    }
+    let reason = code_reason(status.code());
+    let fixed = status_for(status.code(), reason, status.message().to_string(), &[]);
+    write_status(&fixed, headers);
+    Some((status.code(), Some(reason.to_string())))
+}
+
+/// Rewrites tonic's own size refusals to INVALID_ARGUMENT (`MESSAGE_TOO_LARGE`) and gives
+/// every error details; returns the final code and reason, if the response carries its status
+/// in the headers (a trailers-only response).
+fn fix_status(
+    response: &mut Response<Body>,
+    max_message_bytes: usize,
+) -> Option<(Code, Option<String>)> {
     let status = Status::from_header_map(response.headers())?;
     let oversize = match status.code() {
         Code::OutOfRange => true,
@@ -220,18 +405,19 @@ fn fix_status(response: &mut Response<Body>) -> Option<Code> {
         _ => false,
     };
     if !oversize {
-        return Some(status.code());
+        return ensure_details(response.headers_mut());
     }
-    let fixed = Status::invalid_argument(status.message().to_string());
-    let mut headers = HeaderMap::new();
-    if fixed.add_header(&mut headers).is_ok() {
-        for (name, value) in headers {
-            if let Some(name) = name {
-                response.headers_mut().insert(name, value);
-            }
-        }
-    }
-    Some(Code::InvalidArgument)
+    let fixed = status_for(
+        Code::InvalidArgument,
+        "MESSAGE_TOO_LARGE",
+        status.message().to_string(),
+        &[
+            ("flag", "--max-message-bytes".into()),
+            ("limit", max_message_bytes.to_string()),
+        ],
+    );
+    write_status(&fixed, response.headers_mut());
+    Some((Code::InvalidArgument, Some("MESSAGE_TOO_LARGE".into())))
 }
 
 /// A response body that records the request's outcome when its trailers pass (or when it is
@@ -242,9 +428,9 @@ struct Tracked {
 }
 
 impl Tracked {
-    fn finish(&mut self, code: Code) {
+    fn finish(&mut self, code: Code, reason: Option<&str>) {
         if let Some(o) = self.outcome.take() {
-            o.record(code);
+            o.record(code, reason);
         }
     }
 }
@@ -257,16 +443,16 @@ impl http_body::Body for Tracked {
         mut self: Pin<&mut Self>,
         cx: &mut Context<'_>,
     ) -> Poll<Option<Result<Frame<Self::Data>, Self::Error>>> {
-        let polled = Pin::new(&mut self.inner).poll_frame(cx);
-        match &polled {
+        let mut polled = Pin::new(&mut self.inner).poll_frame(cx);
+        match &mut polled {
             Poll::Ready(Some(Ok(frame))) => {
-                if let Some(trailers) = frame.trailers_ref() {
-                    let code = Status::from_header_map(trailers).map_or(Code::Ok, |s| s.code());
-                    self.finish(code);
+                if let Some(trailers) = frame.trailers_mut() {
+                    let (code, reason) = ensure_details(trailers).unwrap_or((Code::Ok, None));
+                    self.finish(code, reason.as_deref());
                 }
             }
-            Poll::Ready(Some(Err(_))) => self.finish(Code::Internal),
-            Poll::Ready(None) => self.finish(Code::Ok),
+            Poll::Ready(Some(Err(_))) => self.finish(Code::Internal, None),
+            Poll::Ready(None) => self.finish(Code::Ok, None),
             Poll::Pending => {}
         }
         polled
@@ -283,7 +469,7 @@ impl http_body::Body for Tracked {
 
 impl Drop for Tracked {
     fn drop(&mut self) {
-        self.finish(Code::Cancelled);
+        self.finish(Code::Cancelled, None);
     }
 }
 
@@ -292,7 +478,7 @@ impl Drop for Tracked {
 struct BodyState {
     /// The caller reset the stream mid-message.
     broken: std::sync::atomic::AtomicBool,
-    held: std::sync::Mutex<Option<OwnedSemaphorePermit>>,
+    held: std::sync::Mutex<Option<PoolPermit>>,
 }
 
 /// A request body that takes its bytes from the server-wide budget, and notes when it fails
@@ -306,8 +492,10 @@ struct BodyState {
 struct Watched {
     inner: Body,
     state: Arc<BodyState>,
-    /// The budget, for reward RPCs; `None` counts nothing.
-    budget: Option<(Arc<Semaphore>, u64)>,
+    /// The budget and the tenant charged, for reward RPCs; `None` counts nothing.
+    budget: Option<(FairPool, Tenant)>,
+    /// When a refusal should be retried.
+    retry_after: Duration,
     /// Bytes taken for the message being received that have not arrived yet.
     reserved: u64,
     /// Whether the first frame has been looked at for a message header.
@@ -344,11 +532,12 @@ impl http_body::Body for Watched {
         match &polled {
             Poll::Ready(Some(Err(_))) => self.state.broken.store(true, Ordering::SeqCst),
             Poll::Ready(Some(Ok(frame))) => {
-                if let (Some(data), Some((budget, limit))) = (frame.data_ref(), self.budget.clone())
+                if let (Some(data), Some((budget, tenant))) =
+                    (frame.data_ref(), self.budget.clone())
                 {
+                    let limit = budget.capacity();
                     let take = self.bytes_to_take(data, limit);
-                    let n = u32::try_from(take).unwrap_or(u32::MAX);
-                    match budget.try_acquire_many_owned(n) {
+                    match budget.try_acquire(tenant.key(), tenant.weight(), None, take) {
                         Ok(permit) => {
                             let mut held =
                                 self.state.held.lock().unwrap_or_else(|p| p.into_inner());
@@ -357,10 +546,14 @@ impl http_body::Body for Watched {
                                 None => *held = Some(permit),
                             }
                         }
-                        Err(_) => {
-                            return Poll::Ready(Some(Err(Status::resource_exhausted(format!(
-                                "the server holds its limit of {limit} bytes of request messages (--max-inflight-request-bytes); retry later"
-                            )))));
+                        Err(refusal) => {
+                            return Poll::Ready(Some(Err(pool_refusal(
+                                Pool::RequestBytes,
+                                limit,
+                                &tenant,
+                                refusal,
+                                self.retry_after,
+                            ))));
                         }
                     }
                 }
@@ -385,7 +578,7 @@ struct Pending(Option<Outcome>);
 impl Drop for Pending {
     fn drop(&mut self) {
         if let Some(o) = self.0.take() {
-            o.record(Code::Cancelled);
+            o.record(Code::Cancelled, None);
         }
     }
 }
@@ -406,12 +599,13 @@ where
         self.inner.poll_ready(cx)
     }
 
-    fn call(&mut self, request: Request<Body>) -> Self::Future {
+    fn call(&mut self, mut request: Request<Body>) -> Self::Future {
         let started = Instant::now();
         let path = request.uri().path();
         let rpc = path
             .strip_prefix("/reward.v1.RewardService/")
             .and_then(|name| RPCS.iter().copied().find(|r| *r == name));
+        let health = path.starts_with("/grpc.health.v1.Health/");
         // The server's own deadline applies to the reward RPCs only: health's Watch and
         // reflection are streams that may stay open.
         let server_deadline = rpc.and(self.layer.limits.request_timeout);
@@ -430,47 +624,83 @@ where
             started,
             _in_flight: in_flight,
             _running: None,
+            tenant: None,
+            recent_micros: self.layer.recent_micros.clone(),
             _body: body.clone(),
             _connection: connection,
         };
+        let refuse = |outcome: Outcome, status: Status| -> Self::Future {
+            outcome.record(status.code(), reason_of(&status).as_deref());
+            Box::pin(async move { Ok(status.into_http()) })
+        };
         // Health stays open for probes; everything else (the reward RPCs, which disclose model
         // paths, and reflection) needs a key when keys are configured.
+        let mut keyed = None;
         if let Some(keys) = &self.layer.limits.api_keys
-            && !path.starts_with("/grpc.health.v1.Health/")
-            && let Err(refused) = keys.check(request.headers())
+            && !health
         {
-            metrics::counter!("reward_auth_refused_total", "reason" => refused.label())
-                .increment(1);
-            outcome.record(Code::Unauthenticated);
-            let status = Status::unauthenticated(refused.to_string());
-            return Box::pin(async move { Ok(status.into_http()) });
-        }
-        if rpc.is_some() {
-            let running = self.layer.running.fetch_add(1, Ordering::SeqCst) + 1;
-            outcome._running = Some(RunningGuard(self.layer.running.clone()));
-            let limit = self.layer.limits.max_concurrent;
-            if running > limit {
-                outcome.record(Code::ResourceExhausted);
-                let status = Status::resource_exhausted(format!(
-                    "the server is running its limit of {limit} requests (--max-concurrent-requests); retry later"
-                ));
-                return Box::pin(async move { Ok(status.into_http()) });
+            match keys.check(request.headers()) {
+                Ok(tenant) => keyed = Some(tenant),
+                Err(refused) => {
+                    metrics::counter!("reward_auth_refused_total", "reason" => refused.label())
+                        .increment(1);
+                    let reason = match refused {
+                        crate::transport::auth::AuthError::Missing => "MISSING_API_KEY",
+                        crate::transport::auth::AuthError::Invalid => "INVALID_API_KEY",
+                    };
+                    let status =
+                        status_for(Code::Unauthenticated, reason, refused.to_string(), &[]);
+                    return refuse(outcome, status);
+                }
             }
+        }
+        let mut budget = None;
+        if rpc.is_some() {
+            let tenant = match self.layer.tenant(&request, keyed) {
+                Ok(t) => t,
+                Err(status) => return refuse(outcome, status),
+            };
+            outcome.tenant = Some(tenant.label_arc().clone());
+            let limit = self.layer.limits.max_concurrent as u64;
+            let quota = tenant.max_concurrent().map(|n| n as u64);
+            match self
+                .layer
+                .running
+                .try_acquire(tenant.key(), tenant.weight(), quota, 1)
+            {
+                Ok(permit) => outcome._running = Some(permit),
+                Err(refusal) => {
+                    let status = pool_refusal(
+                        Pool::Requests,
+                        limit,
+                        &tenant,
+                        refusal,
+                        self.layer.retry_after(),
+                    );
+                    return refuse(outcome, status);
+                }
+            }
+            crate::metrics::tenant_share(
+                tenant.label(),
+                self.layer.running.share_of(tenant.name(), tenant.weight()),
+            );
+            request.extensions_mut().insert(Caller {
+                tenant: tenant.clone(),
+                deadline: deadline.map(|d| started + d),
+            });
+            budget = Some((self.layer.body_bytes.clone(), tenant));
         }
         // Take the service that was driven ready, leave a fresh clone (tower's usual dance).
         let clone = self.inner.clone();
         let mut inner = std::mem::replace(&mut self.inner, clone);
-        let budget = rpc.map(|_| {
-            (
-                self.layer.body_bytes.clone(),
-                self.layer.limits.max_request_bytes,
-            )
-        });
+        let retry_after = self.layer.retry_after();
+        let max_message_bytes = self.layer.limits.max_message_bytes;
         let request = request.map(|inner| {
             Body::new(Watched {
                 inner,
                 state: body.clone(),
                 budget,
+                retry_after,
                 reserved: 0,
                 header_seen: false,
             })
@@ -483,22 +713,33 @@ where
                 Some(d) => {
                     match tokio::time::timeout(d.saturating_sub(DEADLINE_MARGIN), call).await {
                         Ok(r) => r?,
-                        Err(_) => Status::deadline_exceeded(format!(
-                            "the deadline of {} ms (the caller's, or --request-timeout) passed before the reply",
-                            d.as_millis()
-                        ))
-                        .into_http(),
+                        Err(_) => {
+                            if rpc.is_some() {
+                                metrics::counter!("reward_deadline_estimate_misses_total")
+                                    .increment(1);
+                            }
+                            status_for(
+                                Code::DeadlineExceeded,
+                                "DEADLINE_EXCEEDED",
+                                format!(
+                                    "the deadline of {} ms (the caller's, or --request-timeout) passed before the reply",
+                                    d.as_millis()
+                                ),
+                                &[],
+                            )
+                            .into_http()
+                        }
                     }
                 }
             };
             let outcome = pending.0.take().expect("recorded once");
-            if let Some(mut code) = fix_status(&mut response) {
+            if let Some((mut code, reason)) = fix_status(&mut response, max_message_bytes) {
                 if code != Code::Ok && body.broken.load(Ordering::SeqCst) {
                     // The caller reset the stream mid-message: nobody reads this answer.
                     code = Code::Cancelled;
                 }
                 let (parts, body) = response.into_parts();
-                outcome.record(code);
+                outcome.record(code, reason.as_deref());
                 return Ok(Response::from_parts(parts, body));
             }
             Ok(response.map(|inner| {
@@ -520,6 +761,7 @@ mod tests {
             inner: Body::empty(),
             state: Arc::default(),
             budget: None,
+            retry_after: Duration::ZERO,
             reserved: 0,
             header_seen: false,
         }
@@ -572,6 +814,27 @@ mod tests {
         assert_eq!(parse("x"), None);
         assert_eq!(parse("123456789S"), None);
         assert_eq!(grpc_timeout(&HeaderMap::new()), None);
+    }
+
+    #[test]
+    fn the_rpc_list_is_every_method_of_the_reward_service() {
+        use prost::Message;
+        let set = prost_types::FileDescriptorSet::decode(crate::proto::FILE_DESCRIPTOR_SET)
+            .expect("the descriptor set decodes");
+        let mut methods: Vec<String> = set
+            .file
+            .iter()
+            .flat_map(|f| &f.service)
+            .filter(|s| s.name() == "RewardService")
+            .flat_map(|s| s.method.iter().map(|m| m.name().to_string()))
+            .collect();
+        methods.sort();
+        let mut listed: Vec<String> = RPCS.iter().map(|s| s.to_string()).collect();
+        listed.sort();
+        assert_eq!(
+            methods, listed,
+            "a new RPC needs a place in RPCS: deadlines, limits and metrics"
+        );
     }
 
     #[test]

@@ -52,6 +52,17 @@ impl Ca {
         (cert.pem(), key.serialize_pem())
     }
 
+    /// A client certificate and key in PEM whose subject common name is `cn`.
+    pub fn issue_client_named(&self, cn: &str) -> (String, String) {
+        let mut params = CertificateParams::new(vec![cn.to_string()]).unwrap();
+        params.distinguished_name = rcgen::DistinguishedName::new();
+        params.distinguished_name.push(DnType::CommonName, cn);
+        params.extended_key_usages = vec![ExtendedKeyUsagePurpose::ClientAuth];
+        let key = KeyPair::generate().unwrap();
+        let cert = params.signed_by(&key, &self.cert, &self.key).unwrap();
+        (cert.pem(), key.serialize_pem())
+    }
+
     pub fn pem(&self) -> String {
         self.cert.pem()
     }

@@ -9,7 +9,8 @@ Not run in CI (it needs torch). To run it, from the repository root:
 
     make serve MODEL=models/clip-vit-b32          # in another shell; real CLIP, see the README
     python3 -m venv .venv-sb3
-    .venv-sb3/bin/pip install "./clients/python[gym]" "stable-baselines3==2.9.2" "gymnasium[classic-control]==1.4.0"
+    .venv-sb3/bin/pip install "./clients/python[gym]" "stable-baselines3==2.9.2" \
+        "gymnasium[classic-control]==1.4.0"
     .venv-sb3/bin/python clients/python/examples/sb3_clip_reward.py --timesteps 20000
 
 `models/tiny-clip` works too, but its random weights make the CLIP reward noise. CLIP rewards of
@@ -34,10 +35,11 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from stable_baselines3 import PPO
+
 from reward_client import RewardClient
 from reward_client.sb3 import make_clip_vec_env
 from reward_client.testing import metric_sum, parse_metrics
-from stable_baselines3 import PPO
 
 
 class PixelObservation(gym.ObservationWrapper):
@@ -51,6 +53,7 @@ class PixelObservation(gym.ObservationWrapper):
     def observation(self, observation: Any) -> np.ndarray:
         """The current frame, resized."""
         frame = self.env.render()
+        assert isinstance(frame, np.ndarray), "the env must render rgb_array frames"
         rows = np.linspace(0, frame.shape[0] - 1, self.size).astype(int)
         cols = np.linspace(0, frame.shape[1] - 1, self.size).astype(int)
         return np.ascontiguousarray(frame[rows][:, cols])
@@ -68,6 +71,11 @@ def main() -> None:
         help="reward server: host:port, http:// or https:// URL, list, or dns:/// name",
     )
     parser.add_argument("--tls-ca", default=None, help="PEM CA of a TLS server (implies TLS)")
+    parser.add_argument(
+        "--tenant",
+        default=None,
+        help="this job's tenant on a shared server (default: REWARD_TENANT, else none)",
+    )
     parser.add_argument("--env-id", default="CartPole-v1")
     parser.add_argument("--prompt", default="a pole standing upright on a cart")
     parser.add_argument("--timesteps", type=int, default=20_000)
@@ -84,7 +92,9 @@ def main() -> None:
     args = parser.parse_args()
 
     # The API key, if the server wants one, comes from REWARD_API_KEY.
-    client = RewardClient(args.target, timeout=30, root_certificates=args.tls_ca)
+    client = RewardClient(
+        args.target, timeout=30, root_certificates=args.tls_ca, tenant=args.tenant
+    )
     client.wait_ready(30)
     info = client.info()
     print(f"reward server: {info.model_path} (dim {info.embedding_dim}, {info.server_version})")
@@ -122,8 +132,10 @@ def main() -> None:
     batches, images = vision_batches()
     if batches > batches_before:
         mean = (images - images_before) / (batches - batches_before)
-        print(f"server vision batches during training: {batches - batches_before:.0f}, "
-              f"mean size {mean:.2f} images ({args.n_envs} envs)")
+        print(
+            f"server vision batches during training: {batches - batches_before:.0f}, "
+            f"mean size {mean:.2f} images ({args.n_envs} envs)"
+        )
 
     obs = envs.reset()
     similarities = []

@@ -10,9 +10,18 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import pytest
+
 from helpers import PromptServer, start_head_server, start_prompt_server, start_server
 from reward_client import RewardClient
 from reward_client.testing import LocalServer
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line(
+        "markers",
+        "server_details: needs a server that sends google.rpc details (ErrorInfo, RetryInfo, "
+        "BadRequest) on its refusals and counts tenants; fails against an older server",
+    )
 
 
 @pytest.fixture(scope="session")

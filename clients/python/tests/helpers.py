@@ -14,10 +14,12 @@ import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import pytest
+
 from reward_client.testing import LocalServer, repo_root
 
 REPO = repo_root(__file__)
@@ -73,7 +75,7 @@ def write_learned_prompt(
         "embedding": np.ascontiguousarray(embedding, dtype="<f4"),
         "context": np.ascontiguousarray(context, dtype="<f4"),
     }
-    header: dict = {
+    header: dict[str, Any] = {
         "__metadata__": {
             "format": LEARNED_PROMPT_FORMAT,
             "goal": goal,
@@ -130,12 +132,20 @@ def start_prompt_server(directory: Path, fingerprint: str) -> PromptServer:
     return PromptServer(start_server(*args), vectors, paths)
 
 
-def cartpole(width: int = 150, height: int = 100) -> gym.Env:
+def cartpole(width: int = 150, height: int = 100) -> gym.Env[Any, Any]:
     """CartPole-v1 rendering rgb_array frames of width x height (600 x 400 by default in
     gymnasium; smaller frames keep the debug server's resizing, and so the tests, fast)."""
     env = gym.make("CartPole-v1", render_mode="rgb_array")
-    env.unwrapped.screen_width, env.unwrapped.screen_height = width, height
+    unwrapped: Any = env.unwrapped
+    unwrapped.screen_width, unwrapped.screen_height = width, height
     return env
+
+
+def render(env: gym.Env[Any, Any]) -> np.ndarray:
+    """The env's rgb_array frame (gymnasium types render() as any of its render modes' results)."""
+    frame = env.render()
+    assert isinstance(frame, np.ndarray), f"render() gave {type(frame).__name__}, not a frame"
+    return frame
 
 
 def snake_frames(color: tuple[int, int, int], n: int = 8) -> np.ndarray:
@@ -171,7 +181,8 @@ def png(frame: np.ndarray) -> bytes:
 
 def normalize(v: np.ndarray) -> np.ndarray:
     """v / |v| along the last axis."""
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+    unit: np.ndarray = v / np.linalg.norm(v, axis=-1, keepdims=True)
+    return unit
 
 
 def vlm_rm_reward(
@@ -180,4 +191,5 @@ def vlm_rm_reward(
     """1 - 0.5 |(x - g) P|^2 with P = alpha d d^T / |d|^2 + (1 - alpha) I, d = g - b."""
     d = goal - baseline
     p = alpha * np.outer(d, d) / (d @ d) + (1 - alpha) * np.eye(len(d))
-    return 1 - 0.5 * np.sum(((x - goal) @ p) ** 2, axis=-1)
+    reward: np.ndarray = 1 - 0.5 * np.sum(((x - goal) @ p) ** 2, axis=-1)
+    return reward

@@ -4,17 +4,31 @@ from __future__ import annotations
 
 import asyncio
 import inspect
+from collections.abc import Callable, Coroutine
+from typing import Any, TypeVar
 
 import grpc
 import numpy as np
 import pytest
+
 from helpers import frames
-from reward_client import InvalidArgument, NotFound, Retry, RewardClient, Unavailable
+from reward_client import (
+    Embeddings,
+    InvalidArgument,
+    NotFound,
+    Retry,
+    RewardClient,
+    ServerInfo,
+    Similarities,
+    Unavailable,
+)
 from reward_client.aio import AsyncRewardClient
 from reward_client.testing import LocalServer, free_port
 
+T = TypeVar("T")
 
-def run(coroutine):
+
+def run(coroutine: Coroutine[Any, Any, T]) -> T:
     """Runs a coroutine on a fresh event loop."""
     return asyncio.run(coroutine)
 
@@ -22,7 +36,7 @@ def run(coroutine):
 def test_async_calls_match_the_blocking_client(server: LocalServer, client: RewardClient) -> None:
     batch = frames(3, seed=11)
 
-    async def calls():
+    async def calls() -> tuple[ServerInfo, Embeddings, Similarities]:
         async with AsyncRewardClient(server.address) as c:
             return (
                 await c.info(),
@@ -43,7 +57,7 @@ def test_concurrent_async_calls_each_get_their_own_rows(
 ) -> None:
     batch = frames(12, seed=12)
 
-    async def calls():
+    async def calls() -> list[Similarities]:
         async with AsyncRewardClient(server.address) as c:
             return await asyncio.gather(*(c.similarity(batch[i], "a cart") for i in range(12)))
 
@@ -58,7 +72,7 @@ def test_async_per_frame_texts_match_the_blocking_client(
     batch = frames(4, seed=13)
     texts = ["a pole", "a cart", "a cart", "a pole"]
 
-    async def calls():
+    async def calls() -> Similarities:
         async with AsyncRewardClient(server.address) as c:
             with pytest.raises(InvalidArgument, match="texts has 3 items but frames has 4"):
                 await c.similarity(batch, texts=texts[:3])
@@ -75,7 +89,7 @@ def test_async_per_frame_texts_match_the_blocking_client(
 
 
 def test_async_errors_are_typed(server: LocalServer) -> None:
-    async def calls():
+    async def calls() -> InvalidArgument:
         async with AsyncRewardClient(server.address) as c:
             with pytest.raises(InvalidArgument) as bad:
                 await c.similarity(frames(1), "")
@@ -88,7 +102,7 @@ def test_async_errors_are_typed(server: LocalServer) -> None:
 
 
 def test_async_unavailable_after_retries() -> None:
-    async def call():
+    async def call() -> None:
         retry = Retry(attempts=3, initial_backoff=0.1, jitter=0.0)
         async with AsyncRewardClient(f"127.0.0.1:{free_port()}", timeout=5, retry=retry) as c:
             await c.info()
@@ -107,7 +121,9 @@ def test_the_asyncio_client_has_the_blocking_clients_methods_and_arguments() -> 
         if not callable(blocking):
             continue
         assert twin.__doc__, f"AsyncRewardClient.{name} has a docstring"
-        params = lambda f: list(inspect.signature(f).parameters.values())  # noqa: E731
+        params: Callable[[Any], list[inspect.Parameter]] = lambda f: list(  # noqa: E731
+            inspect.signature(f).parameters.values()
+        )
         assert params(twin) == params(blocking), name
         # Calls that wait are coroutines; the rest (supports) are plain methods in both.
         assert inspect.iscoroutinefunction(twin) == (name != "supports"), name

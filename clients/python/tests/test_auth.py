@@ -6,6 +6,7 @@ import asyncio
 from pathlib import Path
 
 import pytest
+
 from helpers import frames, start_server
 from reward_client import RewardClient, Unauthenticated
 from reward_client.aio import AsyncRewardClient

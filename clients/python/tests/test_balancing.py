@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import pytest
+
 from helpers import frames, start_server
-from reward_client import RewardClient
-from reward_client.channel import channel_target
+from reward_client import RewardClient, Target
+from reward_client._channel import channel_target
 from reward_client.testing import LocalServer
 
 
@@ -57,7 +58,7 @@ def test_dns_name_target_reaches_the_server(fresh_server: LocalServer) -> None:
         ("dnsbox:50051", "dnsbox:50051"),
     ],
 )
-def test_channel_target(target, expected: str) -> None:
+def test_channel_target(target: Target, expected: str) -> None:
     assert channel_target(target) == expected
 
 

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
+from typing import Any
 
 import grpc
 import numpy as np
 import pytest
+
 from helpers import frames, normalize, png, start_server, vlm_rm_reward
 from reward_client import (
     NO_RETRY,
@@ -20,6 +23,7 @@ from reward_client import (
     RewardError,
     ServerInfo,
     Similarities,
+    Templates,
     TowerInfo,
 )
 from reward_client._proto import reward_pb2 as pb
@@ -57,7 +61,7 @@ INFO_TYPES = [
 
 
 @pytest.mark.parametrize(("typed", "message"), INFO_TYPES, ids=lambda t: t.__name__)
-def test_info_dataclasses_have_every_field_of_the_proto(typed, message) -> None:
+def test_info_dataclasses_have_every_field_of_the_proto(typed: type, message: Any) -> None:
     names = [f.name for f in dataclasses.fields(typed)]
     proto = list(message.DESCRIPTOR.fields_by_name)
     missing = [name for name in proto if name not in names]
@@ -66,9 +70,9 @@ def test_info_dataclasses_have_every_field_of_the_proto(typed, message) -> None:
     assert set(names) - set(proto) <= {"random_weights"}
 
 
-def _filled(message_type, seed: int):
+def _filled(message_type: Any, seed: int) -> Any:
     """A message of `message_type` whose scalar fields all hold values other than the defaults."""
-    values = {}
+    values: dict[str, Any] = {}
     for i, f in enumerate(message_type.DESCRIPTOR.fields):
         if f.message_type is not None:
             continue
@@ -91,12 +95,12 @@ def test_server_info_reads_every_field_of_an_info_response() -> None:
     response.prompts.append(_filled(pb.PromptInfo, 5))
     info = ServerInfo.from_proto(response)
 
-    def same(typed, message) -> None:
+    def same(typed: Any, message: Any) -> None:
         for f in message.DESCRIPTOR.fields:
             value = getattr(typed, f.name)
             if f.is_repeated:
                 assert isinstance(value, tuple) and len(value) == len(getattr(message, f.name))
-                for item, item_message in zip(value, getattr(message, f.name)):
+                for item, item_message in zip(value, getattr(message, f.name), strict=True):
                     same(item, item_message)
             elif f.message_type is not None:
                 same(value, getattr(message, f.name))
@@ -196,7 +200,9 @@ GOALS = ("a red snake", "a cart on a track", "a pole standing upright")
     [None, "photo", "imagenet80", ["a {} on a track", "the {} moves"]],
     ids=["verbatim", "photo", "imagenet80", "custom"],
 )
-def test_per_frame_texts_equal_one_call_per_goal(client: RewardClient, templates) -> None:
+def test_per_frame_texts_equal_one_call_per_goal(
+    client: RewardClient, templates: Templates
+) -> None:
     batch = frames(6, seed=8)
     texts = [GOALS[g] for g in (0, 1, 2, 0, 2, 1)]  # each goal twice, out of order
     got = client.similarity(batch, texts=texts, templates=templates, low=0.1, high=0.3)
@@ -244,9 +250,18 @@ def test_per_frame_texts_with_a_baseline_give_each_goals_vlm_rm_reward(
         ({"text": ["a pole", "a cart", "a pole"]}, "texts has 3 items but frames has 2 images"),
         ({"text": ["a pole"], "texts": ["a cart"]}, "text and texts are both given"),
     ],
-    ids=["both", "neither", "too-few", "too-many", "str", "not-a-str", "text-list", "list-and-texts"],
+    ids=[
+        "both",
+        "neither",
+        "too-few",
+        "too-many",
+        "str",
+        "not-a-str",
+        "text-list",
+        "list-and-texts",
+    ],
 )
-def test_goal_arguments_are_checked_before_sending(goals: dict, message: str) -> None:
+def test_goal_arguments_are_checked_before_sending(goals: dict[str, Any], message: str) -> None:
     # Nothing listens on the port: an error other than InvalidArgument would mean it was sent.
     with RewardClient(f"127.0.0.1:{free_port()}", timeout=5, retry=NO_RETRY) as c:
         with pytest.raises(InvalidArgument, match=message) as caught:
@@ -263,9 +278,17 @@ def test_goal_arguments_are_checked_before_sending(goals: dict, message: str) ->
         (lambda c: c.similarity(frames(1), "x", templates=["no placeholder"]), "{}"),
         (lambda c: c.embed([b"not an image"]), "images[0]"),
     ],
-    ids=["empty-text", "empty-goal-in-texts", "empty-embed", "template-without-placeholder", "undecodable-bytes"],
+    ids=[
+        "empty-text",
+        "empty-goal-in-texts",
+        "empty-embed",
+        "template-without-placeholder",
+        "undecodable-bytes",
+    ],
 )
-def test_server_rejections_raise_invalid_argument(client: RewardClient, call, message: str) -> None:
+def test_server_rejections_raise_invalid_argument(
+    client: RewardClient, call: Callable[[RewardClient], object], message: str
+) -> None:
     with pytest.raises(InvalidArgument) as caught:
         call(client)
     error = caught.value

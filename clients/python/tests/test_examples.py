@@ -15,7 +15,7 @@ from helpers import REPO
 EXAMPLE = REPO / "clients" / "python" / "examples" / "sb3_clip_reward.py"
 
 
-def test_sb3_example_compiles_and_uses_real_client_names(tmp_path) -> None:
+def test_sb3_example_compiles_and_uses_real_client_names(tmp_path: Path) -> None:
     py_compile.compile(str(EXAMPLE), cfile=str(tmp_path / "example.pyc"), doraise=True)
     tree = ast.parse(EXAMPLE.read_text())
     assert ast.get_docstring(tree), "the example explains how to run it"
@@ -27,12 +27,18 @@ def test_sb3_example_compiles_and_uses_real_client_names(tmp_path) -> None:
     }
     imported = set()
     for node in ast.walk(tree):
-        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("reward_client"):
+        if (
+            isinstance(node, ast.ImportFrom)
+            and node.module
+            and node.module.startswith("reward_client")
+        ):
             assert node.module in modules, f"the example imports {node.module}"
             for alias in node.names:
                 assert alias.name in modules[node.module], f"{node.module}.{alias.name}"
                 imported.add(f"{node.module}.{alias.name}")
-    assert "reward_client.sb3.make_clip_vec_env" in imported, "the example batches with sb3's wrapper"
+    assert "reward_client.sb3.make_clip_vec_env" in imported, (
+        "the example batches with sb3's wrapper"
+    )
 
 
 def sb3_exports() -> set[str]:

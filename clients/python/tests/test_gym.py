@@ -9,7 +9,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
-from helpers import cartpole
+
+from helpers import cartpole, render
 from reward_client import RewardClient
 from reward_client.gym import ClipReward
 from reward_client.testing import LocalServer
@@ -44,7 +45,7 @@ def test_clip_reward_over_a_few_hundred_steps(fresh_server: LocalServer) -> None
                 if checked < 12 or (ends and checked < 20):
                     # The wrapper scored the frame of this very step (the final one, at an end).
                     checked += 1
-                    direct = client.similarity(env.render(), PROMPT)
+                    direct = client.similarity(render(env), PROMPT)
                     assert info["clip_similarity"] == pytest.approx(
                         float(direct.similarities[0]), abs=1e-5
                     )
@@ -90,7 +91,7 @@ def test_the_step_that_ends_an_episode_is_scored_unless_asked_not_to(
                 break
     on_schedule = [length % n_eval == 0 for length, _, _ in endings]
     assert not all(on_schedule), "random CartPole episodes end between scored steps"
-    for (length, evaluated, reward), due in zip(endings, on_schedule):
+    for (length, evaluated, reward), due in zip(endings, on_schedule, strict=True):
         assert evaluated == (score_episode_end or due), (length, evaluated)
         # clip_weight 1 and env_weight 0: the reward is the final frame's CLIP reward, or 0.
         assert (reward != 0.0) == evaluated
@@ -105,6 +106,7 @@ def test_check_env_passes_and_the_spec_rebuilds_the_wrapper(client: RewardClient
     # What plain CartPole gets too (a wrapped env, an unbounded Box): nothing about the wrapper.
     expected = ("different from the unwrapped version", "Box observation space")
     assert [m for m in messages if not any(e in m for e in expected)] == []
+    assert env.spec is not None
     rebuilt = env.spec.make()
     assert isinstance(rebuilt, ClipReward)
     assert rebuilt.client is client, "the spec shares the client, it does not copy it"
@@ -120,9 +122,7 @@ def test_templates_and_baseline_reach_the_server(client: RewardClient) -> None:
     )
     env.reset(seed=1)
     _, reward, _, _, info = env.step(0)
-    direct = client.similarity(
-        env.render(), PROMPT, templates="photo", baseline="a cart", alpha=0.5
-    )
+    direct = client.similarity(render(env), PROMPT, templates="photo", baseline="a cart", alpha=0.5)
     assert reward == pytest.approx(float(direct.rewards[0]), abs=1e-4)
     assert info["clip_similarity"] == pytest.approx(float(direct.similarities[0]), abs=1e-5)
 
@@ -132,8 +132,8 @@ def test_wrapper_needs_rgb_array_frames(client: RewardClient) -> None:
         ClipReward(gym.make("CartPole-v1"), client, PROMPT)
     with pytest.raises(ValueError, match="n_eval must be at least 1, got 0"):
         ClipReward(cartpole(), client, PROMPT, n_eval=0)
-    with pytest.raises(ValueError, match="n_eval must be an integer, got 2.5"):
-        ClipReward(cartpole(), client, PROMPT, n_eval=2.5)
+    with pytest.raises(ValueError, match=r"n_eval must be an integer, got 2\.5"):
+        ClipReward(cartpole(), client, PROMPT, n_eval=2.5)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="prompt must be a non-empty string"):
         ClipReward(cartpole(), client, " ")
 
@@ -141,5 +141,5 @@ def test_wrapper_needs_rgb_array_frames(client: RewardClient) -> None:
 def test_frames_are_uint8_rgb(client: RewardClient) -> None:
     env = cartpole()
     env.reset(seed=0)
-    frame = env.render()
+    frame = render(env)
     assert frame.dtype == np.uint8 and frame.shape == (100, 150, 3)

@@ -1,13 +1,17 @@
-"""ClipRewardVec sends the due frames of every sub-environment in one call: the server batches them."""
+"""ClipRewardVec sends the due frames of every sub-environment in one call: the server batches
+them."""
 
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import pytest
-from helpers import cartpole
+
+from helpers import cartpole, render
 from reward_client import RewardClient
 from reward_client.gym import ClipReward, ClipRewardVec
 from reward_client.testing import LocalServer, metric_sum
@@ -54,7 +58,8 @@ def test_vector_wrapper_batches_all_due_frames(fresh_server: LocalServer) -> Non
     batches = metric_sum(samples, "reward_batch_size_count", tower="vision")
     images = metric_sum(samples, "reward_batch_size_sum", tower="vision")
     assert images == frames_sent
-    # Each call's frames go through the vision tower as one ONNX run, so runs average more than one image.
+    # Each call's frames go through the vision tower as one ONNX run, so runs average more than
+    # one image.
     assert batches <= calls, f"{images} images of {calls} calls ran in {batches} vision batches"
     assert frames_sent > calls and images / batches > 1
     singles = metric_sum(samples, "reward_batch_size_bucket", tower="vision", le="1")
@@ -69,7 +74,11 @@ def test_vector_infos_are_those_of_a_vector_of_single_env_wrappers(client: Rewar
 
     singles = gym.vector.SyncVectorEnv([single] * num_envs)
     batched = ClipRewardVec(
-        gym.vector.SyncVectorEnv([cartpole] * num_envs), client, PROMPT, n_eval=n_eval, env_weight=0.5
+        gym.vector.SyncVectorEnv([cartpole] * num_envs),
+        client,
+        PROMPT,
+        n_eval=n_eval,
+        env_weight=0.5,
     )
     singles.reset(seed=7)
     batched.reset(seed=7)
@@ -116,13 +125,13 @@ def test_per_env_prompts_make_one_call_per_step_and_match_clip_reward(
     num_envs, steps, n_eval = 3, 45, 3
     probe = cartpole()
     probe.reset(seed=0)
-    first = probe.render()
+    first = render(probe)
     probe.close()
     # The prompts score the same frame differently, so a wrapper that mixed them up would fail.
     alone = [float(client.similarity(first, p).similarities[0]) for p in PROMPTS]
     assert min(abs(a - b) for a, b in itertools.combinations(alone, 2)) > 1e-4, alone
 
-    def single(prompt: str):
+    def single(prompt: str) -> Callable[[], ClipReward]:
         return lambda: ClipReward(cartpole(), client, prompt, n_eval=n_eval, env_weight=0.5)
 
     singles = gym.vector.SyncVectorEnv([single(p) for p in PROMPTS])
@@ -143,7 +152,8 @@ def test_per_env_prompts_make_one_call_per_step_and_match_clip_reward(
             if t == steps // 2:
                 # Sub-environment 1 takes another task: the next scored steps use its new prompt.
                 batched.set_prompt(1, PROMPTS[2])
-                singles.envs[1].prompt = PROMPTS[2]
+                single_env: Any = singles.envs[1]
+                single_env.prompt = PROMPTS[2]
                 assert batched.prompts == (PROMPTS[0], PROMPTS[2], PROMPTS[2])
             _, want_rewards, want_term, want_trunc, want = singles.step(actions[t])
             _, got_rewards, got_term, got_trunc, got = batched.step(actions[t])
@@ -193,7 +203,7 @@ def test_per_env_prompts_are_checked(client: RewardClient) -> None:
     env.prompt = PROMPT  # one string again, for every sub-environment
     assert env.prompts == (PROMPT, PROMPT)
     with pytest.raises(ValueError, match="ClipReward scores one environment"):
-        ClipReward(cartpole(), client, [PROMPT, PROMPT])
+        ClipReward(cartpole(), client, [PROMPT, PROMPT])  # type: ignore[arg-type]
     single = ClipReward(cartpole(), client, PROMPT)
     with pytest.raises(ValueError, match="ClipReward scores one environment"):
         single.prompt = [PROMPT]

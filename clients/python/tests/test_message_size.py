@@ -9,6 +9,7 @@ from collections.abc import Iterator
 import grpc
 import numpy as np
 import pytest
+
 from helpers import frames, start_server
 from reward_client import (
     InvalidArgument,
@@ -17,8 +18,8 @@ from reward_client import (
     Retry,
     RewardClient,
 )
+from reward_client._messages import similarity_request
 from reward_client.aio import AsyncRewardClient
-from reward_client.messages import similarity_request
 from reward_client.testing import LocalServer
 
 SERVER_LIMIT = 20_000
@@ -98,16 +99,31 @@ def test_the_servers_refusal_is_message_too_large_and_not_retried(
     small_server: LocalServer,
 ) -> None:
     batch = frames(4, 64, 64)
-    size = similarity_request(batch, "x").ByteSize()
     before = refused(small_server)
     with RewardClient(small_server.address, retry=Retry(attempts=5)) as c:
         with pytest.raises(MessageTooLarge) as caught:
             c.similarity(batch, "x")
     error = caught.value
     assert_explains_the_fix(error)
-    assert (error.size, error.limit, error.side) == (size, SERVER_LIMIT, "server")
-    assert f"--max-message-bytes of {SERVER_LIMIT}" in error.message
+    assert (error.side, error.direction, error.rpc) == ("server", "request", "Similarity")
     assert refused(small_server) - before == 1, "refused once, never retried"
+
+
+@pytest.mark.server_details
+def test_the_servers_refusal_says_its_limit_in_the_details(small_server: LocalServer) -> None:
+    # The numbers come from the refusal's google.rpc details only (ErrorInfo.metadata "limit",
+    # and "size" where the server knows it), never from its message text.
+    batch = frames(4, 64, 64)
+    size = similarity_request(batch, "x").ByteSize()
+    with RewardClient(small_server.address) as c:
+        with pytest.raises(MessageTooLarge) as caught:
+            c.similarity(batch, "x")
+    error = caught.value
+    assert error.reason == "MESSAGE_TOO_LARGE" and error.domain == "reward-server"
+    assert error.metadata.get("flag") == "--max-message-bytes"
+    assert error.limit == SERVER_LIMIT, error.metadata
+    assert error.size in (size, None), error.metadata
+    assert f"--max-message-bytes of {SERVER_LIMIT}" in error.message
 
 
 def test_a_compressed_request_over_the_servers_limit_is_message_too_large(
@@ -120,7 +136,7 @@ def test_a_compressed_request_over_the_servers_limit_is_message_too_large(
             c.similarity(batch, "x")
         assert c.similarity(batch[:1], "x").similarities.shape == (1,)
     assert_explains_the_fix(caught.value)
-    assert (caught.value.limit, caught.value.side) == (SERVER_LIMIT, "server")
+    assert caught.value.side == "server"
 
 
 def test_a_response_over_the_clients_limit_is_message_too_large(server: LocalServer) -> None:
@@ -148,4 +164,4 @@ def test_async_client_raises_message_too_large_on_both_sides(small_server: Local
 
     client_side, server_side = asyncio.run(calls())
     assert (client_side.side, client_side.limit) == ("client", 10_000)
-    assert (server_side.side, server_side.limit) == ("server", SERVER_LIMIT)
+    assert server_side.side == "server"

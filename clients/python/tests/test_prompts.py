@@ -5,13 +5,30 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+from typing import Any
 
 import grpc
 import gymnasium as gym
 import numpy as np
 import pytest
-from helpers import LEARNED_PROMPTS, PromptServer, cartpole, frames, normalize, vlm_rm_reward
-from reward_client import NO_RETRY, InvalidArgument, NotFound, PromptInfo, RewardClient
+
+from helpers import (
+    LEARNED_PROMPTS,
+    PromptServer,
+    cartpole,
+    frames,
+    normalize,
+    render,
+    vlm_rm_reward,
+)
+from reward_client import (
+    NO_RETRY,
+    InvalidArgument,
+    NotFound,
+    PromptInfo,
+    RewardClient,
+    Similarities,
+)
 from reward_client.aio import AsyncRewardClient
 from reward_client.gym import ClipReward, ClipRewardVec
 from reward_client.testing import free_port
@@ -65,14 +82,18 @@ def test_templates_apply_only_to_the_baseline(
     batch = frames(3, seed=23)
     plain = prompt_client.similarity(batch, prompt=NAME)
     # A learned prompt and a goal vector are embeddings already: templates leave them alone.
-    for goal in ({"prompt": NAME}, {"goal_embedding": prompt_server.vectors[NAME]}):
-        templated = prompt_client.similarity(batch, templates="imagenet80", **goal)
+    goals: list[dict[str, Any]] = [
+        {"prompt": NAME},
+        {"goal_embedding": prompt_server.vectors[NAME]},
+    ]
+    for goal_kind in goals:
+        templated = prompt_client.similarity(batch, templates="imagenet80", **goal_kind)
         np.testing.assert_allclose(templated.similarities, plain.similarities, atol=TOL)
     # ...but the baseline text is embedded under the request's templates.
     e = prompt_client.embed(batch, ["pole", "a photo of a pole."])
     goal = stored(prompt_server)
     for templates, baseline in ((None, e.texts[0]), ("photo", e.texts[1])):
-        for kind in ({"prompt": NAME}, {"goal_embedding": prompt_server.vectors[NAME]}):
+        for kind in goals:
             got = prompt_client.similarity(
                 batch, templates=templates, baseline="pole", alpha=0.5, **kind
             )
@@ -139,7 +160,7 @@ def test_info_lists_the_learned_prompts(
         "float32-overflow", "str-vector", "strings", "bools",
     ],
 )  # fmt: skip
-def test_goal_arguments_are_checked_before_sending(goals: dict, message: str) -> None:
+def test_goal_arguments_are_checked_before_sending(goals: dict[str, Any], message: str) -> None:
     # Nothing listens on the port: an error other than InvalidArgument would mean it was sent.
     with RewardClient(f"127.0.0.1:{free_port()}", timeout=5, retry=NO_RETRY) as c:
         with pytest.raises(InvalidArgument, match=message) as caught:
@@ -188,7 +209,7 @@ def test_the_async_client_takes_the_same_goals(
 ) -> None:
     batch = frames(3, seed=26)
 
-    async def calls():
+    async def calls() -> tuple[Similarities, Similarities, np.ndarray]:
         async with AsyncRewardClient(prompt_server.server.address) as c:
             learned = await c.similarity(batch, prompt=NAME)
             given = await c.similarity(batch, goal_embedding=prompt_server.vectors[NAME])
@@ -209,7 +230,7 @@ def test_the_async_client_takes_the_same_goals(
 GOAL_KINDS = ["learned_prompt", "goal_embedding"]
 
 
-def wrapper_goal(kind: str, prompt_server: PromptServer) -> dict:
+def wrapper_goal(kind: str, prompt_server: PromptServer) -> dict[str, Any]:
     """The wrapper argument scoring against NAME's vector, as a learned prompt or a goal vector."""
     if kind == "learned_prompt":
         return {"learned_prompt": NAME}
@@ -233,7 +254,7 @@ def test_clip_reward_with_a_learned_prompt_or_goal_vector_gives_the_direct_calls
         if info["clip_evaluated"]:
             scored += 1
             # Both kinds score against the learned prompt's vector.
-            direct = prompt_client.similarity(env.render(), prompt=NAME, low=0.0, high=0.5)
+            direct = prompt_client.similarity(render(env), prompt=NAME, low=0.0, high=0.5)
             assert info["clip_similarity"] == pytest.approx(float(direct.similarities[0]), abs=TOL)
             assert info["clip_reward"] == pytest.approx(float(direct.rewards[0]), abs=1e-4)
             similarities.add(round(info["clip_similarity"], 6))
@@ -241,7 +262,8 @@ def test_clip_reward_with_a_learned_prompt_or_goal_vector_gives_the_direct_calls
         if terminated or truncated:
             env.reset()
     assert scored >= 10 and len(similarities) > 1, "several different frames were scored"
-    rebuilt = env.spec.make()
+    assert env.spec is not None
+    rebuilt: Any = env.spec.make()
     assert rebuilt.scoring == env.scoring and rebuilt.client is prompt_client
     rebuilt.close()
     env.close()
@@ -269,7 +291,7 @@ def test_clip_reward_vec_scores_every_env_against_one_goal_in_one_call(
             calls, scored = calls + 1, scored + int(due.sum())
             if not due.all() or checks < 4:
                 # Render the sub-environments' frames again and score them directly.
-                rendered = env.env.render()
+                rendered: Any = env.env.render()  # one frame per sub-environment
                 index = np.flatnonzero(due)
                 direct = prompt_client.similarity([rendered[i] for i in index], prompt=NAME)
                 checks += 1
@@ -302,12 +324,12 @@ def test_wrapper_goals_are_checked(
         ClipReward(cartpole(), prompt_client, goal_embedding=np.stack([vector, vector]))
     envs = gym.vector.SyncVectorEnv([cartpole] * 2)
     with pytest.raises(ValueError, match="learned_prompt must be one name, shared by every"):
-        ClipRewardVec(envs, prompt_client, learned_prompt=[NAME, OTHER])
+        ClipRewardVec(envs, prompt_client, learned_prompt=[NAME, OTHER])  # type: ignore[arg-type]
     # The server is asked at construction, not at the first scored step.
     unknown = f"no learned prompt named 'green_L'; loaded prompts: .*{NAME}"
     with pytest.raises(NotFound, match=unknown):
         ClipRewardVec(envs, prompt_client, learned_prompt="green_L")
-    with pytest.raises(NotFound, match="the server serves none .*--prompt NAME=PATH"):
+    with pytest.raises(NotFound, match=r"the server serves none .*--prompt NAME=PATH"):
         ClipReward(cartpole(), client, learned_prompt=NAME)
     size = "goal_embedding has 31 values but the server's model embeds in 32"
     with pytest.raises(InvalidArgument, match=size):

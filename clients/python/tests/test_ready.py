@@ -7,20 +7,23 @@ import asyncio
 import threading
 import time
 from concurrent import futures
+from typing import Any
 
 import grpc
 import pytest
+
 from helpers import start_server
 from reward_client import NO_RETRY, RewardClient, TlsError, Unavailable, Unimplemented
+from reward_client._core import HEALTH_CHECK, SERVING, ReadyWait, health_status
 from reward_client.aio import AsyncRewardClient
-from reward_client.core import HEALTH_CHECK, SERVING, ReadyWait, health_status
 from reward_client.testing import LocalServer, free_port
 
 
 def serving(address: str) -> bool:
     """Whether the server at `address` answers SERVING to a health check of its own channel."""
     with grpc.insecure_channel(address) as channel:
-        return health_status(channel.unary_unary(HEALTH_CHECK)(b"", timeout=5)) == SERVING
+        check: Any = channel.unary_unary(HEALTH_CHECK)
+        return health_status(check(b"", timeout=5)) == SERVING
 
 
 @pytest.mark.parametrize("flavour", ["sync", "async"])
@@ -74,7 +77,7 @@ def test_wait_ready_with_nothing_listening_times_out_saying_so() -> None:
         async with AsyncRewardClient(target) as c:
             await c.wait_ready(1.0)
 
-    with pytest.raises(Unavailable, match="reported SERVING .* within 1.0 s"):
+    with pytest.raises(Unavailable, match=r"reported SERVING .* within 1\.0 s"):
         asyncio.run(wait())
 
 
@@ -87,7 +90,7 @@ def test_wait_ready_refuses_a_grpc_server_without_health_at_once() -> None:
     try:
         begun = time.monotonic()
         with RewardClient(f"127.0.0.1:{port}") as c:
-            with pytest.raises(Unimplemented, match="grpc.health.v1"):
+            with pytest.raises(Unimplemented, match=r"grpc\.health\.v1"):
                 c.wait_ready(30)
         assert time.monotonic() - begun < 10, "not the 30 s timeout"
     finally:

@@ -3,27 +3,34 @@ Stable-Baselines3 VecEnv, with ClipReward's rewards and info keys.
 
 Stable-Baselines3 needs torch (gigabytes with its CUDA libraries from PyPI), so it is not in
 requirements-test.txt and these tests are skipped without it. To run them, install it beside the
-test requirements (e.g. `.venv/bin/pip install stable-baselines3==2.9.2`) and run `make test-python`.
+test requirements (e.g. `.venv/bin/pip install stable-baselines3==2.9.2`) and run
+`make test-python`.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
 
 pytest.importorskip(
     "stable_baselines3",
-    reason="stable-baselines3 is not installed (it needs torch): pip install stable-baselines3==2.9.2",
+    reason=(
+        "stable-baselines3 is not installed (it needs torch): pip install stable-baselines3==2.9.2"
+    ),
 )
 
-import gymnasium as gym  # noqa: E402
-from helpers import PromptServer, cartpole  # noqa: E402
-from reward_client import NotFound, RewardClient  # noqa: E402
-from reward_client.gym import ClipReward  # noqa: E402
-from reward_client.sb3 import ClipRewardVecEnv, TerminalFrame, make_clip_vec_env  # noqa: E402
-from reward_client.testing import LocalServer, metric_sum  # noqa: E402
-from stable_baselines3 import PPO  # noqa: E402
-from stable_baselines3.common.vec_env import DummyVecEnv  # noqa: E402
+import gymnasium as gym
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from helpers import PromptServer, cartpole
+from reward_client import NotFound, RewardClient
+from reward_client.gym import ClipReward
+from reward_client.sb3 import ClipRewardVecEnv, TerminalFrame, make_clip_vec_env
+from reward_client.testing import LocalServer, metric_sum
 
 PROMPT = "a pole standing upright on a cart"
 CLIP_KEYS = ("clip_evaluated", "env_reward", "clip_reward", "clip_similarity")
@@ -71,7 +78,9 @@ def test_rewards_and_infos_are_clip_rewards_in_each_env(client: RewardClient) ->
 
     singles = DummyVecEnv([single] * num_envs)
     singles.seed(3)
-    batched = make_clip_vec_env(cartpole, num_envs, client, PROMPT, seed=3, n_eval=n_eval, env_weight=0.5)
+    batched = make_clip_vec_env(
+        cartpole, num_envs, client, PROMPT, seed=3, n_eval=n_eval, env_weight=0.5
+    )
     singles.reset()
     batched.reset()
     actions = np.random.default_rng(3).integers(0, 2, (steps, num_envs))
@@ -120,7 +129,7 @@ def test_per_env_prompts_make_one_call_per_step_and_match_clip_reward(
 ) -> None:
     num_envs, steps, n_eval = 3, 60, 3
 
-    def single(prompt: str):
+    def single(prompt: str) -> Callable[[], ClipReward]:
         return lambda: ClipReward(cartpole(), client, prompt, n_eval=n_eval, env_weight=0.5)
 
     singles = DummyVecEnv([single(p) for p in PROMPTS])
@@ -168,7 +177,7 @@ def test_a_learned_prompt_or_goal_vector_scores_every_env_in_one_call(
     prompt_server: PromptServer, prompt_client: RewardClient, kind: str
 ) -> None:
     num_envs, steps, n_eval, name = 3, 40, 3, "red_W"
-    goal = {kind: name if kind == "learned_prompt" else prompt_server.vectors[name]}
+    goal: dict[str, Any] = {kind: name if kind == "learned_prompt" else prompt_server.vectors[name]}
 
     def single() -> gym.Env:
         # The learned prompt itself, which test_prompts.py checks against direct calls.

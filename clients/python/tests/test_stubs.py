@@ -7,6 +7,7 @@ import importlib.util
 import re
 import sys
 from pathlib import Path
+from types import ModuleType
 
 import reward_client._proto as shipped
 from helpers import REPO
@@ -14,7 +15,7 @@ from helpers import REPO
 CLIENT = REPO / "clients" / "python"
 
 
-def load_generator():
+def load_generator() -> ModuleType:
     """generate_stubs.py as a module (it is a script, not part of the package)."""
     spec = importlib.util.spec_from_file_location("generate_stubs", CLIENT / "generate_stubs.py")
     assert spec and spec.loader
@@ -32,7 +33,8 @@ def test_shipped_stubs_match_a_fresh_generation_from_proto(tmp_path: Path) -> No
     for path in written:
         fresh = path.read_bytes()
         assert fresh == (source_dir / path.name).read_bytes(), (
-            f"{path.name} differs from proto/: run `.venv/bin/python clients/python/generate_stubs.py`"
+            f"{path.name} differs from proto/: "
+            "run `.venv/bin/python clients/python/generate_stubs.py`"
         )
         # What is installed is what the repository ships.
         assert fresh == (Path(shipped.__file__).parent / path.name).read_bytes(), (
@@ -58,8 +60,10 @@ def test_dependency_floors_match_the_generated_code() -> None:
     source_dir = CLIENT / "src" / "reward_client" / "_proto"
     grpc_stub = (source_dir / "reward_pb2_grpc.py").read_text()
     pb2 = (source_dir / "reward_pb2.py").read_text()
-    grpc_version = re.search(r"GRPC_GENERATED_VERSION = '([\d.]+)'", grpc_stub).group(1)
-    protobuf_version = re.search(r"Protobuf Python Version: ([\d.]+)", pb2).group(1)
+    grpc_match = re.search(r"GRPC_GENERATED_VERSION = '([\d.]+)'", grpc_stub)
+    protobuf_match = re.search(r"Protobuf Python Version: ([\d.]+)", pb2)
+    assert grpc_match and protobuf_match, "the generated code names no versions"
+    grpc_version, protobuf_version = grpc_match.group(1), protobuf_match.group(1)
     pyproject = (CLIENT / "pyproject.toml").read_text()
     assert f'"grpcio>={grpc_version}"' in pyproject
     assert f'"protobuf>={protobuf_version},<{int(protobuf_version.split(".")[0]) + 1}"' in pyproject

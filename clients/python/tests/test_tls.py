@@ -12,13 +12,15 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+
 from helpers import frames, start_server
-from reward_client import Retry, RewardClient, TlsError, Unauthenticated, Unavailable
+from reward_client import Retry, RewardClient, Target, TlsError, Unauthenticated, Unavailable
+from reward_client._channel import Endpoint, parse_target
 from reward_client.aio import AsyncRewardClient
-from reward_client.channel import Endpoint, parse_target
 from reward_client.testing import LocalServer, free_port
 from tls import Authority
 
@@ -244,7 +246,7 @@ def test_http_targets_are_plaintext(fresh_server: LocalServer) -> None:
         ),
     ],
 )
-def test_target_forms(target, expected: Endpoint) -> None:
+def test_target_forms(target: Target, expected: Endpoint) -> None:
     assert parse_target(target) == expected
 
 
@@ -260,7 +262,7 @@ def test_target_forms(target, expected: Endpoint) -> None:
         (["dns:///a:1", "127.0.0.1:2"], "cannot be one item of a list"),
     ],
 )
-def test_bad_targets_are_refused_with_the_reason(target, message: str) -> None:
+def test_bad_targets_are_refused_with_the_reason(target: Target, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         RewardClient(target)
 
@@ -268,7 +270,7 @@ def test_bad_targets_are_refused_with_the_reason(target, message: str) -> None:
 def test_contradictions_and_bad_certificate_files_are_value_errors(
     pki: Pki, tmp_path: Path
 ) -> None:
-    def refused(message: str, target: str = "127.0.0.1:1", **kwargs) -> None:
+    def refused(message: str, target: str = "127.0.0.1:1", **kwargs: Any) -> None:
         with pytest.raises(ValueError, match=message):
             RewardClient(target, **kwargs)
         with pytest.raises(ValueError, match=message):
@@ -325,7 +327,7 @@ def test_wait_ready_raises_the_tls_failure_instead_of_waiting(
 def test_wait_ready_on_tls_still_waits_for_a_server_that_is_not_up(pki: Pki) -> None:
     started = time.monotonic()
     with RewardClient(f"https://localhost:{free_port()}", root_certificates=pki.ca) as c:
-        with pytest.raises(Unavailable, match="within 1.5 s") as caught:
+        with pytest.raises(Unavailable, match=r"within 1\.5 s") as caught:
             c.wait_ready(1.5)
     assert not isinstance(caught.value, TlsError)
     assert 1.4 < time.monotonic() - started < 8

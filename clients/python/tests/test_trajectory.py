@@ -4,16 +4,18 @@ and TrajectoryReward against the real server on snake-clip with its shipped rewa
 from __future__ import annotations
 
 import asyncio
+import warnings
 from collections.abc import Iterator
 from concurrent import futures
-import warnings
+from typing import Any
 
 import grpc
 import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
-from helpers import HEAD_NAME, HEAD_PATH, frames, snake_frames
+
+from helpers import HEAD_NAME, HEAD_PATH, frames, render, snake_frames
 from reward_client import (
     NO_RETRY,
     HeadInfo,
@@ -23,13 +25,14 @@ from reward_client import (
     RewardClient,
     RewardError,
     ServerInfo,
+    Trajectory,
     TrajectoryScores,
     Unimplemented,
 )
+from reward_client._trajectory import FrameBuffer, uniform_indices
 from reward_client.aio import AsyncRewardClient
 from reward_client.gym import TrajectoryReward
 from reward_client.testing import LocalServer, free_port
-from reward_client.trajectory import FrameBuffer, uniform_indices
 
 TOL = 1e-5
 RED, BLUE = (220, 30, 30), (30, 30, 220)
@@ -189,7 +192,7 @@ def test_num_frames_0_is_every_frame_and_none_the_heads_own(head_client: RewardC
 @pytest.mark.parametrize(
     "num_frames", [-1, True, 2.5, "8", 2**32], ids=["negative", "bool", "float", "str", "uint32"]
 )
-def test_bad_num_frames_are_refused_before_sending(num_frames) -> None:
+def test_bad_num_frames_are_refused_before_sending(num_frames: Any) -> None:
     # Nothing listens on the port: an error other than InvalidArgument would mean it was sent.
     with RewardClient(f"127.0.0.1:{free_port()}", timeout=5, retry=NO_RETRY) as c:
         with pytest.raises(InvalidArgument, match=r"num_frames must be None \(the head's own N\)"):
@@ -221,7 +224,7 @@ def test_a_server_without_heads_says_how_to_load_one(client: RewardClient) -> No
     ids=["empty-frames", "empty-instruction", "undecodable-frame", "no-trajectories"],
 )
 def test_server_rejections_name_the_trajectory(
-    head_client: RewardClient, trajectories: list, message: str
+    head_client: RewardClient, trajectories: list[Trajectory], message: str
 ) -> None:
     with pytest.raises(InvalidArgument) as caught:
         head_client.score_trajectory(trajectories)
@@ -250,7 +253,7 @@ def test_async_score_trajectory_matches_the_blocking_client(
 ) -> None:
     trajectories = [(frames(6, seed=7), "turn the snake red"), (frames(2, seed=8), "curl up")]
 
-    async def calls():
+    async def calls() -> tuple[TrajectoryScores, tuple[HeadInfo, ...]]:
         async with AsyncRewardClient(head_server.address, timeout=60) as c:
             scores = await c.score_trajectory(trajectories)
             with pytest.raises(NotFound):
@@ -285,7 +288,7 @@ def test_a_server_without_the_rpc_raises_not_supported(server_without_the_rpc: s
     assert caught.value.code == grpc.StatusCode.UNIMPLEMENTED
     assert caught.value.rpc == "ScoreTrajectory" and isinstance(caught.value, Unimplemented)
 
-    async def call():
+    async def call() -> None:
         async with AsyncRewardClient(server_without_the_rpc, timeout=10) as c:
             await c.score_trajectory([(frames(2), "x")])
 
@@ -307,11 +310,11 @@ def test_trajectory_reward_scores_each_episode_at_its_end(head_client: RewardCli
     env.action_space.seed(0)
     for episode in range(2):
         env.reset(seed=episode)
-        rendered = [env.render()]  # what the wrapper buffered: the reset frame, then each step's
+        rendered = [render(env)]  # what the wrapper buffered: the reset frame, then each step's
         done = False
         while not done:
             _, reward, terminated, truncated, info = env.step(env.action_space.sample())
-            rendered.append(env.render())
+            rendered.append(render(env))
             done = terminated or truncated
             if not done:
                 assert reward == pytest.approx(env_weight * 1.0)
@@ -347,11 +350,11 @@ def test_trajectory_reward_num_frames_0_sends_every_frame(head_client: RewardCli
     env = TrajectoryReward(cartpole(6), head_client, instruction, num_frames=0)
     assert env.num_frames == 0
     env.reset(seed=4)
-    rendered = [env.render()]
+    rendered = [render(env)]
     done = False
     while not done:
         _, reward, terminated, truncated, info = env.step(0)
-        rendered.append(env.render())
+        rendered.append(render(env))
         done = terminated or truncated
     assert info["trajectory_steps"] == list(range(len(rendered)))
     episode = [(np.stack(rendered), instruction)]
@@ -376,7 +379,7 @@ def test_trajectory_reward_checks_the_head_at_construction(
     with pytest.raises(ValueError, match="num_frames"):
         TrajectoryReward(cartpole(5), head_client, "x", num_frames=-1)
     with pytest.raises(ValueError, match="num_frames"):
-        TrajectoryReward(cartpole(5), head_client, "x", num_frames=2.0)
+        TrajectoryReward(cartpole(5), head_client, "x", num_frames=2.0)  # type: ignore[arg-type]
 
 
 def test_trajectory_reward_passes_check_env(head_client: RewardClient) -> None:
@@ -386,6 +389,7 @@ def test_trajectory_reward_passes_check_env(head_client: RewardClient) -> None:
         check_env(env)
     expected = ("different from the unwrapped version", "Box observation space")
     assert [str(w.message) for w in caught if not any(e in str(w.message) for e in expected)] == []
+    assert env.spec is not None
     rebuilt = env.spec.make()
     assert isinstance(rebuilt, TrajectoryReward) and rebuilt.client is head_client
     assert (rebuilt.instruction, rebuilt.head) == ("balance the pole", HEAD_NAME)

@@ -41,7 +41,9 @@ def _name(common_name: str) -> x509.Name:
     return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
 
 
-def _builder(subject: str, issuer: x509.Name, key: ec.EllipticCurvePrivateKey) -> x509.CertificateBuilder:
+def _builder(
+    subject: str, issuer: x509.Name, key: ec.EllipticCurvePrivateKey
+) -> x509.CertificateBuilder:
     now = datetime.datetime.now(datetime.timezone.utc)
     return (
         x509.CertificateBuilder()
@@ -83,7 +85,9 @@ class Authority:
                 ),
                 critical=True,
             )
-            .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+            .add_extension(
+                x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False
+            )
             .sign(key, hashes.SHA256())
         )
         return cls(name, cert, key)
@@ -98,7 +102,9 @@ class Authority:
         path.write_bytes(self.pem)
         return path
 
-    def _issue(self, subject: str, usage, sans: list[x509.GeneralName], out: Path) -> tuple[Path, Path]:
+    def _issue(
+        self, subject: str, usage: x509.ObjectIdentifier, sans: list[x509.GeneralName], out: Path
+    ) -> tuple[Path, Path]:
         key = _key()
         builder = (
             _builder(subject, self.cert.subject, key)

@@ -165,7 +165,7 @@ pub struct BindingRatio {
     pub raw_batch32: f64,
 }
 
-fn median(mut values: Vec<f64>) -> f64 {
+pub fn median(mut values: Vec<f64>) -> f64 {
     values.sort_by(f64::total_cmp);
     values[values.len() / 2]
 }
@@ -181,7 +181,7 @@ fn median_run(runs: &[Run]) -> Run {
     }
 }
 
-fn histogram() -> Histogram<u64> {
+pub fn histogram() -> Histogram<u64> {
     Histogram::new_with_bounds(1, 600_000_000, 3).expect("valid bounds")
 }
 
@@ -594,7 +594,13 @@ impl Drop for Served {
 
 /// Starts the configured server binary on a free port and waits until it listens.
 pub fn serve(config: &BenchConfig) -> anyhow::Result<Served> {
-    let mut cmd = Command::new(&config.server_binary);
+    serve_with(config, &config.server_binary, &[])
+}
+
+/// Starts `binary` with the configured flags and `extra` ones; waits until it listens.
+pub fn serve_with(config: &BenchConfig, binary: &Path, extra: &[String]) -> anyhow::Result<Served> {
+    let mut cmd = Command::new(binary);
+    cmd.args(extra);
     cmd.arg("--model")
         .arg(&config.model)
         .args(["--listen", "127.0.0.1:0", "--no-metrics"])
@@ -622,7 +628,7 @@ pub fn serve(config: &BenchConfig) -> anyhow::Result<Served> {
     }
     let mut child = cmd
         .spawn()
-        .map_err(|e| anyhow::anyhow!("cannot start {}: {e}", config.server_binary.display()))?;
+        .map_err(|e| anyhow::anyhow!("cannot start {}: {e}", binary.display()))?;
     let stdout = child.stdout.take().expect("piped");
     let mut lines = BufReader::new(stdout).lines();
     let addr = loop {

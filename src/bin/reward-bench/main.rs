@@ -10,6 +10,7 @@ use reward_server::model_dir::Precision;
 mod fixtures;
 mod loadgen;
 mod soak;
+mod tenants;
 
 use loadgen::BenchConfig;
 
@@ -93,6 +94,18 @@ struct Args {
     /// callers) and report its resident memory at 1 minute and at the end.
     #[arg(long)]
     soak: Option<f64>,
+    /// Instead of the benchmark, share one server between tenants, e.g. `greedy:64,polite:1`
+    /// (name:callers): each alone, then together, per round; per-tenant throughput, p50/p99
+    /// and refusals, and the fairness targets.
+    #[arg(long)]
+    tenants: Option<String>,
+    /// With --tenants: the tenants' weights, e.g. `greedy:3,polite:1` (default 1 each).
+    #[arg(long, requires = "tenants")]
+    weights: Option<String>,
+    /// With --tenants: also run the first tenant alone on this older reward-server binary,
+    /// interleaved with the same on the binary under test.
+    #[arg(long, requires = "tenants")]
+    baseline_binary: Option<PathBuf>,
 }
 
 /// Runs the benchmark; an error (a provider that cannot start, a missing model, a server that
@@ -143,6 +156,12 @@ fn bench(args: Args) -> anyhow::Result<()> {
             })
         }),
     };
+    if let Some(spec) = &args.tenants {
+        let tenants = tenants::parse(spec, args.weights.as_deref())?;
+        let report = tenants::run(&config, tenants, args.baseline_binary)?;
+        println!("{}", tenants::render(&report));
+        return Ok(());
+    }
     if let Some(seconds) = args.soak {
         let report = soak::run(&config, seconds)?;
         println!("{}", soak::render(&report));

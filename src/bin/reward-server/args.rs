@@ -172,6 +172,19 @@ pub struct Args {
     /// Require client certificates signed by this PEM CA (mutual TLS); needs --tls-cert.
     #[arg(long, env = "REWARD_TLS_CLIENT_CA", requires = "tls_cert")]
     tls_client_ca: Option<PathBuf>,
+    /// The part of each bounded pool (concurrent requests, request bytes, queue slots), 0 to 0.9,
+    /// kept for tenants within their weighted fair share: a tenant alone uses the rest, and one
+    /// over its share is refused (TENANT_OVER_SHARE) before one within it (docs/sharing.md).
+    #[arg(long, env = "REWARD_FAIR_RESERVE", default_value_t = 0.25)]
+    fair_reserve: f64,
+    /// Name each request's tenant by its client certificate's subject common name (needs
+    /// mutual TLS: --tls-client-ca). An API key's tenant still wins.
+    #[arg(long, env = "REWARD_TENANT_FROM_CLIENT_CERT")]
+    tenant_from_client_cert: bool,
+    /// Tenants outside the API key file that get their own `tenant` metric label; later ones
+    /// share the label `other`, so a caller inventing names cannot grow the metrics.
+    #[arg(long, env = "REWARD_MAX_TENANT_LABELS", default_value_t = 32)]
+    max_tenant_labels: usize,
     /// Longest SIGTERM waits for in-flight requests (e.g. "10s") before closing what is left.
     #[arg(long, env = "REWARD_SHUTDOWN_GRACE", default_value = "10s", value_parser = humantime::parse_duration)]
     shutdown_grace: Duration,
@@ -299,7 +312,14 @@ impl Args {
             max_batch: self.max_batch.unwrap_or(32),
             max_delay: self.max_delay,
             queue_size: self.queue_size,
+            fair_reserve: self.fair_reserve,
         };
+        if !(0.0..=0.9).contains(&self.fair_reserve) {
+            return Err(format!(
+                "--fair-reserve {} is outside 0 to 0.9: it is the part of each pool kept for tenants within their share",
+                self.fair_reserve
+            ));
+        }
         let mut engine = EngineConfig::new(model);
         engine.precision = Precision::from_flags(self.precision, self.quantized)?;
         engine.ort_lib = self.ort_lib;
@@ -373,6 +393,9 @@ impl Args {
                 handshake_timeout: self.handshake_timeout,
                 idle_timeout: self.idle_timeout,
             },
+            fair_reserve: self.fair_reserve,
+            tenant_from_client_cert: self.tenant_from_client_cert,
+            max_tenant_labels: self.max_tenant_labels,
             engine,
         })
     }

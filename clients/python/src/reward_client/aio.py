@@ -3,7 +3,7 @@
 Vectorised or event-loop trainers keep many requests in flight from one thread; the server
 batches concurrent requests into one ONNX run, so `asyncio.gather` over sub-environments is the
 cheapest way to fill its batches. Arguments, requests, results, errors and retries are the
-blocking client's (`reward_client.core` and `reward_client.messages`); this module only awaits.
+blocking client's (`_core` and `_messages`); this module only awaits.
 Create it inside the event loop that uses it.
 """
 
@@ -11,16 +11,16 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Sequence
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 import grpc
 import grpc.aio
 import numpy as np
 
-from . import messages
-from .core import ClientCore, ReadyWait
-from .frames import Frames
-from .messages import (
+from . import _messages as messages
+from ._core import ClientCore, ReadyWait
+from ._frames import Frames
+from ._messages import (
     Call,
     Embeddings,
     GoalVector,
@@ -39,11 +39,11 @@ R = TypeVar("R")
 class AsyncRewardClient(ClientCore):
     """asyncio client of reward.v1.RewardService; use it with `async with`.
 
-    Takes RewardClient's arguments (see `ClientCore`); every call is a coroutine with the
+    Takes RewardClient's arguments (see RewardClient); every call is a coroutine with the
     blocking client's arguments, results and errors.
     """
 
-    _grpc = grpc.aio
+    _grpc: ClassVar[Any] = grpc.aio
 
     async def embed(
         self, images: Frames | None = None, texts: Sequence[str] | str | None = None
@@ -101,7 +101,7 @@ class AsyncRewardClient(ClientCore):
         while True:
             attempt = wait.attempt_timeout(loop.time())
             try:
-                if wait.answered(await check(b"", timeout=attempt, metadata=self._metadata)):
+                if wait.answered(await check(b"", timeout=attempt, metadata=self._health_metadata)):
                     return
             except grpc.RpcError as failure:
                 wait.failed(failure)
@@ -118,15 +118,16 @@ class AsyncRewardClient(ClientCore):
         await self.close()
 
     async def _run(self, call: Call[R]) -> R:
-        """Makes `call`, sleeping between retried attempts (see ClientCore._backoff)."""
+        """Makes `call`, sleeping between retried attempts (see _core.Attempts)."""
         method = self._method(call)
-        delays = self.retry.delays()
+        loop = asyncio.get_running_loop()
+        attempts = self._attempts(call, loop.time())
         while True:
             try:
                 response: Any = await method(
-                    call.request, timeout=self.timeout, metadata=self._metadata
+                    call.request, timeout=attempts.timeout(loop.time()), metadata=self._metadata
                 )
             except grpc.RpcError as failure:
-                await asyncio.sleep(self._backoff(failure, call, delays))
+                await asyncio.sleep(attempts.failed(failure, loop.time()))
                 continue
             return call.parse(response)

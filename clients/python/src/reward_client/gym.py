@@ -35,7 +35,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, SupportsFloat, Union
+from typing import Any, SupportsFloat
 
 try:
     import gymnasium
@@ -43,14 +43,14 @@ try:
     from gymnasium.vector import VectorEnv, VectorWrapper
 except ImportError as e:  # pragma: no cover - depends on the installation
     raise ImportError(
-        "reward_client.gym needs gymnasium: pip install \"reward-client[gym]\" "
+        'reward_client.gym needs gymnasium: pip install "reward-client[gym]" '
         "(or pip install gymnasium)"
     ) from e
 import numpy as np
 
-from .client import RewardClient
-from .errors import InvalidArgument
-from .messages import (
+from ._client import RewardClient
+from ._errors import InvalidArgument
+from ._messages import (
     GoalVector,
     HeadInfo,
     Similarities,
@@ -61,9 +61,9 @@ from .messages import (
     find_head,
     find_prompt,
 )
-from .trajectory import FrameBuffer
+from ._trajectory import FrameBuffer
 
-Prompt = Union[str, Sequence[str]]
+Prompt = str | Sequence[str]
 """One prompt for every environment, or (vector wrappers only) one per sub-environment, in order."""
 
 
@@ -233,7 +233,7 @@ class ClipScoring:
             return {"goal_embedding": self.goal_embedding}
         if isinstance(self.prompt, str):
             return {"text": self.prompt}
-        if envs is None:
+        if envs is None or self.prompt is None:
             raise ValueError("per-env prompts need the sub-environment of each frame (envs)")
         prompts = self.prompt
         for i in envs:
@@ -264,7 +264,9 @@ class ClipScoring:
         return self.env_weight * env_reward + self.clip_weight * clip_reward
 
 
-def step_info(evaluated: bool, env_reward: float, clip_reward: float, similarity: float) -> dict[str, Any]:
+def step_info(
+    evaluated: bool, env_reward: float, clip_reward: float, similarity: float
+) -> dict[str, Any]:
     """The info keys a CLIP-reward wrapper adds to one environment's step (similarity only when
     the step was scored)."""
     info: dict[str, Any] = {
@@ -294,7 +296,10 @@ class _Scored:
         if scoring.prompt is not None:
             self.prompt = scoring.prompt
         else:
-            self._check_served(scoring.learned_prompt, scoring.goal_embedding)
+            vector = scoring.goal_embedding
+            self._check_served(
+                scoring.learned_prompt, None if vector is None else np.asarray(vector)
+            )
 
     def _check_served(self, learned_prompt: str | None, goal_embedding: np.ndarray | None) -> None:
         """Asks the server (one Info call) whether it serves `learned_prompt` (NotFound with the
@@ -350,7 +355,8 @@ class _Scored:
         """The goal vector frames are scored against (every sub-environment's), float32 as sent,
         or None while the goal is something else. Setting it checks the vector (and its size
         with the server) and makes it the goal."""
-        return self.scoring.goal_embedding
+        vector = self.scoring.goal_embedding  # checked: a float32 array (ClipScoring)
+        return None if vector is None else np.asarray(vector)
 
     @goal_embedding.setter
     def goal_embedding(self, value: GoalVector) -> None:
@@ -510,7 +516,8 @@ def vector_info(
 ) -> dict[str, Any]:
     """The info keys of a vector of CLIP-reward environments, as gymnasium's vector envs group
     single-env infos: for every key of `step_info` an array and its `_key` mask, the mask being
-    the `live` sub-environments (those that took a step) that have the key; keys nobody has are left out."""
+    the `live` sub-environments (those that took a step) that have the key; keys nobody has are
+    left out."""
     live = np.asarray(live, dtype=bool)
     evaluated = np.asarray(evaluated, dtype=bool) & live
     columns = {
@@ -569,7 +576,8 @@ class ClipRewardVec(_VecScored, VectorWrapper):
         if mode == gymnasium.vector.AutoresetMode.SAME_STEP:
             raise ValueError(
                 "ClipRewardVec needs autoreset_mode NEXT_STEP or DISABLED: with SAME_STEP the "
-                "terminal frame is replaced by the next episode's first frame before it can be rendered"
+                "terminal frame is replaced by the next episode's first frame before it can be "
+                "rendered"
             )
         self.client = client
         self._use_scoring(scoring, env.num_envs)

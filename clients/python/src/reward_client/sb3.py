@@ -28,7 +28,7 @@ Needs `stable-baselines3` (which brings torch) and gymnasium.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, Union
+from typing import Any
 
 import numpy as np
 
@@ -42,9 +42,9 @@ except ImportError as e:  # pragma: no cover - depends on the installation
         'pip install stable-baselines3 "reward-client[gym]"'
     ) from e
 
-from .client import RewardClient
+from ._client import RewardClient
+from ._messages import GoalVector, Templates
 from .gym import ClipScoring, Prompt, TerminalFrame, _frame, _VecScored, step_info
-from .messages import GoalVector, Templates
 
 __all__ = ["ClipRewardVecEnv", "TerminalFrame", "make_clip_vec_env"]
 
@@ -88,7 +88,8 @@ class ClipRewardVecEnv(_VecScored, VecEnvWrapper):
         )  # fmt: skip
         if venv.render_mode != "rgb_array":
             raise ValueError(
-                f"ClipRewardVecEnv needs envs made with render_mode='rgb_array', got {venv.render_mode!r}"
+                "ClipRewardVecEnv needs envs made with render_mode='rgb_array', "
+                f"got {venv.render_mode!r}"
             )
         unwrapped = [i for i, ok in enumerate(venv.env_is_wrapped(TerminalFrame)) if not ok]
         if unwrapped:
@@ -119,7 +120,9 @@ class ClipRewardVecEnv(_VecScored, VecEnvWrapper):
         index = [int(i) for i in np.flatnonzero(due)]
         if index:
             running = [i for i in index if not dones[i]]
-            frames = dict(zip(running, self.venv.env_method("render", indices=running)))
+            frames = dict(
+                zip(running, self.venv.env_method("render", indices=running), strict=True)
+            )
             for i in index:
                 if dones[i]:
                     frames[i] = infos[i]["terminal_frame"]
@@ -139,7 +142,7 @@ class ClipRewardVecEnv(_VecScored, VecEnvWrapper):
 
 
 def make_clip_vec_env(
-    env_id: Union[str, Callable[..., gymnasium.Env]],
+    env_id: str | Callable[..., gymnasium.Env],
     n_envs: int,
     client: RewardClient,
     prompt: Prompt | None = None,

@@ -91,7 +91,8 @@ class LocalServer:
         self.address = ""
         self.metrics_url = ""
         self._process: subprocess.Popen[str] | None = None
-        self._stderr = tempfile.TemporaryFile(mode="w+")
+        # Open as long as the server object: stderr() reads it after the process is gone.
+        self._stderr = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115
 
     def start(self) -> LocalServer:
         """Starts the process and waits until it prints both listening addresses.
@@ -153,7 +154,8 @@ class LocalServer:
     def metrics_text(self) -> str:
         """The current /metrics exposition."""
         with urllib.request.urlopen(self.metrics_url, timeout=10) as response:
-            return response.read().decode()
+            body: bytes = response.read()
+        return body.decode()
 
     def metrics(self) -> list[Sample]:
         """The current /metrics samples."""
@@ -164,7 +166,8 @@ class LocalServer:
         return metric_sum(self.metrics(), name, **labels)
 
     def stop(self, timeout: float = 15.0) -> int | None:
-        """Sends SIGTERM, waits for a graceful exit (kills after `timeout`); returns the exit code."""
+        """Sends SIGTERM, waits for a graceful exit (kills after `timeout`); returns the exit
+        code."""
         process, self._process = self._process, None
         if process is None:
             return None
@@ -196,7 +199,8 @@ def wait_for(predicate: Callable[[], bool], timeout: float, interval: float = 0.
 
 
 def repo_root(start: str | os.PathLike[str]) -> Path:
-    """The nearest ancestor of `start` that holds Cargo.toml and proto/ (the server's repository)."""
+    """The nearest ancestor of `start` that holds Cargo.toml and proto/ (the server's
+    repository)."""
     path = Path(start).resolve()
     for candidate in (path, *path.parents):
         if (candidate / "Cargo.toml").is_file() and (candidate / "proto").is_dir():

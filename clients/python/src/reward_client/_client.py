@@ -1,25 +1,25 @@
-"""The blocking client: one gRPC channel, numpy in and out, typed errors, retries on UNAVAILABLE.
+"""The blocking client: one gRPC channel, numpy in and out, typed errors, bounded retries.
 
 A training worker calls the reward server from inside its environment step, so the client is
 small and synchronous; it is thread-safe (one channel shared by every thread), and the asyncio
 twin in `reward_client.aio` has the same methods for event-loop code. What the two share
-(arguments, channel, requests, responses, errors, retry decisions) lives in `core` and
-`messages`; this module only waits.
+(arguments, channel, requests, responses, errors, retry decisions) lives in `_core` and
+`_messages`; this module only waits.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 import grpc
 import numpy as np
 
-from . import messages
-from .core import ClientCore, Compression, ReadyWait
-from .frames import Frames
-from .messages import (
+from . import _messages as messages
+from ._core import ClientCore, Compression, ReadyWait
+from ._frames import Frames
+from ._messages import (
     Call,
     Embeddings,
     GoalVector,
@@ -40,10 +40,10 @@ class RewardClient(ClientCore):
 
     RewardClient(target, timeout=30.0, compression=None, retry=Retry(), max_message_bytes=64 MiB,
     options=(), api_key=None, tls=None, root_certificates=None, client_certificate=None,
-    client_key=None); see `ClientCore` for what each argument means.
+    client_key=None, tenant=None); see `RewardClient.__init__` for what each argument means.
     """
 
-    _grpc = grpc
+    _grpc: ClassVar[Any] = grpc
 
     def embed(
         self, images: Frames | None = None, texts: Sequence[str] | str | None = None
@@ -137,7 +137,7 @@ class RewardClient(ClientCore):
         while True:
             attempt = wait.attempt_timeout(time.monotonic())
             try:
-                if wait.answered(check(b"", timeout=attempt, metadata=self._metadata)):
+                if wait.answered(check(b"", timeout=attempt, metadata=self._health_metadata)):
                     return
             except grpc.RpcError as failure:
                 wait.failed(failure)
@@ -154,13 +154,17 @@ class RewardClient(ClientCore):
         self.close()
 
     def _run(self, call: Call[R]) -> R:
-        """Makes `call`, sleeping between retried attempts (see ClientCore._backoff)."""
+        """Makes `call`, sleeping between retried attempts (see _core.Attempts)."""
         method = self._method(call)
-        delays = self.retry.delays()
+        attempts = self._attempts(call, time.monotonic())
         while True:
             try:
-                response: Any = method(call.request, timeout=self.timeout, metadata=self._metadata)
+                response: Any = method(
+                    call.request,
+                    timeout=attempts.timeout(time.monotonic()),
+                    metadata=self._metadata,
+                )
             except grpc.RpcError as failure:
-                time.sleep(self._backoff(failure, call, delays))
+                time.sleep(attempts.failed(failure, time.monotonic()))
                 continue
             return call.parse(response)

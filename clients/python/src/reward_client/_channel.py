@@ -11,11 +11,13 @@ Targets may also be URLs, as the Rust tools take them: `https://host:port` means
 server against `root_certificates` (gRPC's bundled public roots when None) and, for mutual TLS,
 presents `client_certificate` and `client_key`.
 
-Retries are ours, not gRPC's, so they are visible and bounded: only UNAVAILABLE (no server
-reachable, or one shutting down) is retried, with capped exponential backoff and jitter. Every
-other code is the caller's to handle, and so is a failed TLS handshake (`TlsError`), which no
-retry can mend. The channel's reconnect backoff is set to the same schedule, or a retry would find
-the channel still waiting out gRPC's own 1 s+ reconnect delay.
+Retries are ours, not gRPC's, so they are visible and bounded: UNAVAILABLE (no server
+reachable, or one shutting down) is retried with capped exponential backoff and jitter, and so
+is a refusal whose google.rpc details carry a RetryInfo (RESOURCE_EXHAUSTED: the server is full
+now and says when to come back), after at least its delay. Every other code is the caller's to
+handle, and so is a failed TLS handshake (`TlsError`), which no retry can mend. No retry starts
+after the call's deadline. The channel's reconnect backoff is set to the same schedule, or a
+retry would find the channel still waiting out gRPC's own 1 s+ reconnect delay.
 """
 
 from __future__ import annotations
@@ -29,15 +31,15 @@ import socket
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Union
+from typing import Any
 
 import grpc
 
-Target = Union[str, Sequence[str]]
+Target = str | Sequence[str]
 """A target ("host:port", "http://host:port", "https://host:port", "dns:///name:port", ...), a
 comma-separated list of host:port or URL items, or a list of them."""
 
-Pem = Union[bytes, bytearray, str, "os.PathLike[str]"]
+Pem = bytes | bytearray | str | os.PathLike[str]
 """PEM data (bytes, or a str that starts with "-----BEGIN") or the path of a PEM file."""
 
 SERVICE_CONFIG = json.dumps({"loadBalancingConfig": [{"round_robin": {}}]})
@@ -49,28 +51,46 @@ DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 
 @dataclass(frozen=True)
 class Retry:
-    """Retry policy for UNAVAILABLE: `attempts` calls in all, backoff doubling from `initial_backoff`."""
+    """Retry policy: `attempts` calls in all, the backoff between them doubling (`multiplier`)
+    from `initial_backoff` to at most `max_backoff`, each sleep +/- `jitter` (a fraction).
+
+    Retried are UNAVAILABLE (no server reachable, or one shutting down) and, with `retry_info`
+    (the default), every refusal whose details carry a google.rpc.RetryInfo (RESOURCE_EXHAUSTED:
+    SERVER_BUSY, QUEUE_FULL, ... say when to come back). After a RetryInfo the sleep is at least
+    its delay: max(backoff, retry_delay * (1 + U(0, jitter))), so that callers refused together
+    do not all come back at once. A sleep that would end past the call's deadline (the client's
+    `timeout`, which covers every attempt) is not taken: the error is raised instead.
+    `retry_info=False` raises every RESOURCE_EXHAUSTED at once, as clients before RetryInfo did.
+    """
 
     attempts: int = 5
     initial_backoff: float = 0.1
     max_backoff: float = 2.0
     multiplier: float = 2.0
     jitter: float = 0.2
+    retry_info: bool = True
 
     def delays(self) -> Iterator[float]:
-        """The sleeps between attempts (attempts - 1 of them), with +/- jitter."""
+        """The backoff sleeps between attempts (attempts - 1 of them), with +/- jitter."""
         backoff = self.initial_backoff
         for _ in range(max(self.attempts, 1) - 1):
             spread = backoff * self.jitter
             yield max(0.0, backoff + random.uniform(-spread, spread))
             backoff = min(backoff * self.multiplier, self.max_backoff)
 
+    def after(self, backoff: float, retry_delay: float | None) -> float:
+        """The sleep before a retry: `backoff` (one of `delays()`), or, when the server gave a
+        `retry_delay` (seconds), at least that delay, plus up to `jitter` of it."""
+        if retry_delay is None:
+            return backoff
+        return max(backoff, retry_delay * (1.0 + random.uniform(0.0, self.jitter)))
+
 
 DEFAULT_RETRY = Retry()
 """Five attempts, 0.1 s doubling to at most 2 s between them."""
 
 NO_RETRY = Retry(attempts=1)
-"""Fail on the first UNAVAILABLE."""
+"""Fail on the first failure: UNAVAILABLE, and a refusal with a RetryInfo, are raised at once."""
 
 
 _SCHEME = re.compile(r"^(dns|ipv4|ipv6|unix|unix-abstract|vsock|xds):(?!\d)")
@@ -91,7 +111,9 @@ def _url_address(item: str, scheme: str, rest: str) -> str:
     """host:port of the URL `item` (scheme://rest), with the scheme's default port."""
     rest = rest[:-1] if rest.endswith("/") else rest
     if not rest or any(c in rest for c in "/?#@"):
-        raise ValueError(f"target {item!r}: expected {scheme}://host:port, with no path, query or user")
+        raise ValueError(
+            f"target {item!r}: expected {scheme}://host:port, with no path, query or user"
+        )
     if rest.startswith("["):
         close = rest.find("]")
         host, tail = rest[: close + 1], rest[close + 1 :]
@@ -99,7 +121,9 @@ def _url_address(item: str, scheme: str, rest: str) -> str:
             raise ValueError(f"target {item!r}: an IPv6 address goes in brackets, [::1]:50051")
         port = tail[1:]
     elif rest.count(":") > 1:
-        raise ValueError(f"target {item!r}: put an IPv6 address in brackets, {scheme}://[::1]:50051")
+        raise ValueError(
+            f"target {item!r}: put an IPv6 address in brackets, {scheme}://[::1]:50051"
+        )
     else:
         host, _, port = rest.partition(":")
     if not host or host == "[]":
@@ -156,7 +180,7 @@ def parse_target(target: Target) -> Endpoint:
     addresses = [address for _, address in split]
     if len(addresses) == 1:
         return Endpoint(addresses[0], tls=tls)
-    for item, address in zip(items, addresses):
+    for item, address in zip(items, addresses, strict=True):
         if _SCHEME.match(address):
             raise ValueError(f"target {item!r}: a gRPC target cannot be one item of a list")
     # Host names are resolved once, here; use a dns:/// name to follow DNS changes instead.
@@ -286,7 +310,9 @@ def tls_settings(
     ]
     if (client_certificate is None) != (client_key is None):
         missing = "client_key" if client_key is None else "client_certificate"
-        raise ValueError(f"mutual TLS needs client_certificate and client_key; {missing} is missing")
+        raise ValueError(
+            f"mutual TLS needs client_certificate and client_key; {missing} is missing"
+        )
     if endpoint.tls is False:
         if tls:
             raise ValueError(
@@ -315,7 +341,9 @@ def tls_settings(
         client_certificate=None
         if client_certificate is None
         else read_pem(client_certificate, "client_certificate", "CERTIFICATE"),
-        client_key=None if client_key is None else read_pem(client_key, "client_key", "PRIVATE KEY"),
+        client_key=None
+        if client_key is None
+        else read_pem(client_key, "client_key", "PRIVATE KEY"),
     )
 
 
@@ -331,7 +359,8 @@ def channel_options(
     max_ms = max(int(retry.max_backoff * 1000), initial_ms)
     authority = authority or default_authority(target)
     extra: list[tuple[str, object]] = [("grpc.default_authority", authority)] if authority else []
-    return extra + [
+    return [
+        *extra,
         ("grpc.service_config", SERVICE_CONFIG),
         ("grpc.max_send_message_length", max_message_bytes),
         ("grpc.max_receive_message_length", max_message_bytes),
@@ -358,7 +387,7 @@ class Connection:
         retry: Retry = DEFAULT_RETRY,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         options: Sequence[tuple[str, object]] = (),
-        compression: Union[str, grpc.Compression, None] = None,
+        compression: str | grpc.Compression | None = None,
         tls: bool | None = None,
         root_certificates: Pem | None = None,
         client_certificate: Pem | None = None,
@@ -395,7 +424,7 @@ _COMPRESSION = {
 }
 
 
-def to_compression(value: Union[str, grpc.Compression, None]) -> grpc.Compression:
+def to_compression(value: str | grpc.Compression | None) -> grpc.Compression:
     """A grpc.Compression from None, "gzip", "deflate", "none" or a grpc.Compression."""
     if isinstance(value, grpc.Compression):
         return value

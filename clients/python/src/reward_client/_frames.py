@@ -9,17 +9,16 @@ frame raises InvalidArgument naming its index, like the server's own messages.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Union
 
 import numpy as np
 
+from ._errors import InvalidArgument
 from ._proto import reward_pb2 as pb
-from .errors import InvalidArgument
 
-Frame = Union[np.ndarray, bytes, bytearray, memoryview]
+Frame = np.ndarray | bytes | bytearray | memoryview
 """One image: a uint8 (H, W, 3) RGB array, or PNG/JPEG file bytes."""
 
-Frames = Union[np.ndarray, Sequence[Frame]]
+Frames = np.ndarray | Sequence[Frame]
 """Images: a uint8 (N, H, W, 3) or (H, W, 3) array, or a sequence of single frames."""
 
 
@@ -39,7 +38,8 @@ def frame_to_image(frame: Frame, index: int = 0, field: str = "images") -> pb.Im
     array = np.asarray(frame)
     if array.dtype != np.uint8 or array.ndim != 3 or array.shape[2] != 3:
         raise InvalidArgument(
-            f"{field}[{index}]: expected a uint8 RGB array of shape (H, W, 3), got {_describe(array)}"
+            f"{field}[{index}]: expected a uint8 RGB array of shape (H, W, 3), "
+            f"got {_describe(array)}"
         )
     height, width, _ = array.shape
     if height == 0 or width == 0:
@@ -61,7 +61,8 @@ def to_images(frames: Frames | None, field: str = "images") -> list[pb.Image]:
         if frames.ndim == 4:
             return [frame_to_image(f, i, field) for i, f in enumerate(frames)]
         raise InvalidArgument(
-            f"{field}: expected a uint8 array of shape (N, H, W, 3) or (H, W, 3), got {_describe(frames)}"
+            f"{field}: expected a uint8 array of shape (N, H, W, 3) or (H, W, 3), "
+            f"got {_describe(frames)}"
         )
     if isinstance(frames, (bytes, bytearray, memoryview)):
         return [frame_to_image(frames, 0, field)]

@@ -12,13 +12,13 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 from dataclasses import field as dataclass_field
-from typing import Any, Generic, TypeVar, Union
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 
+from ._errors import InvalidArgument, NotFound
+from ._frames import Frames, to_images
 from ._proto import reward_pb2 as pb
-from .errors import InvalidArgument, NotFound
-from .frames import Frames, to_images
 
 TEMPLATE_SETS: dict[str, Any] = {
     "none": pb.TEMPLATE_SET_NONE,
@@ -27,20 +27,21 @@ TEMPLATE_SETS: dict[str, Any] = {
 }
 """Named template sets; pass a list of strings containing "{}" for custom templates."""
 
-Templates = Union[str, Sequence[str], None]
+Templates = str | Sequence[str] | None
 """None (the server's default: the text verbatim), a TEMPLATE_SETS name, or custom templates."""
 
 Trajectory = tuple[Frames, str]
 """One trajectory: its frames in time order and its natural-language instruction (verbatim)."""
 
-GoalVector = Union[np.ndarray, Sequence[float]]
+GoalVector = np.ndarray | Sequence[float]
 """A goal vector: a 1-D numpy array or sequence of floats, as many as the model's embeddings
 have (`info().embedding_dim`); the server normalises it."""
 
 
 @dataclass(frozen=True)
 class Embeddings:
-    """L2-normalised embeddings: `images` is (N, D) and `texts` is (M, D), float32, in request order."""
+    """L2-normalised embeddings: `images` is (N, D) and `texts` is (M, D), float32, in request
+    order."""
 
     images: np.ndarray
     texts: np.ndarray
@@ -48,7 +49,8 @@ class Embeddings:
 
 @dataclass(frozen=True)
 class Similarities:
-    """Per-frame cosine `similarities` and `rewards` (scaled, or VLM-RM with a baseline), float32 (N,)."""
+    """Per-frame cosine `similarities` and `rewards` (scaled, or VLM-RM with a baseline), float32
+    (N,)."""
 
     similarities: np.ndarray
     rewards: np.ndarray
@@ -472,7 +474,8 @@ def mean_goal(embeddings: np.ndarray) -> np.ndarray:
             "image_goal: the images' embeddings cancel out (their mean is zero), so they give "
             "no goal direction"
         )
-    return (mean / norm).astype(np.float32)
+    goal: np.ndarray = (mean / norm).astype(np.float32)
+    return goal
 
 
 def parse_image_goal(response: pb.EmbedResponse) -> np.ndarray:
