@@ -12,12 +12,12 @@ use thiserror::Error;
 use tonic_types::{ErrorDetails, StatusExt};
 
 /// Characters of a client-supplied string quoted in an error message or a log line.
-pub const QUOTE_CHARS: usize = 64;
+pub(crate) const QUOTE_CHARS: usize = 64;
 
 /// A client-supplied string made safe to echo: escaped (Rust's Debug form, so newlines and
 /// terminal escape sequences become `\n` and `\u{1b}`) and cut to [`QUOTE_CHARS`] characters,
 /// with its full length in bytes when cut.
-pub fn quoted(s: &str) -> String {
+pub(crate) fn quoted(s: &str) -> String {
     match s.char_indices().nth(QUOTE_CHARS) {
         None => format!("{s:?}"),
         Some((end, _)) => format!("{:?}... ({} bytes)", &s[..end], s.len()),
@@ -117,7 +117,7 @@ impl Pool {
 }
 
 /// The `domain` of every `google.rpc.ErrorInfo` this server sends.
-pub const ERROR_DOMAIN: &str = "reward-server";
+pub(crate) const ERROR_DOMAIN: &str = "reward-server";
 
 /// Why one request failed. Each variant maps to one gRPC code and one or more stable reasons.
 #[derive(Debug, Error, Clone, PartialEq)]
@@ -422,13 +422,17 @@ impl ServiceError {
 }
 
 /// A status of `code` with `message` and `details` in `grpc-status-details-bin`.
-pub fn status_with(code: tonic::Code, message: String, details: &ErrorDetails) -> tonic::Status {
+pub(crate) fn status_with(
+    code: tonic::Code,
+    message: String,
+    details: &ErrorDetails,
+) -> tonic::Status {
     tonic::Status::with_error_details(code, message, details.clone())
 }
 
 /// A status with only an `ErrorInfo` of `reason` (for refusals made outside [`ServiceError`],
 /// such as authentication and tonic's own).
-pub fn status_for(
+pub(crate) fn status_for(
     code: tonic::Code,
     reason: &'static str,
     message: String,

@@ -16,16 +16,16 @@ use tokio::net::TcpListener;
 use crate::error::StartupError;
 
 /// Buckets for every `*_seconds` histogram: 0.5 ms to 10 s.
-pub const SECONDS_BUCKETS: &[f64] = &[
+pub(crate) const SECONDS_BUCKETS: &[f64] = &[
     0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
 ];
 /// Buckets for the batch-size histogram.
-pub const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0];
+pub(crate) const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0];
 
 static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
 
 /// Installs the process-wide Prometheus recorder (once) and returns its handle.
-pub fn install() -> Result<PrometheusHandle, StartupError> {
+pub(crate) fn install() -> Result<PrometheusHandle, StartupError> {
     if let Some(h) = HANDLE.get() {
         return Ok(h.clone());
     }
@@ -214,7 +214,7 @@ const TENANT_REASONS: [&str; 6] = [
 ];
 
 /// Exports a known tenant's (the API key file's) series at 0.
-pub fn tenant_series_at_zero(label: &str) {
+pub(crate) fn tenant_series_at_zero(label: &str) {
     let tenant = label.to_string();
     metrics::counter!("reward_tenant_images_total", "tenant" => tenant.clone()).increment(0);
     metrics::counter!("reward_tenant_texts_total", "tenant" => tenant.clone()).increment(0);
@@ -225,13 +225,18 @@ pub fn tenant_series_at_zero(label: &str) {
 }
 
 /// Records how long one of a tenant's jobs waited in a queue.
-pub fn tenant_queue_wait(label: &str, seconds: f64) {
+pub(crate) fn tenant_queue_wait(label: &str, seconds: f64) {
     metrics::histogram!("reward_tenant_queue_wait_seconds", "tenant" => label.to_string())
         .record(seconds);
 }
 
 /// Records one finished reward RPC of a tenant, and its refusal reason if it was refused.
-pub fn tenant_request(label: &str, rpc: &'static str, status: &'static str, refused: Option<&str>) {
+pub(crate) fn tenant_request(
+    label: &str,
+    rpc: &'static str,
+    status: &'static str,
+    refused: Option<&str>,
+) {
     metrics::counter!("reward_tenant_requests_total", "tenant" => label.to_string(), "rpc" => rpc, "status" => status)
         .increment(1);
     if let Some(reason) = refused {
@@ -241,7 +246,7 @@ pub fn tenant_request(label: &str, rpc: &'static str, status: &'static str, refu
 }
 
 /// Records the images and texts a tenant had embedded.
-pub fn tenant_items(label: &str, images: usize, texts: usize) {
+pub(crate) fn tenant_items(label: &str, images: usize, texts: usize) {
     if images > 0 {
         metrics::counter!("reward_tenant_images_total", "tenant" => label.to_string())
             .increment(images as u64);
@@ -253,7 +258,7 @@ pub fn tenant_items(label: &str, images: usize, texts: usize) {
 }
 
 /// Records a tenant's current fair share.
-pub fn tenant_share(label: &str, share: f64) {
+pub(crate) fn tenant_share(label: &str, share: f64) {
     metrics::gauge!("reward_tenant_share", "tenant" => label.to_string()).set(share);
 }
 
@@ -262,7 +267,7 @@ pub fn tenant_share(label: &str, share: f64) {
 /// The exporter buffers every histogram sample until a scrape or an upkeep folds it in. Without
 /// this task a server that is never scraped (`--no-metrics`, or Prometheus down) keeps every
 /// sample: the 10-minute soak measured that as +6% of RSS, growing linearly.
-pub async fn upkeep(handle: PrometheusHandle) {
+pub(crate) async fn upkeep(handle: PrometheusHandle) {
     let mut tick = tokio::time::interval(Duration::from_secs(5));
     loop {
         tick.tick().await;
@@ -274,7 +279,7 @@ pub async fn upkeep(handle: PrometheusHandle) {
 /// The standard Prometheus process series (`process_resident_memory_bytes`, ...), from the
 /// `metrics-process` crate's snapshot of this process, recorded through this server's recorder
 /// (the crate's own recorder integration is built on another `metrics` version).
-pub fn record_process() {
+pub(crate) fn record_process() {
     let m = metrics_process::collector::collect();
     let gauges = [
         ("process_cpu_seconds_total", m.cpu_seconds_total),
@@ -302,7 +307,7 @@ pub fn record_process() {
 }
 
 /// Binds `addr` for `/metrics`; returns the listener and the address actually bound.
-pub async fn bind(addr: SocketAddr) -> Result<(TcpListener, SocketAddr), StartupError> {
+pub(crate) async fn bind(addr: SocketAddr) -> Result<(TcpListener, SocketAddr), StartupError> {
     let listener = TcpListener::bind(addr)
         .await
         .map_err(|e| StartupError::Serve(format!("cannot listen for metrics on {addr}: {e}")))?;
@@ -313,7 +318,7 @@ pub async fn bind(addr: SocketAddr) -> Result<(TcpListener, SocketAddr), Startup
 }
 
 /// Serves `/metrics` on `listener` until `shutdown` completes.
-pub async fn serve(
+pub(crate) async fn serve(
     listener: TcpListener,
     handle: PrometheusHandle,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,

@@ -2,8 +2,9 @@
 //!
 //! Start-up is strict and loud: every problem is a [`StartupError`] that names its cause, and
 //! nothing listens until both towers have loaded and run once, at which point health reports
-//! SERVING. SIGTERM or Ctrl-C stop accepting and let in-flight requests finish for at most the shutdown
-//! grace; then whatever is left (idle, silent or half-open connections, stuck requests) is
+//! SERVING. SIGTERM or Ctrl-C turn health to NOT_SERVING at once, keep serving for the drain delay
+//! (so balancers that poll health stop routing first), then stop accepting and let in-flight
+//! requests finish for at most the shutdown grace; then whatever is left (idle, silent or half-open connections, stuck requests) is
 //! closed and `run` returns `Ok`. A second signal exits the process at once.
 
 use std::net::SocketAddr;
@@ -31,8 +32,6 @@ pub struct ServerConfig {
     pub listen: SocketAddr,
     /// Prometheus `/metrics` listen address; `None` serves no metrics endpoint.
     pub metrics_listen: Option<SocketAddr>,
-    /// Largest request message accepted, in bytes.
-    pub max_message_bytes: usize,
     /// Close each client connection after this long (gracefully), so clients re-resolve DNS and
     /// find replicas added since; `None` keeps connections open indefinitely.
     pub max_connection_age: Option<std::time::Duration>,
@@ -40,10 +39,9 @@ pub struct ServerConfig {
     pub head_reload_interval: Option<std::time::Duration>,
     /// Longest SIGTERM waits for in-flight requests before closing what is left.
     pub shutdown_grace: Duration,
-    /// Most reward RPCs running at once; more are refused before their body is read.
-    pub max_concurrent_requests: usize,
-    /// Most bytes of request messages held at once, server-wide (at least `max_message_bytes`).
-    pub max_inflight_request_bytes: u64,
+    /// How long after SIGTERM the server reports NOT_SERVING but still accepts and serves,
+    /// before it drains: time for balancers that poll health to stop routing to it.
+    pub drain_delay: Duration,
     /// Deadline of requests whose caller sets none (or a later one); `None`: the caller's only.
     pub request_timeout: Option<Duration>,
     /// File of API keys every RPC but health must carry; `None` serves anyone.
@@ -58,23 +56,22 @@ pub struct ServerConfig {
     pub connections: ConnectionLimits,
     /// Serve TLS (and mutual TLS) from these files; `None` serves plaintext.
     pub tls: Option<TlsFiles>,
-    /// The part of each bounded pool (requests, request bytes, queue slots), 0 to 1, kept for
-    /// tenants within their fair share.
-    pub fair_reserve: f64,
     /// Name tenants by the client certificate's subject common name (needs mutual TLS).
     pub tenant_from_client_cert: bool,
     /// Tenants outside the API key file given their own metric label; later ones are `other`.
     pub max_tenant_labels: usize,
-    /// The model and batching settings.
+    /// The model, batching settings and every bound ([`crate::Limits`]).
     pub engine: EngineConfig,
 }
 
 /// Loads the model and serves until SIGTERM or Ctrl-C.
 pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
-    if config.max_inflight_request_bytes < config.max_message_bytes as u64 {
+    if config.engine.limits.max_inflight_request_bytes
+        < config.engine.limits.max_message_bytes as u64
+    {
         return Err(StartupError::Serve(format!(
             "--max-inflight-request-bytes ({}) is below --max-message-bytes ({}): a request of the largest size could never be accepted",
-            config.max_inflight_request_bytes, config.max_message_bytes
+            config.engine.limits.max_inflight_request_bytes, config.engine.limits.max_message_bytes
         )));
     }
     let metrics = crate::metrics::install()?;
@@ -139,7 +136,7 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
 
     let tenants = Arc::new(TenantBook::new(
         config.max_tenant_labels,
-        config.engine.max_images_per_request,
+        config.engine.limits.max_images_per_request,
     ));
     let api_keys = match &config.api_key_file {
         Some(path) => {
@@ -198,7 +195,7 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
     let reflection_v1 = reflection().build_v1().map_err(reflection_error)?;
     let reflection_v1alpha = reflection().build_v1alpha().map_err(reflection_error)?;
     let reward = RewardServiceServer::new(RewardApi::new(engine.clone()))
-        .max_decoding_message_size(config.max_message_bytes)
+        .max_decoding_message_size(config.engine.limits.max_message_bytes)
         .accept_compressed(CompressionEncoding::Gzip)
         .accept_compressed(CompressionEncoding::Deflate)
         .send_compressed(CompressionEncoding::Gzip)
@@ -213,16 +210,31 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
 
     let in_flight = Arc::new(InFlight::default());
     let (draining_tx, mut draining_rx) = watch::channel(false);
+    let drain_delay = config.drain_delay;
     let shutdown = async move {
         stop.wait().await;
-        tracing::info!("shutdown requested; draining in-flight requests");
-        let _ = draining_tx.send(true);
+        // Health says NOT_SERVING at once, so balancers that poll it stop routing here; the
+        // listener and every connection keep serving for --drain-delay (calls already routed
+        // here still arrive), and only then does the drain (GOAWAY) begin.
         health
             .set_not_serving::<RewardServiceServer<RewardApi>>()
             .await;
         health
             .set_service_status("", tonic_health::ServingStatus::NotServing)
             .await;
+        // A second SIGTERM or Ctrl-C means "now".
+        tokio::spawn(async {
+            shutdown_signal().await;
+            eprintln!("reward-server: second stop signal; exiting at once");
+            std::process::exit(130);
+        });
+        tracing::info!(
+            drain_delay_ms = drain_delay.as_millis() as u64,
+            "shutdown requested; health is NOT_SERVING, serving on for --drain-delay"
+        );
+        tokio::time::sleep(drain_delay).await;
+        tracing::info!("draining in-flight requests");
+        let _ = draining_tx.send(true);
     };
     let mut builder = Server::builder();
     if let Some(age) = config.max_connection_age {
@@ -233,12 +245,12 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         .http2_keepalive_interval(config.http2_keepalive_interval)
         .http2_keepalive_timeout(Some(config.http2_keepalive_timeout));
     let limits = RequestLimits {
-        max_concurrent: config.max_concurrent_requests.max(1),
-        max_request_bytes: config.max_inflight_request_bytes,
+        max_concurrent: config.engine.limits.max_concurrent_requests.max(1),
+        max_request_bytes: config.engine.limits.max_inflight_request_bytes,
         request_timeout: config.request_timeout,
         api_keys: api_keys.clone(),
-        max_message_bytes: config.max_message_bytes,
-        fair_reserve: config.fair_reserve,
+        max_message_bytes: config.engine.limits.max_message_bytes,
+        fair_reserve: config.engine.limits.fair_reserve,
         tenant_from_client_cert: config.tenant_from_client_cert,
         tenants: tenants.clone(),
     };
@@ -256,12 +268,6 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
     let grace = config.shutdown_grace;
     let drain = async {
         let _ = draining_rx.wait_for(|d| *d).await;
-        // A second SIGTERM or Ctrl-C means "now".
-        tokio::spawn(async {
-            shutdown_signal().await;
-            eprintln!("reward-server: second stop signal; exiting at once");
-            std::process::exit(130);
-        });
         let started = Instant::now();
         if tokio::time::timeout(grace, in_flight.drained())
             .await

@@ -28,8 +28,9 @@ spec:
         prometheus.io/port: "9464"
         prometheus.io/path: /metrics
     spec:
-      # SIGTERM drains in-flight requests for at most REWARD_SHUTDOWN_GRACE; readiness drops
-      # first, so clients move on.
+      # SIGTERM turns health NOT_SERVING at once (readiness drops, clients move on), serves on
+      # for REWARD_DRAIN_DELAY while endpoints update, then drains in-flight requests for at most
+      # REWARD_SHUTDOWN_GRACE: 5 s + 20 s, inside the 30 s grace period.
       terminationGracePeriodSeconds: 30
       # The server never talks to the Kubernetes API: its own account, and no token in the pod.
       serviceAccountName: reward-server
@@ -85,8 +86,12 @@ spec:
               value: "201326592"
             - name: REWARD_TEXT_CACHE_BYTES
               value: "67108864"
-            # Well inside terminationGracePeriodSeconds (30 s): in-flight requests get 20 s,
-            # then whatever is left is closed and the process exits 0.
+            # After SIGTERM, health reports NOT_SERVING while the pod still serves for 5 s, so
+            # endpoints and client-side balancers stop routing here before the drain starts.
+            - name: REWARD_DRAIN_DELAY
+              value: 5s
+            # Well inside terminationGracePeriodSeconds (30 s) with the drain delay: in-flight
+            # requests get 20 s, then whatever is left is closed and the process exits 0.
             - name: REWARD_SHUTDOWN_GRACE
               value: 20s
             # Idle ONNX Runtime threads spin briefly for new work: lower latency on dedicated

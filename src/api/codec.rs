@@ -20,7 +20,7 @@ use tonic_prost::ProstEncoder;
 
 /// A prost codec whose decode errors are INVALID_ARGUMENT with a precise message.
 #[derive(Debug, Clone, Default)]
-pub struct RequestCodec<T, U>(PhantomData<(T, U)>);
+pub(crate) struct RequestCodec<T, U>(PhantomData<(T, U)>);
 
 impl<T, U> Codec for RequestCodec<T, U>
 where
@@ -43,7 +43,7 @@ where
 
 /// Decodes one message, explaining failures.
 #[derive(Debug, Clone, Default)]
-pub struct RequestDecoder<U>(PhantomData<U>);
+pub(crate) struct RequestDecoder<U>(PhantomData<U>);
 
 impl<U: Message + Default> Decoder for RequestDecoder<U> {
     type Item = U;
@@ -78,7 +78,7 @@ fn message_descriptor(name: &str) -> Option<&'static DescriptorProto> {
 }
 
 /// Turns prost's error into a message naming the offending field, with item indices.
-pub fn explain(bytes: &[u8], error: &prost::DecodeError) -> String {
+pub(crate) fn explain(bytes: &[u8], error: &prost::DecodeError) -> String {
     let text = error.to_string();
     let detail = text
         .strip_prefix("failed to decode Protobuf message: ")

@@ -22,13 +22,13 @@ use crate::tenancy::Caller;
 
 /// The `reward.v1.RewardService` implementation over an engine.
 #[derive(Clone)]
-pub struct RewardApi {
+pub(crate) struct RewardApi {
     engine: Arc<Engine>,
 }
 
 impl RewardApi {
     /// Serves `engine`.
-    pub fn new(engine: Arc<Engine>) -> Self {
+    pub(crate) fn new(engine: Arc<Engine>) -> Self {
         Self { engine }
     }
 }
@@ -77,7 +77,7 @@ impl proto::reward_service_server::RewardService for RewardApi {
         let req = request.into_inner();
         let span = tracing::info_span!("embed", images = req.images.len(), texts = req.texts.len());
         observe("Embed", span, async {
-            let request = validate::embed(req, self.engine.limits())?;
+            let request = validate::embed(req, self.engine.bounds())?;
             let (images, texts) = self.engine.embed(&caller, request).await?;
             Ok(EmbedResponse {
                 images: images.into_iter().map(embedding).collect(),
@@ -100,7 +100,7 @@ impl proto::reward_service_server::RewardService for RewardApi {
             texts = req.texts.len()
         );
         observe("Similarity", span, async {
-            let query = validate::similarity(req, self.engine.limits())?;
+            let query = validate::similarity(req, self.engine.bounds())?;
             let result = self.engine.similarity(&caller, query).await?;
             Ok(SimilarityResponse {
                 similarities: result.similarities,
@@ -130,8 +130,8 @@ impl proto::reward_service_server::RewardService for RewardApi {
                 server_version: env!("CARGO_PKG_VERSION").to_string(),
                 quantized: info.model.quantized(),
                 precision: info.model.precision.to_string(),
-                max_images_per_request: info.max_images_per_request as u32,
-                max_pixels_per_image: info.max_pixels_per_image,
+                max_images_per_request: info.limits.max_images_per_request as u32,
+                max_pixels_per_image: info.limits.max_pixels_per_image,
                 model_fingerprint: info.fingerprint.clone(),
                 device: info.provider.to_string(),
                 random_weights: info.model.random_weights,

@@ -9,10 +9,10 @@
 //! [`crate::input::preprocess::Preprocessor::inspect`] on the blocking pool, the one place that reads
 //! them; what needs the loaded head (its frame count) is checked where the head is resolved.
 
-use crate::engine::EngineInfo;
 use crate::error::ServiceError;
 use crate::input::preprocess::ImageData;
 use crate::input::templates::Templates;
+use crate::limits::Limits;
 use crate::proto::{
     self, EmbedRequest, ScoreTrajectoryRequest, SimilarityRequest, TemplateSet, image::Data,
 };
@@ -20,57 +20,39 @@ use crate::recipe::similarity::{DEFAULT_HIGH, DEFAULT_LOW};
 use crate::recipe::trajectory::FrameCount;
 
 /// Longest text accepted, in bytes (CLIP sees at most 77 tokens of it anyway).
-pub const MAX_TEXT_BYTES: usize = 16 * 1024;
+pub(crate) const MAX_TEXT_BYTES: usize = 16 * 1024;
 
 /// Most frames a request may ask to sample from one trajectory.
-pub const MAX_SAMPLED_FRAMES: usize = 1024;
+pub(crate) const MAX_SAMPLED_FRAMES: usize = 1024;
 
-/// The server's per-request limits, from its flags.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Limits {
-    /// Most images in one request (`--max-images-per-request`).
-    pub max_images: usize,
-    /// Most texts in one Embed request (`--max-texts-per-request`).
-    pub max_texts: usize,
-    /// Most custom templates (`--max-templates`).
-    pub max_templates: usize,
-    /// Longest custom template in bytes (`--max-template-bytes`).
-    pub max_template_bytes: usize,
-    /// The model's embedding size, which a client's goal vector must have.
-    pub embedding_dim: usize,
-}
-
-impl Limits {
-    /// The limits an engine serves under.
-    pub fn of(info: &EngineInfo) -> Self {
-        Self {
-            max_images: info.max_images_per_request,
-            max_texts: info.max_texts_per_request,
-            max_templates: info.max_templates,
-            max_template_bytes: info.max_template_bytes,
-            embedding_dim: info.embedding_dim,
-        }
-    }
+/// What a request is checked against: the server's limits (its flags) and the model's
+/// embedding size, which a client's goal vector must have.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Bounds {
+    /// The server's limits.
+    pub(crate) limits: Limits,
+    /// The model's embedding size.
+    pub(crate) embedding_dim: usize,
 }
 
 /// Proof that a value came out of this module's checks; nothing else can make one.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Checked(());
+pub(crate) struct Checked(());
 
 /// A checked Embed request: images and texts within their limits, at least one of them.
 #[derive(Debug, Clone)]
-pub struct ValidEmbed {
+pub(crate) struct ValidEmbed {
     /// The images, each carrying data, at most `max_images`.
     pub images: Vec<ImageData>,
     /// The texts, each non-empty and short enough, at most `max_texts`.
     pub texts: Vec<String>,
     /// Sealed: built only by [`embed`].
-    pub checked: Checked,
+    _sealed: Checked,
 }
 
 /// What the images of a Similarity request are scored against.
 #[derive(Debug, Clone, PartialEq)]
-pub enum Goal {
+pub(crate) enum Goal {
     /// One goal text for every image (`text`).
     Shared(String),
     /// One goal text per image, in image order (`texts`).
@@ -83,7 +65,7 @@ pub enum Goal {
 
 /// The similarity range mapped onto rewards -1 to 0, checked usable in f32.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Scale {
+pub(crate) struct Scale {
     /// Similarity mapped to reward -1.
     pub low: f32,
     /// Similarity mapped to reward 0.
@@ -92,7 +74,7 @@ pub struct Scale {
 
 /// The VLM-RM goal-baseline option.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Baseline {
+pub(crate) struct Baseline {
     /// The baseline text.
     pub text: String,
     /// Projection strength in [0, 1].
@@ -101,7 +83,7 @@ pub struct Baseline {
 
 /// A checked Similarity request.
 #[derive(Debug, Clone)]
-pub struct ValidSimilarity {
+pub(crate) struct ValidSimilarity {
     /// The frames to score, at least one, at most `max_images`.
     pub images: Vec<ImageData>,
     /// The goal text(s); per-image goals number exactly as many as the images.
@@ -113,12 +95,12 @@ pub struct ValidSimilarity {
     /// The goal-baseline option.
     pub baseline: Option<Baseline>,
     /// Sealed: built only by [`similarity`].
-    pub checked: Checked,
+    _sealed: Checked,
 }
 
 /// One trajectory of a ScoreTrajectory request.
 #[derive(Debug, Clone)]
-pub struct Trajectory {
+pub(crate) struct Trajectory {
     /// Its frames in time order, at least one.
     pub frames: Vec<ImageData>,
     /// Its instruction, non-empty and short enough.
@@ -127,7 +109,7 @@ pub struct Trajectory {
 
 /// A checked ScoreTrajectory request.
 #[derive(Debug, Clone)]
-pub struct ValidTrajectories {
+pub(crate) struct ValidTrajectories {
     /// At least one trajectory.
     pub trajectories: Vec<Trajectory>,
     /// The head's name; empty picks the only head.
@@ -135,11 +117,11 @@ pub struct ValidTrajectories {
     /// Frames to sample from each.
     pub frames: FrameCount,
     /// Sealed: built only by [`score_trajectory`].
-    pub checked: Checked,
+    _sealed: Checked,
 }
 
 /// Checks an Embed request.
-pub fn embed(req: EmbedRequest, limits: &Limits) -> Result<ValidEmbed, ServiceError> {
+pub(crate) fn embed(req: EmbedRequest, bounds: &Bounds) -> Result<ValidEmbed, ServiceError> {
     if req.images.is_empty() && req.texts.is_empty() {
         return Err(ServiceError::invalid(
             "request is empty: send images, texts or both",
@@ -148,25 +130,25 @@ pub fn embed(req: EmbedRequest, limits: &Limits) -> Result<ValidEmbed, ServiceEr
     count(
         "texts",
         req.texts.len(),
-        limits.max_texts,
+        bounds.limits.max_texts_per_request,
         "--max-texts-per-request",
     )?;
     for (i, t) in req.texts.iter().enumerate() {
         text(&format!("texts[{i}]"), t)?;
     }
     Ok(ValidEmbed {
-        images: images("images", req.images, limits)?,
+        images: images("images", req.images, bounds)?,
         texts: req.texts,
-        checked: Checked(()),
+        _sealed: Checked(()),
     })
 }
 
 /// Checks a Similarity request.
-pub fn similarity(
+pub(crate) fn similarity(
     req: SimilarityRequest,
-    limits: &Limits,
+    bounds: &Bounds,
 ) -> Result<ValidSimilarity, ServiceError> {
-    let templates = templates(req.templates, req.custom_templates, limits)?;
+    let templates = templates(req.templates, req.custom_templates, bounds)?;
     if req.baseline.is_empty() && req.alpha != 0.0 {
         return Err(ServiceError::invalid("alpha is set but baseline is empty"));
     }
@@ -203,7 +185,7 @@ pub fn similarity(
         Some("prompt") => Goal::Prompt(req.prompt),
         Some("goal_embedding") => Goal::Embedding(goal_vector(
             req.goal_embedding.map(|e| e.values).unwrap_or_default(),
-            limits.embedding_dim,
+            bounds.embedding_dim,
         )?),
         _ => {
             text("text", &req.text)?;
@@ -235,17 +217,19 @@ pub fn similarity(
         ));
     }
     Ok(ValidSimilarity {
-        images: images("images", req.images, limits)?,
+        images: images("images", req.images, bounds)?,
         goal,
         templates,
         scale,
         baseline,
-        checked: Checked(()),
+        _sealed: Checked(()),
     })
 }
 
 /// Checks a ScoreTrajectory request (the sampled-frame total is checked once the head is known).
-pub fn score_trajectory(req: ScoreTrajectoryRequest) -> Result<ValidTrajectories, ServiceError> {
+pub(crate) fn score_trajectory(
+    req: ScoreTrajectoryRequest,
+) -> Result<ValidTrajectories, ServiceError> {
     if req.trajectories.is_empty() {
         return Err(ServiceError::invalid(
             "trajectories is empty: send at least one trajectory",
@@ -282,7 +266,7 @@ pub fn score_trajectory(req: ScoreTrajectoryRequest) -> Result<ValidTrajectories
         trajectories,
         head: req.head,
         frames,
-        checked: Checked(()),
+        _sealed: Checked(()),
     })
 }
 
@@ -321,12 +305,12 @@ fn count(field: &str, n: usize, limit: usize, flag: &'static str) -> Result<(), 
 fn images(
     field: &str,
     images: Vec<proto::Image>,
-    limits: &Limits,
+    bounds: &Bounds,
 ) -> Result<Vec<ImageData>, ServiceError> {
     count(
         field,
         images.len(),
-        limits.max_images,
+        bounds.limits.max_images_per_request,
         "--max-images-per-request",
     )?;
     image_data(images, field)
@@ -351,7 +335,7 @@ fn image_data(images: Vec<proto::Image>, field: &str) -> Result<Vec<ImageData>, 
         .collect()
 }
 
-fn templates(set: i32, custom: Vec<String>, limits: &Limits) -> Result<Templates, ServiceError> {
+fn templates(set: i32, custom: Vec<String>, bounds: &Bounds) -> Result<Templates, ServiceError> {
     let set = TemplateSet::try_from(set)
         .map_err(|_| ServiceError::invalid(format!("templates has unknown value {set}")))?;
     if set != TemplateSet::Custom && !custom.is_empty() {
@@ -364,7 +348,10 @@ fn templates(set: i32, custom: Vec<String>, limits: &Limits) -> Result<Templates
         TemplateSet::Photo => Templates::Photo,
         TemplateSet::Imagenet80 => Templates::ImageNet80,
         TemplateSet::Custom => {
-            let (most, bytes) = (limits.max_templates, limits.max_template_bytes);
+            let (most, bytes) = (
+                bounds.limits.max_templates,
+                bounds.limits.max_template_bytes,
+            );
             if custom.len() > most {
                 return Err(ServiceError::invalid(format!(
                     "custom_templates has {} items, more than the limit of {most} (--max-templates)",
@@ -426,13 +413,18 @@ mod tests {
     use super::*;
     use crate::proto::{Image, RawImage};
 
-    const LIMITS: Limits = Limits {
-        max_images: 4,
-        max_texts: 2,
-        max_templates: 2,
-        max_template_bytes: 16,
-        embedding_dim: 3,
-    };
+    fn bounds() -> Bounds {
+        Bounds {
+            limits: Limits {
+                max_images_per_request: 4,
+                max_texts_per_request: 2,
+                max_templates: 2,
+                max_template_bytes: 16,
+                ..Limits::default()
+            },
+            embedding_dim: 3,
+        }
+    }
 
     fn image() -> Image {
         Image {
@@ -461,12 +453,12 @@ mod tests {
 
     #[test]
     fn a_goal_is_one_text_or_one_text_per_image() {
-        let shared = similarity(request(2), &LIMITS).unwrap();
+        let shared = similarity(request(2), &bounds()).unwrap();
         assert_eq!(shared.goal, Goal::Shared("a red snake".into()));
         let mut per_image = request(2);
         per_image.text.clear();
         per_image.texts = vec!["a red snake".into(), "a blue snake".into()];
-        let v = similarity(per_image.clone(), &LIMITS).unwrap();
+        let v = similarity(per_image.clone(), &bounds()).unwrap();
         assert_eq!(
             v.goal,
             Goal::PerImage(vec!["a red snake".into(), "a blue snake".into()])
@@ -474,16 +466,18 @@ mod tests {
 
         let mut both = per_image.clone();
         both.text = "a red snake".into();
-        assert!(refused(similarity(both, &LIMITS)).contains("text and texts are both set"));
+        assert!(refused(similarity(both, &bounds())).contains("text and texts are both set"));
         let mut short = per_image.clone();
         short.texts.pop();
-        assert!(refused(similarity(short, &LIMITS)).contains("texts has 1 items but images has 2"));
+        assert!(
+            refused(similarity(short, &bounds())).contains("texts has 1 items but images has 2")
+        );
         let mut blank = per_image;
         blank.texts[1] = " ".into();
-        assert_eq!(refused(similarity(blank, &LIMITS)), "texts[1] is empty");
+        assert_eq!(refused(similarity(blank, &bounds())), "texts[1] is empty");
         let mut none = request(1);
         none.text.clear();
-        assert_eq!(refused(similarity(none, &LIMITS)), "text is empty");
+        assert_eq!(refused(similarity(none, &bounds())), "text is empty");
     }
 
     #[test]
@@ -493,46 +487,46 @@ mod tests {
             goal_embedding: Some(proto::Embedding { values }),
             ..Default::default()
         };
-        let v = similarity(with(vec![0.0, 3.0, 4.0]), &LIMITS).unwrap();
+        let v = similarity(with(vec![0.0, 3.0, 4.0]), &bounds()).unwrap();
         assert_eq!(v.goal, Goal::Embedding(vec![0.0, 0.6, 0.8]));
-        assert!(refused(similarity(with(vec![1.0; 4]), &LIMITS)).contains("has 4 values"));
-        assert!(refused(similarity(with(vec![0.0; 3]), &LIMITS)).contains("all zeros"));
-        let nan = refused(similarity(with(vec![1.0, f32::NAN, 0.0]), &LIMITS));
+        assert!(refused(similarity(with(vec![1.0; 4]), &bounds())).contains("has 4 values"));
+        assert!(refused(similarity(with(vec![0.0; 3]), &bounds())).contains("all zeros"));
+        let nan = refused(similarity(with(vec![1.0, f32::NAN, 0.0]), &bounds()));
         assert!(nan.contains("goal_embedding[1]"), "{nan}");
         let mut two = with(vec![1.0, 0.0, 0.0]);
         two.prompt = "red_W".into();
-        let e = refused(similarity(two, &LIMITS));
+        let e = refused(similarity(two, &bounds()));
         assert!(e.contains("prompt and goal_embedding are both set"), "{e}");
         let mut prompt = request(1);
         prompt.text.clear();
         prompt.prompt = "red_W".into();
         assert_eq!(
-            similarity(prompt, &LIMITS).unwrap().goal,
+            similarity(prompt, &bounds()).unwrap().goal,
             Goal::Prompt("red_W".into())
         );
     }
 
     #[test]
     fn every_limit_is_named_with_its_flag() {
-        assert!(refused(similarity(request(5), &LIMITS)).contains("--max-images-per-request"));
-        assert!(refused(similarity(request(0), &LIMITS)).contains("images is empty"));
+        assert!(refused(similarity(request(5), &bounds())).contains("--max-images-per-request"));
+        assert!(refused(similarity(request(0), &bounds())).contains("images is empty"));
         let texts = EmbedRequest {
             images: vec![],
             texts: vec!["a".into(); 3],
         };
-        assert!(refused(embed(texts, &LIMITS)).contains("--max-texts-per-request"));
+        assert!(refused(embed(texts, &bounds())).contains("--max-texts-per-request"));
         let mut custom = request(1);
         custom.templates = TemplateSet::Custom as i32;
         custom.custom_templates = vec!["{}".into(); 3];
-        assert!(refused(similarity(custom.clone(), &LIMITS)).contains("--max-templates"));
+        assert!(refused(similarity(custom.clone(), &bounds())).contains("--max-templates"));
         custom.custom_templates = vec!["a photo of {} in the dark".into()];
-        assert!(refused(similarity(custom, &LIMITS)).contains("--max-template-bytes"));
+        assert!(refused(similarity(custom, &bounds())).contains("--max-template-bytes"));
         let mut tight = request(1);
         (tight.low, tight.high) = (Some(0.3), Some(0.3));
-        assert!(refused(similarity(tight, &LIMITS)).contains("must be below high"));
+        assert!(refused(similarity(tight, &bounds())).contains("must be below high"));
         let mut alpha = request(1);
         alpha.alpha = 0.5;
-        assert!(refused(similarity(alpha, &LIMITS)).contains("baseline is empty"));
+        assert!(refused(similarity(alpha, &bounds())).contains("baseline is empty"));
     }
 
     #[test]

@@ -51,19 +51,20 @@ pub struct BatcherConfig {
     pub fair_reserve: f64,
 }
 
-impl Default for BatcherConfig {
-    fn default() -> Self {
+impl BatcherConfig {
+    /// A batcher of `max_batch` items under the server's `limits`.
+    pub fn new(limits: &crate::limits::Limits, max_batch: usize) -> Self {
         Self {
-            max_batch: 32,
-            max_delay: Duration::from_millis(5),
-            queue_size: 1024,
-            fair_reserve: 0.25,
+            max_batch,
+            max_delay: limits.max_delay,
+            queue_size: limits.queue_size,
+            fair_reserve: limits.fair_reserve,
         }
     }
 }
 
 /// What a job's caller receives: its row or why there is none.
-pub type Reply = Result<Vec<f32>, ServiceError>;
+pub(crate) type Reply = Result<Vec<f32>, ServiceError>;
 
 struct Job<I> {
     input: I,
@@ -76,7 +77,7 @@ struct Job<I> {
 }
 
 /// A cheap, cloneable handle to one tower's batching thread.
-pub struct Batcher<I> {
+pub(crate) struct Batcher<I> {
     shared: Arc<Shared<I>>,
     /// Counts the handles: the thread stops when the last one is gone.
     _handle: Arc<HandleCount<I>>,
@@ -134,7 +135,7 @@ impl<I> Clone for Batcher<I> {
 /// Each [`Reservation::submit_all`] turns slots into queued jobs; slots never used go back to
 /// the queue when the reservation is dropped. While held, the slots are announced work, so a
 /// forming batch waits (at most `max_delay`) for the items still being prepared.
-pub struct Reservation<I> {
+pub(crate) struct Reservation<I> {
     batcher: Batcher<I>,
     tenant: Arc<str>,
     label: Arc<str>,
@@ -155,7 +156,7 @@ impl<I> Drop for Reservation<I> {
 impl<I: Send + 'static> Reservation<I> {
     /// Queues `inputs` in reserved slots as one group, which the thread never splits across
     /// batches unless it is larger than `max_batch`; the receivers yield their rows in order.
-    pub fn submit_all(
+    pub(crate) fn submit_all(
         &mut self,
         inputs: Vec<I>,
     ) -> Result<Vec<oneshot::Receiver<Reply>>, ServiceError> {
@@ -208,7 +209,11 @@ impl<I: Send + 'static> Reservation<I> {
 
 impl<I: Send + 'static> Batcher<I> {
     /// Starts the batching thread for `model`, named `name` in metrics and errors.
-    pub fn spawn<M>(name: &'static str, model: M, config: BatcherConfig) -> std::io::Result<Self>
+    pub(crate) fn spawn<M>(
+        name: &'static str,
+        model: M,
+        config: BatcherConfig,
+    ) -> std::io::Result<Self>
     where
         M: BatchModel<Input = I>,
     {
@@ -245,7 +250,7 @@ impl<I: Send + 'static> Batcher<I> {
     }
 
     /// The recent model time of one batch, once a batch has run.
-    pub fn batch_time(&self) -> Option<Duration> {
+    pub(crate) fn batch_time(&self) -> Option<Duration> {
         match self.shared.batch_micros.load(Ordering::Relaxed) {
             0 => None,
             us => Some(Duration::from_micros(us)),
@@ -255,7 +260,7 @@ impl<I: Send + 'static> Batcher<I> {
     /// How long `count` more items of `caller`'s tenant would wait for their rows: the batches
     /// ahead of them in fair order (the tenant's own backlog, scaled by its share, at most the
     /// whole queue), plus their own.
-    pub fn estimated_wait(&self, caller: &Caller, count: usize) -> Option<Duration> {
+    pub(crate) fn estimated_wait(&self, caller: &Caller, count: usize) -> Option<Duration> {
         let batch = self.batch_time()?;
         let (own, total, weights) = {
             let queue = self.shared.lock();
@@ -298,7 +303,11 @@ impl<I: Send + 'static> Batcher<I> {
     /// A deadline shorter than the estimated wait: DEADLINE_EXCEEDED at once. Too few free
     /// slots now, or the tenant over its share: RESOURCE_EXHAUSTED at once, so overload is shed
     /// before any work.
-    pub fn reserve(&self, caller: &Caller, count: usize) -> Result<Reservation<I>, ServiceError> {
+    pub(crate) fn reserve(
+        &self,
+        caller: &Caller,
+        count: usize,
+    ) -> Result<Reservation<I>, ServiceError> {
         let capacity = self.config.queue_size;
         if count > capacity {
             return Err(ServiceError::invalid_field(
@@ -359,7 +368,8 @@ impl<I: Send + 'static> Batcher<I> {
     }
 
     /// Queues one item; the receiver yields its row. Refuses at once when the queue is full.
-    pub fn submit(
+    #[cfg(test)]
+    pub(crate) fn submit(
         &self,
         caller: &Caller,
         input: I,
@@ -372,7 +382,8 @@ impl<I: Send + 'static> Batcher<I> {
     ///
     /// The slots for all of them are reserved first, so either every input is queued or none
     /// is (RESOURCE_EXHAUSTED, nothing queued).
-    pub async fn run_all(
+    #[cfg(test)]
+    pub(crate) async fn run_all(
         &self,
         caller: &Caller,
         inputs: Vec<I>,
@@ -382,7 +393,7 @@ impl<I: Send + 'static> Batcher<I> {
     }
 
     /// Waits for the rows of queued jobs, in order.
-    pub async fn wait_all(
+    pub(crate) async fn wait_all(
         &self,
         pending: Vec<oneshot::Receiver<Reply>>,
     ) -> Result<Vec<Vec<f32>>, ServiceError> {
@@ -394,7 +405,10 @@ impl<I: Send + 'static> Batcher<I> {
     }
 
     /// Waits for the row of one queued job.
-    pub async fn wait(&self, rx: oneshot::Receiver<Reply>) -> Result<Vec<f32>, ServiceError> {
+    pub(crate) async fn wait(
+        &self,
+        rx: oneshot::Receiver<Reply>,
+    ) -> Result<Vec<f32>, ServiceError> {
         rx.await.map_err(|_| {
             ServiceError::Unavailable(format!("the {} tower stopped mid-request", self.name))
         })?

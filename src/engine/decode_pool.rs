@@ -30,7 +30,7 @@ const UNIT: u64 = 1024;
 
 /// The bounded decode pool in front of the vision batcher.
 #[derive(Clone)]
-pub struct DecodePool {
+pub(crate) struct DecodePool {
     preprocessor: Preprocessor,
     budget: Arc<Semaphore>,
     budget_bytes: u64,
@@ -40,7 +40,7 @@ pub struct DecodePool {
 impl DecodePool {
     /// A pool that holds at most `budget_bytes` of preprocessing memory and runs at most
     /// `workers` images at once.
-    pub fn new(preprocessor: Preprocessor, budget_bytes: u64, workers: usize) -> Self {
+    pub(crate) fn new(preprocessor: Preprocessor, budget_bytes: u64, workers: usize) -> Self {
         let units = (budget_bytes / UNIT).clamp(1, Semaphore::MAX_PERMITS as u64) as usize;
         Self {
             preprocessor,
@@ -92,7 +92,7 @@ impl DecodePool {
 
     /// Preprocesses `images` under the budget and embeds them through `vision`, in order;
     /// `name(i)` names item `i` in errors.
-    pub async fn embed(
+    pub(crate) async fn embed(
         &self,
         vision: &Batcher<Vec<f32>>,
         caller: &Caller,

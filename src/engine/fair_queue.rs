@@ -32,7 +32,7 @@ struct Flow<J> {
 }
 
 /// Jobs of many tenants, taken in weighted fair order.
-pub struct FairQueue<J> {
+pub(super) struct FairQueue<J> {
     clock: f64,
     flows: HashMap<Arc<str>, Flow<J>>,
     len: usize,
@@ -50,23 +50,23 @@ impl<J> Default for FairQueue<J> {
 
 impl<J> FairQueue<J> {
     /// Jobs queued, all tenants.
-    pub fn len(&self) -> usize {
+    pub(super) fn len(&self) -> usize {
         self.len
     }
 
     /// Whether nothing is queued.
-    pub fn is_empty(&self) -> bool {
+    pub(super) fn is_empty(&self) -> bool {
         self.len == 0
     }
 
     /// Jobs queued for `tenant`.
-    pub fn len_of(&self, tenant: &str) -> usize {
+    pub(super) fn len_of(&self, tenant: &str) -> usize {
         self.flows.get(tenant).map_or(0, |f| f.len)
     }
 
     /// The sum of the weights of the tenants with queued jobs, counting `weight` for `tenant`
     /// whether or not it has any (the share it would get if it queued now).
-    pub fn weights_with(&self, tenant: &str, weight: u32) -> u64 {
+    pub(super) fn weights_with(&self, tenant: &str, weight: u32) -> u64 {
         let others: u64 = self
             .flows
             .iter()
@@ -77,7 +77,7 @@ impl<J> FairQueue<J> {
     }
 
     /// Queues `jobs` as one group of `tenant` (of `weight`).
-    pub fn push(&mut self, tenant: &Arc<str>, weight: u32, jobs: Vec<J>) {
+    pub(super) fn push(&mut self, tenant: &Arc<str>, weight: u32, jobs: Vec<J>) {
         if jobs.is_empty() {
             return;
         }
@@ -100,7 +100,7 @@ impl<J> FairQueue<J> {
     }
 
     /// Takes up to `max` jobs in fair order, with the tenant of each.
-    pub fn pop(&mut self, max: usize, out: &mut Vec<(Arc<str>, J)>) {
+    pub(super) fn pop(&mut self, max: usize, out: &mut Vec<(Arc<str>, J)>) {
         let mut left = max;
         while left > 0 {
             let Some(name) = self

@@ -23,18 +23,18 @@ struct State {
 }
 
 /// A counting semaphore with weighted fair waiting.
-pub struct FairSemaphore {
+pub(super) struct FairSemaphore {
     state: Mutex<State>,
 }
 
 /// One permit of a [`FairSemaphore`]; handed to the next fair waiter when dropped.
-pub struct FairPermit {
+pub(super) struct FairPermit {
     semaphore: Arc<FairSemaphore>,
 }
 
 impl FairSemaphore {
     /// A semaphore of `permits` (at least one).
-    pub fn new(permits: usize) -> Arc<Self> {
+    pub(super) fn new(permits: usize) -> Arc<Self> {
         Arc::new(Self {
             state: Mutex::new(State {
                 free: permits.max(1),
@@ -48,7 +48,7 @@ impl FairSemaphore {
     }
 
     /// Waits for a permit as `tenant` of `weight`.
-    pub async fn acquire(self: &Arc<Self>, tenant: &Arc<str>, weight: u32) -> FairPermit {
+    pub(super) async fn acquire(self: &Arc<Self>, tenant: &Arc<str>, weight: u32) -> FairPermit {
         let rx = {
             let mut state = self.lock();
             if state.free > 0 {

@@ -2,11 +2,12 @@
 //! threads, the decode pool that preprocesses images under a memory budget, and the text cache.
 //! Tests call it in-process; the gRPC layer is a thin skin over it.
 
-pub mod batcher;
-pub mod decode_pool;
+pub(crate) mod batcher;
+pub(crate) mod decode_pool;
 mod fair_queue;
 mod fair_semaphore;
 mod pipeline;
-pub mod text_cache;
+pub(crate) mod text_cache;
 
-pub use pipeline::{Engine, EngineConfig, EngineInfo};
+pub(crate) use pipeline::Engine;
+pub use pipeline::EngineConfig;

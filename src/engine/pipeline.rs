@@ -9,7 +9,7 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use crate::api::validate::{Goal, Limits, Scale, ValidEmbed, ValidSimilarity, ValidTrajectories};
+use crate::api::validate::{Bounds, Goal, Scale, ValidEmbed, ValidSimilarity, ValidTrajectories};
 use crate::engine::batcher::{BatchModel, Batcher, BatcherConfig};
 use crate::engine::decode_pool::DecodePool;
 use crate::engine::text_cache::TextCache;
@@ -17,6 +17,7 @@ use crate::error::{ServiceError, StartupError};
 use crate::input::preprocess::{ImageData, Preprocessor};
 use crate::input::templates::Templates;
 use crate::input::tokenize::ClipTokenizer;
+use crate::limits::{DEFAULT_MAX_BATCH, Limits};
 use crate::onnx::clip_model::{SessionOptions, TextTower, VisionTower};
 use crate::onnx::device::Provider;
 use crate::onnx::model_dir::{ModelDir, Precision};
@@ -39,28 +40,12 @@ pub struct EngineConfig {
     pub ort_lib: Option<PathBuf>,
     /// How each tower's ONNX session runs (threads, spinning).
     pub session: SessionOptions,
-    /// The vision tower's batcher limits.
-    pub vision: BatcherConfig,
-    /// The text tower's batcher limits.
-    pub text: BatcherConfig,
-    /// Most images accepted in one request.
-    pub max_images_per_request: usize,
-    /// Most pixels accepted in one image.
-    pub max_pixels_per_image: u64,
-    /// Prompts kept in the text-embedding cache (0 disables it).
-    pub text_cache_size: usize,
-    /// Most bytes the text cache holds (prompts and embeddings).
-    pub text_cache_bytes: usize,
-    /// Most bytes of preprocessing memory in flight server-wide (decoded pixels and buffers).
-    pub max_decode_bytes: u64,
+    /// Most items in one model run (both towers).
+    pub max_batch: usize,
+    /// The server's bounds (per request, per pool), from its flags.
+    pub limits: Limits,
     /// Most images preprocessed at once.
     pub decode_threads: usize,
-    /// Most texts in one Embed request.
-    pub max_texts_per_request: usize,
-    /// Most custom templates in one request.
-    pub max_templates: usize,
-    /// Longest custom template, in bytes.
-    pub max_template_bytes: usize,
     /// Pad every text batch to the full context instead of its longest row.
     pub pad_text_to_context: bool,
     /// Trajectory reward heads to serve, `(name, file)`.
@@ -81,17 +66,9 @@ impl EngineConfig {
             session: SessionOptions::cpu(
                 std::thread::available_parallelism().map_or(1, |n| n.get()),
             ),
-            vision: BatcherConfig::default(),
-            text: BatcherConfig::default(),
-            max_images_per_request: 256,
-            max_pixels_per_image: 4096 * 4096,
-            text_cache_size: 4096,
-            text_cache_bytes: 64 << 20,
-            max_decode_bytes: 512 << 20,
+            max_batch: DEFAULT_MAX_BATCH,
+            limits: Limits::default(),
             decode_threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
-            max_texts_per_request: 256,
-            max_templates: 128,
-            max_template_bytes: 1024,
             pad_text_to_context: false,
             heads: Vec::new(),
             prompts: Vec::new(),
@@ -102,7 +79,7 @@ impl EngineConfig {
 
 /// What the engine reports about itself (the `Info` RPC).
 #[derive(Debug, Clone)]
-pub struct EngineInfo {
+pub(crate) struct EngineInfo {
     /// The model directory in use.
     pub model: ModelDir,
     /// Embedding size measured on the loaded graphs.
@@ -115,21 +92,13 @@ pub struct EngineInfo {
     pub vision: BatcherConfig,
     /// The text batcher's limits.
     pub text: BatcherConfig,
-    /// Most images in one request.
-    pub max_images_per_request: usize,
-    /// Most pixels in one image.
-    pub max_pixels_per_image: u64,
-    /// Most texts in one Embed request.
-    pub max_texts_per_request: usize,
-    /// Most custom templates in one request.
-    pub max_templates: usize,
-    /// Longest custom template, in bytes.
-    pub max_template_bytes: usize,
+    /// The server's bounds.
+    pub limits: Limits,
 }
 
 /// Similarities and rewards, one per image.
 #[derive(Debug, Clone, PartialEq)]
-pub struct SimilarityResult {
+pub(crate) struct SimilarityResult {
     /// Cosine similarity of each image with the goal embedding.
     pub similarities: Vec<f32>,
     /// Scaled similarity, or the goal-baseline reward when a baseline was given.
@@ -138,7 +107,7 @@ pub struct SimilarityResult {
 
 /// Trajectory rewards, one per trajectory.
 #[derive(Debug, Clone, PartialEq)]
-pub struct TrajectoryScores {
+pub(crate) struct TrajectoryScores {
     /// Rewards on the training data's scale.
     pub rewards: Vec<f32>,
     /// The head's z-scored outputs.
@@ -146,9 +115,9 @@ pub struct TrajectoryScores {
 }
 
 /// The loaded model behind its batchers.
-pub struct Engine {
+pub(crate) struct Engine {
     info: EngineInfo,
-    limits: Limits,
+    bounds: Bounds,
     decoder: DecodePool,
     tokenizer: Arc<ClipTokenizer>,
     vision: Batcher<Vec<f32>>,
@@ -160,7 +129,7 @@ pub struct Engine {
 
 impl Engine {
     /// Loads the model directory, starts both towers and checks that they run.
-    pub fn load(config: &EngineConfig) -> Result<Self, StartupError> {
+    pub(crate) fn load(config: &EngineConfig) -> Result<Self, StartupError> {
         let model = ModelDir::open(&config.model_dir, config.precision)?;
         let env = crate::onnx::runtime::environment(config.ort_lib.as_deref())?;
         let tokenizer = Arc::new(ClipTokenizer::from_file(
@@ -227,11 +196,10 @@ impl Engine {
         }
         let mut config = config.clone();
         if let Some(batch) = config.gpu_max_batch.filter(|_| provider.is_gpu()) {
-            config.vision.max_batch = batch;
-            config.text.max_batch = batch;
+            config.max_batch = batch;
         }
         if provider != Provider::Cpu {
-            warm_up(&mut vision, config.vision.max_batch, &model.vision_onnx)?;
+            warm_up(&mut vision, config.max_batch, &model.vision_onnx)?;
         }
         // "off", or where the bound buffers live ("page-locked" on CUDA and TensorRT).
         let io_binding = vision
@@ -271,7 +239,7 @@ impl Engine {
 
     /// An engine over any two tower models: what [`Engine::load`] does once the ONNX sessions
     /// run, and what unit tests do with fake towers (no ONNX Runtime needed).
-    pub fn assemble<V, T>(
+    pub(crate) fn assemble<V, T>(
         config: &EngineConfig,
         model: ModelDir,
         (fingerprint, provider): (String, Provider),
@@ -286,45 +254,53 @@ impl Engine {
     {
         let spawn_failed =
             |e: std::io::Error| StartupError::Serve(format!("cannot start batcher thread: {e}"));
-        let preprocessor = Preprocessor::new(model.image.clone(), config.max_pixels_per_image);
+        let preprocessor =
+            Preprocessor::new(model.image.clone(), config.limits.max_pixels_per_image);
+        let batcher = BatcherConfig::new(&config.limits, config.max_batch);
         let info = EngineInfo {
             model,
             embedding_dim,
             fingerprint,
             provider,
-            vision: config.vision,
-            text: config.text,
-            max_images_per_request: config.max_images_per_request,
-            max_pixels_per_image: config.max_pixels_per_image,
-            max_texts_per_request: config.max_texts_per_request,
-            max_templates: config.max_templates,
-            max_template_bytes: config.max_template_bytes,
+            vision: batcher,
+            text: batcher,
+            limits: config.limits,
         };
         Ok(Self {
-            vision: Batcher::spawn("vision", vision, config.vision).map_err(spawn_failed)?,
-            text: Batcher::spawn("text", text, config.text).map_err(spawn_failed)?,
-            limits: Limits::of(&info),
+            vision: Batcher::spawn("vision", vision, batcher).map_err(spawn_failed)?,
+            text: Batcher::spawn("text", text, batcher).map_err(spawn_failed)?,
+            bounds: Bounds {
+                limits: info.limits,
+                embedding_dim: info.embedding_dim,
+            },
             info,
-            decoder: DecodePool::new(preprocessor, config.max_decode_bytes, config.decode_threads),
+            decoder: DecodePool::new(
+                preprocessor,
+                config.limits.max_decode_bytes,
+                config.decode_threads,
+            ),
             tokenizer,
-            cache: TextCache::new(config.text_cache_size, config.text_cache_bytes),
+            cache: TextCache::new(
+                config.limits.text_cache_size,
+                config.limits.text_cache_bytes,
+            ),
             heads,
             prompts,
         })
     }
 
     /// What the engine runs and its limits.
-    pub fn info(&self) -> &EngineInfo {
+    pub(crate) fn info(&self) -> &EngineInfo {
         &self.info
     }
 
     /// The per-request limits requests are validated against ([`crate::api::validate`]).
-    pub fn limits(&self) -> &Limits {
-        &self.limits
+    pub(crate) fn bounds(&self) -> &Bounds {
+        &self.bounds
     }
 
     /// Normalised embeddings of a checked Embed request's images and texts, in order.
-    pub async fn embed(
+    pub(crate) async fn embed(
         &self,
         caller: &Caller,
         request: ValidEmbed,
@@ -451,7 +427,7 @@ impl Engine {
     }
 
     /// Cosine similarities and rewards of each image against its goal.
-    pub async fn similarity(
+    pub(crate) async fn similarity(
         &self,
         caller: &Caller,
         q: ValidSimilarity,
@@ -553,12 +529,12 @@ impl Engine {
     }
 
     /// The trajectory reward heads.
-    pub fn heads(&self) -> &Heads {
+    pub(crate) fn heads(&self) -> &Heads {
         &self.heads
     }
 
     /// The learned prompts.
-    pub fn prompts(&self) -> &Prompts {
+    pub(crate) fn prompts(&self) -> &Prompts {
         &self.prompts
     }
 
@@ -568,7 +544,7 @@ impl Engine {
     /// the sampled frames are decoded, and those of every trajectory go to the vision batcher
     /// together. Instructions are embedded verbatim (cached). [`features`] builds the head's
     /// input, as in training.
-    pub async fn score_trajectories(
+    pub(crate) async fn score_trajectories(
         &self,
         caller: &Caller,
         q: ValidTrajectories,
@@ -576,11 +552,11 @@ impl Engine {
         let (_, loaded) = self.heads.get(&q.head)?;
         let n = q.frames.resolve(loaded.head.meta.num_frames);
         let plan = FramePlan::new(q.trajectories.iter().map(|t| t.frames.len()), n);
-        if plan.frames.len() > self.info.max_images_per_request {
+        if plan.frames.len() > self.info.limits.max_images_per_request {
             return Err(ServiceError::invalid(format!(
                 "the trajectories' sampled frames number {}, more than the limit of {} images per request; send fewer trajectories per request",
                 plan.frames.len(),
-                self.info.max_images_per_request
+                self.info.limits.max_images_per_request
             )));
         }
         self.take_quota(caller, plan.frames.len())?;
@@ -705,7 +681,7 @@ mod tests {
     fn engine(text_queue: usize) -> (Engine, Arc<Mutex<Vec<usize>>>) {
         let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/tiny-clip");
         let mut config = EngineConfig::new(&root);
-        config.text.queue_size = text_queue;
+        config.limits.queue_size = text_queue;
         let model = ModelDir::open(&root, Precision::Fp32).unwrap();
         let fingerprint = model.fingerprint().unwrap();
         let head = root.join("heads/synth/head.safetensors");
@@ -738,7 +714,7 @@ mod tests {
     }
 
     async fn similarities(engine: &Engine, request: SimilarityRequest) -> Vec<f32> {
-        let q = validate::similarity(request, engine.limits()).unwrap();
+        let q = validate::similarity(request, engine.bounds()).unwrap();
         engine
             .similarity(&Caller::anonymous(), q)
             .await
@@ -839,7 +815,7 @@ mod tests {
                     images: traj.frames,
                     texts: vec![traj.instruction],
                 },
-                engine.limits(),
+                engine.bounds(),
             )
             .unwrap();
             let (rows, text) = engine.embed(&Caller::anonymous(), v).await.unwrap();

@@ -12,7 +12,7 @@ use lru::LruCache;
 const ENTRY_OVERHEAD: usize = 96;
 
 /// A shared map from prompt to its normalised embedding, bounded in entries and in bytes.
-pub struct TextCache {
+pub(crate) struct TextCache {
     inner: Option<Mutex<Inner>>,
     max_bytes: usize,
 }
@@ -28,7 +28,7 @@ fn entry_bytes(prompt: &str, embedding: &[f32]) -> usize {
 
 impl TextCache {
     /// A cache of at most `capacity` prompts and `max_bytes` bytes; 0 for either disables it.
-    pub fn new(capacity: usize, max_bytes: usize) -> Self {
+    pub(crate) fn new(capacity: usize, max_bytes: usize) -> Self {
         Self {
             inner: NonZeroUsize::new(capacity)
                 .filter(|_| max_bytes > 0)
@@ -49,7 +49,7 @@ impl TextCache {
     }
 
     /// The embedding of `prompt` if cached, counting a hit or a miss.
-    pub fn get(&self, prompt: &str) -> Option<Arc<[f32]>> {
+    pub(crate) fn get(&self, prompt: &str) -> Option<Arc<[f32]>> {
         let found = self.lock().and_then(|mut c| c.lru.get(prompt).cloned());
         match found {
             Some(_) => metrics::counter!("reward_text_cache_hits_total").increment(1),
@@ -60,7 +60,7 @@ impl TextCache {
 
     /// Stores the embedding of `prompt`, evicting the least recently used ones until both
     /// bounds hold. An entry larger than the whole byte bound is not stored.
-    pub fn put(&self, prompt: String, embedding: Arc<[f32]>) {
+    pub(crate) fn put(&self, prompt: String, embedding: Arc<[f32]>) {
         let size = entry_bytes(&prompt, &embedding);
         if size > self.max_bytes {
             return;
@@ -91,19 +91,19 @@ impl TextCache {
 
     /// Prompts cached now.
     #[cfg(test)]
-    pub fn len(&self) -> usize {
+    pub(crate) fn len(&self) -> usize {
         self.lock().map_or(0, |c| c.lru.len())
     }
 
     /// Bytes the cached entries take, by the cache's own accounting.
     #[cfg(test)]
-    pub fn bytes(&self) -> usize {
+    pub(crate) fn bytes(&self) -> usize {
         self.lock().map_or(0, |c| c.bytes)
     }
 
     /// Whether nothing is cached.
     #[cfg(test)]
-    pub fn is_empty(&self) -> bool {
+    pub(crate) fn is_empty(&self) -> bool {
         self.len() == 0
     }
 }

@@ -20,7 +20,7 @@ use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer
 const BICUBIC_SUPPORT: f64 = 2.0;
 
 /// Dimensions after resizing the shortest edge to `target` (torchvision's rule for an int size).
-pub fn resized_dims(width: u32, height: u32, target: u32) -> (u64, u64) {
+pub(crate) fn resized_dims(width: u32, height: u32, target: u32) -> (u64, u64) {
     let long_for = |long: u32, short: u32| u64::from(target) * u64::from(long) / u64::from(short);
     if width <= height {
         (u64::from(target), long_for(height, width))
@@ -30,7 +30,7 @@ pub fn resized_dims(width: u32, height: u32, target: u32) -> (u64, u64) {
 }
 
 /// Python's `round`: halves go to the even neighbour.
-pub fn round_half_even(x: f64) -> f64 {
+pub(crate) fn round_half_even(x: f64) -> f64 {
     let r = x.round();
     if (x - x.trunc()).abs() == 0.5 && r % 2.0 != 0.0 {
         r - x.signum()

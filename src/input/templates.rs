@@ -7,14 +7,14 @@
 use crate::error::ServiceError;
 
 /// The 80 prompt templates CLIP used for ImageNet zero-shot classification, one `{}` each.
-pub const IMAGENET80: &str = include_str!("../../data/imagenet80_templates.txt");
+pub(crate) const IMAGENET80: &str = include_str!("../../data/imagenet80_templates.txt");
 
 /// The single template of CLIP's paper for most data sets.
-pub const PHOTO: &str = "a photo of a {}.";
+pub(crate) const PHOTO: &str = "a photo of a {}.";
 
 /// A choice of templates for one request.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub enum Templates {
+pub(crate) enum Templates {
     /// The text is used verbatim.
     None,
     /// `"a photo of a {}."`.
@@ -27,7 +27,7 @@ pub enum Templates {
 
 impl Templates {
     /// Checks a custom list: it must be non-empty and every template must contain `{}`.
-    pub fn custom(list: Vec<String>) -> Result<Self, ServiceError> {
+    pub(crate) fn custom(list: Vec<String>) -> Result<Self, ServiceError> {
         if list.is_empty() {
             return Err(ServiceError::invalid(
                 "custom_templates is empty but templates is TEMPLATE_SET_CUSTOM",
@@ -42,7 +42,7 @@ impl Templates {
     }
 
     /// The prompts to embed for `text`, in template order.
-    pub fn prompts(&self, text: &str) -> Vec<String> {
+    pub(crate) fn prompts(&self, text: &str) -> Vec<String> {
         match self {
             Self::None => vec![text.to_string()],
             Self::Photo => vec![fill(PHOTO, text)],

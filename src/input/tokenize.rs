@@ -16,9 +16,9 @@ use unicode_normalization::UnicodeNormalization;
 use crate::error::StartupError;
 
 /// Token that opens every sequence in CLIP's vocabulary.
-pub const START_TOKEN: &str = "<|startoftext|>";
+pub(crate) const START_TOKEN: &str = "<|startoftext|>";
 /// Token that closes every sequence; the text tower pools at its first occurrence.
-pub const END_TOKEN: &str = "<|endoftext|>";
+pub(crate) const END_TOKEN: &str = "<|endoftext|>";
 
 /// A CLIP tokenizer: cleaning, BPE and start/end wrapping.
 pub struct ClipTokenizer {

@@ -326,7 +326,7 @@ impl TextTower {
 }
 
 /// Pads token rows with zeros (OpenAI's padding) to `width`, with the matching attention mask.
-pub fn pad_rows(rows: &[Vec<i64>], width: usize) -> (Vec<i64>, Vec<i64>) {
+pub(crate) fn pad_rows(rows: &[Vec<i64>], width: usize) -> (Vec<i64>, Vec<i64>) {
     let mut ids = vec![0i64; rows.len() * width];
     let mut mask = vec![0i64; rows.len() * width];
     for (r, row) in rows.iter().enumerate() {

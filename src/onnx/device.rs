@@ -249,7 +249,7 @@ pub struct ProviderOptions {
 
 /// Why the folder of `--openvino-cache-dir` cannot be used.
 #[derive(Debug, thiserror::Error)]
-pub enum CacheDirError {
+pub(crate) enum CacheDirError {
     /// Something other than a folder is at the path.
     #[error("--openvino-cache-dir {}: not a folder", path.display())]
     NotAFolder {
@@ -278,7 +278,7 @@ pub enum CacheDirError {
 /// checks that a file can be written there. OpenVINO itself would create a missing folder, but on
 /// a path it cannot use (a file, a read-only folder) it fails the model's compilation with a
 /// multi-line exception that names neither the flag nor the folder.
-pub fn prepare_cache_dir(dir: &Path) -> Result<(), CacheDirError> {
+pub(crate) fn prepare_cache_dir(dir: &Path) -> Result<(), CacheDirError> {
     let path = || dir.to_path_buf();
     if std::fs::metadata(dir).is_ok_and(|m| !m.is_dir()) {
         return Err(CacheDirError::NotAFolder { path: path() });
@@ -421,7 +421,7 @@ fn flags_have(cpuinfo: &str, flag: &str) -> bool {
 /// builder and the provider in use. A provider that fails is logged when another follows it,
 /// and is the start-up error when it was the last. An OpenVINO cache folder is made ready first
 /// when the chain has OpenVINO, and one that cannot be used stops start-up whatever follows.
-pub fn apply(
+pub(crate) fn apply(
     mut builder: SessionBuilder,
     device: &Device,
     options: &ProviderOptions,

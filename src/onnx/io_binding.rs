@@ -90,7 +90,7 @@ impl fmt::Display for HostMemory {
 }
 
 /// The host memory a bound session on `provider` uses.
-pub fn host_memory(provider: &Provider) -> HostMemory {
+pub(crate) fn host_memory(provider: &Provider) -> HostMemory {
     match provider {
         Provider::Cuda { .. } | Provider::TensorRt { .. } => HostMemory::PageLocked,
         Provider::Cpu | Provider::OpenVino { .. } => HostMemory::Ordinary,
@@ -99,7 +99,7 @@ pub fn host_memory(provider: &Provider) -> HostMemory {
 
 /// A session's input allocator and output binding: each batch is written into a tensor from
 /// `allocator`, bound, run, and read back from the bound output.
-pub struct BoundIo {
+pub(crate) struct BoundIo {
     binding: IoBinding,
     allocator: Allocator,
     output_info: MemoryInfo<'static>,
@@ -111,7 +111,7 @@ pub struct BoundIo {
 impl BoundIo {
     /// Makes the input allocator and output memory for `session` (running on `provider`); fails
     /// where the provider has no such allocator.
-    pub fn new(
+    pub(crate) fn new(
         session: &Session,
         provider: &Provider,
         input: &str,
@@ -147,14 +147,14 @@ impl BoundIo {
     }
 
     /// Where the buffers live.
-    pub fn memory(&self) -> HostMemory {
+    pub(crate) fn memory(&self) -> HostMemory {
         self.memory
     }
 
     /// Runs `rows` as one batch of shape `shape` and hands the output's shape and values to
     /// `read`. There must be `shape[0]` rows of `shape[1..]` floats each (the tower checks them
     /// before it calls this).
-    pub fn run<R>(
+    pub(crate) fn run<R>(
         &mut self,
         session: &mut Session,
         rows: &[Vec<f32>],

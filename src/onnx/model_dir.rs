@@ -233,7 +233,7 @@ fn read_json(path: &Path) -> Result<Value, StartupError> {
 }
 
 /// Largest image side accepted from a config (no CLIP takes more than a few hundred pixels).
-pub const MAX_IMAGE_SIDE: u64 = 4096;
+pub(crate) const MAX_IMAGE_SIDE: u64 = 4096;
 
 /// A positive integer no larger than `max`, or a message naming `key`.
 fn bounded_int(key: &str, v: &Value, max: u64) -> Result<u64, String> {
@@ -253,7 +253,7 @@ fn finite(key: &str, v: &Value) -> Result<f64, String> {
 /// Reads the CLIP image transform, accepting both forms of `size` and `crop_size`.
 ///
 /// Every field the server uses is type- and range-checked; the error names the field.
-pub fn parse_preprocessor(path: &Path, json: &Value) -> Result<ImageConfig, StartupError> {
+pub(crate) fn parse_preprocessor(path: &Path, json: &Value) -> Result<ImageConfig, StartupError> {
     let bad = |reason: &str| StartupError::malformed(path, reason);
     let Some(json) = json.as_object() else {
         return Err(bad("not a JSON object"));
@@ -345,10 +345,10 @@ pub fn parse_preprocessor(path: &Path, json: &Value) -> Result<ImageConfig, Star
 }
 
 /// Longest context accepted from `config.json`.
-pub const MAX_CONTEXT: u64 = 4096;
+pub(crate) const MAX_CONTEXT: u64 = 4096;
 
 /// Reads `(projection_dim, context_length)` from `config.json`, with CLIP's defaults (512, 77).
-pub fn parse_config(path: &Path, json: &Value) -> Result<(usize, usize), StartupError> {
+pub(crate) fn parse_config(path: &Path, json: &Value) -> Result<(usize, usize), StartupError> {
     if !json.is_object() {
         return Err(StartupError::malformed(path, "not a JSON object"));
     }

@@ -16,7 +16,7 @@ const INSTALL_HINT: &str = "install it with `make venv` (or `python3 -m venv .ve
      or point --ort-lib / ORT_DYLIB_PATH at libonnxruntime.so";
 
 /// Finds the ONNX Runtime library, trying `explicit` first.
-pub fn locate(explicit: Option<&Path>) -> Result<PathBuf, StartupError> {
+pub(crate) fn locate(explicit: Option<&Path>) -> Result<PathBuf, StartupError> {
     if let Some(path) = explicit {
         return existing(path, "--ort-lib");
     }

@@ -17,7 +17,7 @@ use thiserror::Error;
 use crate::recipe::f32_tensors::{read, to_le_bytes, view};
 
 /// The `format` metadata value of head files this version reads and writes.
-pub const FORMAT: &str = "reward-head/1";
+pub(crate) const FORMAT: &str = "reward-head/1";
 
 /// Why a head file cannot be read, written or used.
 #[derive(Debug, Error)]

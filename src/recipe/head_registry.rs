@@ -5,11 +5,11 @@ use std::path::{Path, PathBuf};
 
 use crate::recipe::head::RewardHead;
 use crate::recipe::registry::Entry;
-pub use crate::recipe::registry::Registry;
+pub(crate) use crate::recipe::registry::Registry;
 
 /// A head as loaded from its file.
 #[derive(Debug, Clone)]
-pub struct LoadedHead {
+pub(crate) struct LoadedHead {
     /// The head itself.
     pub head: RewardHead,
     /// SHA-256 of the file it came from, hex.
@@ -36,7 +36,7 @@ impl Entry for LoadedHead {
 }
 
 /// The named reward heads.
-pub type Heads = Registry<LoadedHead>;
+pub(crate) type Heads = Registry<LoadedHead>;
 
 /// Parses a `--head NAME=PATH` argument.
 pub fn parse_spec(spec: &str) -> Result<(String, PathBuf), String> {

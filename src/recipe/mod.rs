@@ -2,11 +2,11 @@
 //! compute the same thing: CLIP Snake's similarity and RoboReward's trajectory pooling and head,
 //! the named files a server serves (heads, learned prompts) and the helpers that write them.
 
-pub mod atomic_file;
-pub mod f32_tensors;
-pub mod head;
-pub mod head_registry;
-pub mod prompts;
-pub mod registry;
-pub mod similarity;
-pub mod trajectory;
+pub(crate) mod atomic_file;
+pub(crate) mod f32_tensors;
+pub(crate) mod head;
+pub(crate) mod head_registry;
+pub(crate) mod prompts;
+pub(crate) mod registry;
+pub(crate) mod similarity;
+pub(crate) mod trajectory;

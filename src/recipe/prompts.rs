@@ -16,11 +16,11 @@ use crate::recipe::head::hex_sha256;
 use crate::recipe::registry::{Entry, Registry};
 
 /// The `format` metadata value of learned-prompt files this version reads.
-pub const FORMAT: &str = "reward-server learned prompt v1";
+pub(crate) const FORMAT: &str = "reward-server learned prompt v1";
 
 /// A learned prompt as loaded from its file.
 #[derive(Debug, Clone, PartialEq)]
-pub struct LearnedPrompt {
+pub(crate) struct LearnedPrompt {
     /// The tuned prompt's text embedding, L2-normalised on load.
     pub embedding: Vec<f32>,
     /// The goal text the context vectors precede.
@@ -37,7 +37,7 @@ pub struct LearnedPrompt {
 
 impl LearnedPrompt {
     /// Parses a learned-prompt file's bytes; the error says what is wrong.
-    pub fn from_bytes(bytes: &[u8]) -> Result<Self, String> {
+    pub(crate) fn from_bytes(bytes: &[u8]) -> Result<Self, String> {
         let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| e.to_string())?;
         let meta = header.metadata().clone().unwrap_or_default();
         let get = |key: &str| {
@@ -117,7 +117,7 @@ impl Entry for LearnedPrompt {
 }
 
 /// The named learned prompts.
-pub type Prompts = Registry<LearnedPrompt>;
+pub(crate) type Prompts = Registry<LearnedPrompt>;
 
 /// Parses a `--prompt NAME=PATH` argument.
 pub fn parse_spec(spec: &str) -> Result<(String, PathBuf), String> {

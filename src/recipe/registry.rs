@@ -15,7 +15,7 @@ use std::time::SystemTime;
 use crate::error::{ServiceError, StartupError};
 
 /// A kind of file a [`Registry`] serves: how to load one, and how to name it to users.
-pub trait Entry: Send + Sync + Sized + 'static {
+pub(crate) trait Entry: Send + Sync + Sized + 'static {
     /// The flag that names these files, e.g. "--head".
     const FLAG: &'static str;
     /// What one is called in messages, e.g. "head".
@@ -56,14 +56,14 @@ struct Slot<T> {
 }
 
 /// The named entries, each swappable on its own.
-pub struct Registry<T> {
+pub(crate) struct Registry<T> {
     slots: BTreeMap<String, Slot<T>>,
     fingerprint: String,
     embedding_dim: usize,
 }
 
 /// Parses a `NAME=PATH` argument of `flag`.
-pub fn parse_spec(flag: &str, spec: &str) -> Result<(String, PathBuf), String> {
+pub(crate) fn parse_spec(flag: &str, spec: &str) -> Result<(String, PathBuf), String> {
     let (name, path) = spec
         .split_once('=')
         .ok_or_else(|| format!("{flag} {spec:?} is not NAME=PATH"))?;
@@ -86,7 +86,7 @@ pub fn parse_spec(flag: &str, spec: &str) -> Result<(String, PathBuf), String> {
 
 impl<T: Entry> Registry<T> {
     /// Loads every `(name, path)`, refusing files that do not match the model.
-    pub fn load(
+    pub(crate) fn load(
         specs: &[(String, PathBuf)],
         fingerprint: &str,
         embedding_dim: usize,
@@ -125,7 +125,7 @@ impl<T: Entry> Registry<T> {
     }
 
     /// The entry called `name`; an empty name picks the only one when there is exactly one.
-    pub fn get(&self, name: &str) -> Result<(String, Arc<T>), ServiceError> {
+    pub(crate) fn get(&self, name: &str) -> Result<(String, Arc<T>), ServiceError> {
         let known = || self.slots.keys().cloned().collect::<Vec<_>>().join(", ");
         let none = || {
             format!(
@@ -180,7 +180,7 @@ impl<T: Entry> Registry<T> {
     }
 
     /// Every entry with its path, in name order.
-    pub fn list(&self) -> Vec<(String, PathBuf, Arc<T>)> {
+    pub(crate) fn list(&self) -> Vec<(String, PathBuf, Arc<T>)> {
         self.slots
             .iter()
             .map(|(name, slot)| {
@@ -195,7 +195,7 @@ impl<T: Entry> Registry<T> {
     ///
     /// A file that cannot be read, parsed or matched keeps the old entry; it is tried again when
     /// the file changes again.
-    pub fn reload_changed(&self) -> usize {
+    pub(crate) fn reload_changed(&self) -> usize {
         let mut swapped = 0;
         for (name, slot) in &self.slots {
             let now = stamp(&slot.path);
@@ -228,7 +228,7 @@ impl<T: Entry> Registry<T> {
     }
 
     /// Whether nothing is loaded.
-    pub fn is_empty(&self) -> bool {
+    pub(crate) fn is_empty(&self) -> bool {
         self.slots.is_empty()
     }
 }

@@ -5,12 +5,12 @@
 //! normalised embeddings, re-normalised) and the VLM-RM goal-baseline reward.
 
 /// Default similarity that maps to reward -1.
-pub const DEFAULT_LOW: f32 = 0.2;
+pub(crate) const DEFAULT_LOW: f32 = 0.2;
 /// Default similarity that maps to reward 0.
-pub const DEFAULT_HIGH: f32 = 0.4;
+pub(crate) const DEFAULT_HIGH: f32 = 0.4;
 
 /// Scales `v` to unit L2 norm in place; an all-zero vector stays zero.
-pub fn l2_normalize(v: &mut [f32]) {
+pub(crate) fn l2_normalize(v: &mut [f32]) {
     let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
     if norm > 0.0 {
         v.iter_mut().for_each(|x| *x /= norm);
@@ -25,7 +25,7 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
 
 /// Cosine similarity of two vectors of any norm (0 when either is zero).
 #[cfg(test)]
-pub fn cosine(a: &[f32], b: &[f32]) -> f32 {
+pub(crate) fn cosine(a: &[f32], b: &[f32]) -> f32 {
     let na = dot(a, a).sqrt();
     let nb = dot(b, b).sqrt();
     if na == 0.0 || nb == 0.0 {
@@ -36,7 +36,7 @@ pub fn cosine(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// The CLIP Snake reward: `(s - low) / (high - low) - 1`, so `low` maps to -1 and `high` to 0.
-pub fn scaled_reward(similarity: f32, low: f32, high: f32) -> f32 {
+pub(crate) fn scaled_reward(similarity: f32, low: f32, high: f32) -> f32 {
     (similarity - low) / (high - low) - 1.0
 }
 

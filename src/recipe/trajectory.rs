@@ -41,7 +41,7 @@ pub fn distinct_indices(total: usize, n: usize) -> Vec<usize> {
 
 /// How many frames a request samples from each trajectory.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum FrameCount {
+pub(crate) enum FrameCount {
     /// The head's own number (what it was trained on).
     HeadDefault,
     /// Every frame.
@@ -52,7 +52,7 @@ pub enum FrameCount {
 
 impl FrameCount {
     /// The `n` of [`sample_indices`] for a head trained on `head_n` frames (0 there is all).
-    pub fn resolve(self, head_n: usize) -> usize {
+    pub(crate) fn resolve(self, head_n: usize) -> usize {
         match self {
             Self::HeadDefault => head_n,
             Self::All => 0,
@@ -67,7 +67,7 @@ impl FrameCount {
 /// `frames` lists them (trajectory, frame) in order and `picks[t]` is trajectory `t`'s sampled
 /// sequence as positions into `frames`.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct FramePlan {
+pub(crate) struct FramePlan {
     /// The distinct frames to embed, as (trajectory, frame index), trajectory by trajectory.
     pub frames: Vec<(usize, usize)>,
     /// Each trajectory's sampled frames, repeats included, as positions into `frames`.
@@ -76,7 +76,7 @@ pub struct FramePlan {
 
 impl FramePlan {
     /// The plan for trajectories of `lengths` frames, `n` sampled from each ([`sample_indices`]).
-    pub fn new(lengths: impl IntoIterator<Item = usize>, n: usize) -> Self {
+    pub(crate) fn new(lengths: impl IntoIterator<Item = usize>, n: usize) -> Self {
         let mut frames = Vec::new();
         let mut picks = Vec::new();
         for (t, total) in lengths.into_iter().enumerate() {
@@ -97,7 +97,7 @@ impl FramePlan {
 /// The pooled, L2-normalised mean of frame embeddings (each normalised first); `None` when empty.
 ///
 /// It is the same normalised mean as prompt ensembling ([`ensemble`]), over frames.
-pub fn pool_mean<'a>(frames: impl IntoIterator<Item = &'a [f32]>) -> Option<Vec<f32>> {
+pub(crate) fn pool_mean<'a>(frames: impl IntoIterator<Item = &'a [f32]>) -> Option<Vec<f32>> {
     ensemble(frames)
 }
 

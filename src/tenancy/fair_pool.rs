@@ -22,7 +22,7 @@ use std::sync::{Arc, Mutex};
 
 /// Why a pool refused.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PoolRefusal {
+pub(crate) enum PoolRefusal {
     /// The pool is full for everyone.
     Full {
         /// The pool's capacity.
@@ -51,7 +51,7 @@ struct Usage {
 
 /// A bounded pool shared fairly by tenants. Cheap to clone.
 #[derive(Debug, Clone)]
-pub struct FairPool {
+pub(crate) struct FairPool {
     capacity: u64,
     reserve: u64,
     usage: Arc<Mutex<Usage>>,
@@ -59,7 +59,7 @@ pub struct FairPool {
 
 /// Units taken from a [`FairPool`] by one tenant; given back when dropped.
 #[derive(Debug)]
-pub struct PoolPermit {
+pub(crate) struct PoolPermit {
     pool: FairPool,
     tenant: Arc<str>,
     units: u64,
@@ -68,7 +68,7 @@ pub struct PoolPermit {
 impl FairPool {
     /// A pool of `capacity` units whose last `reserve_fraction` (0 to 1) is kept for tenants
     /// within their fair share.
-    pub fn new(capacity: u64, reserve_fraction: f64) -> Self {
+    pub(crate) fn new(capacity: u64, reserve_fraction: f64) -> Self {
         let capacity = capacity.max(1);
         let reserve = ((capacity as f64) * reserve_fraction.clamp(0.0, 1.0)).round() as u64;
         Self {
@@ -79,7 +79,7 @@ impl FairPool {
     }
 
     /// The pool's capacity.
-    pub fn capacity(&self) -> u64 {
+    pub(crate) fn capacity(&self) -> u64 {
         self.capacity
     }
 
@@ -96,7 +96,7 @@ impl FairPool {
     }
 
     /// `tenant`'s weighted fair share of the pool among the tenants holding units now.
-    pub fn share_of(&self, tenant: &str, weight: u32) -> f64 {
+    pub(crate) fn share_of(&self, tenant: &str, weight: u32) -> f64 {
         let usage = self.lock();
         let mut sum = u64::from(weight.max(1));
         for (name, &(_, w)) in &usage.tenants {
@@ -113,7 +113,7 @@ impl FairPool {
 
     /// Takes `units` for `tenant` (of `weight`, with an optional own `quota` of this pool), or
     /// says why not. Never blocks.
-    pub fn try_acquire(
+    pub(crate) fn try_acquire(
         &self,
         tenant: &Arc<str>,
         weight: u32,
@@ -202,12 +202,12 @@ impl FairPool {
 
 impl PoolPermit {
     /// Units held.
-    pub fn units(&self) -> u64 {
+    pub(crate) fn units(&self) -> u64 {
         self.units
     }
 
     /// Splits off `units` into a permit of their own (for a queue job that leaves on its own).
-    pub fn split(&mut self, units: u64) -> PoolPermit {
+    pub(crate) fn split(&mut self, units: u64) -> PoolPermit {
         let units = units.min(self.units);
         self.units -= units;
         PoolPermit {
@@ -218,7 +218,7 @@ impl PoolPermit {
     }
 
     /// Adds another permit of the same pool and tenant to this one.
-    pub fn merge(&mut self, mut other: PoolPermit) {
+    pub(crate) fn merge(&mut self, mut other: PoolPermit) {
         debug_assert!(Arc::ptr_eq(&self.pool.usage, &other.pool.usage));
         self.units += std::mem::take(&mut other.units);
     }

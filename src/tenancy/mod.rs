@@ -2,16 +2,16 @@
 //! admission to the bounded pools ([`fair_pool`]). The batchers' fair queues live with them
 //! (`engine/fair_queue.rs`); the rule all three follow is in `docs/sharing.md`.
 
-pub mod fair_pool;
-pub mod tenant;
+pub(crate) mod fair_pool;
+pub(crate) mod tenant;
 
 use std::time::Instant;
 
-pub use tenant::Tenant;
+pub(crate) use tenant::Tenant;
 
 /// The request context the engine needs: whose work it is and when its caller stops waiting.
 #[derive(Debug, Clone)]
-pub struct Caller {
+pub(crate) struct Caller {
     /// The tenant the request belongs to.
     pub tenant: Tenant,
     /// When the caller's deadline (or `--request-timeout`) passes, if ever.
@@ -20,7 +20,7 @@ pub struct Caller {
 
 impl Caller {
     /// A caller of an anonymous tenant with no deadline (in-process use and tests).
-    pub fn anonymous() -> Self {
+    pub(crate) fn anonymous() -> Self {
         Self {
             tenant: Tenant::anonymous("local"),
             deadline: None,

@@ -18,13 +18,13 @@ use governor::clock::{Clock, DefaultClock};
 use governor::{Quota, RateLimiter};
 
 /// Longest tenant name, in bytes.
-pub const MAX_TENANT_NAME: usize = 64;
+pub(crate) const MAX_TENANT_NAME: usize = 64;
 
 /// The metric label of tenants beyond `--max-tenant-labels`.
-pub const OTHER_LABEL: &str = "other";
+pub(crate) const OTHER_LABEL: &str = "other";
 
 /// Checks a tenant name: 1 to [`MAX_TENANT_NAME`] characters of `A-Z a-z 0-9 . _ : @ -`.
-pub fn check_name(name: &str) -> Result<(), String> {
+pub(crate) fn check_name(name: &str) -> Result<(), String> {
     if name.is_empty() {
         return Err("a tenant name is empty".into());
     }
@@ -48,7 +48,7 @@ pub fn check_name(name: &str) -> Result<(), String> {
 
 /// What the key file says of one tenant.
 #[derive(Debug, Clone, PartialEq)]
-pub struct TenantPolicy {
+pub(crate) struct TenantPolicy {
     /// Its weight in fair queuing and fair admission (default 1).
     pub weight: u32,
     /// Most images a second it may send (a token bucket), if limited.
@@ -76,7 +76,7 @@ type Bucket = RateLimiter<
 
 /// One tenant: its name, metric label, weight and quotas. Cheap to clone.
 #[derive(Clone)]
-pub struct Tenant(Arc<TenantInner>);
+pub(crate) struct Tenant(Arc<TenantInner>);
 
 struct TenantInner {
     name: Arc<str>,
@@ -96,7 +96,7 @@ impl std::fmt::Debug for Tenant {
 
 /// Why a tenant's quota refused a request.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct QuotaRefusal {
+pub(crate) struct QuotaRefusal {
     /// The tenant's limit, in images a second.
     pub limit: u32,
     /// When the bucket will hold enough.
@@ -119,43 +119,43 @@ impl Tenant {
     }
 
     /// A tenant outside any book (tests and in-process callers): weight 1, no quotas.
-    pub fn anonymous(name: &str) -> Self {
+    pub(crate) fn anonymous(name: &str) -> Self {
         let name: Arc<str> = Arc::from(name);
         Self::new(name.clone(), name, TenantPolicy::default(), 0)
     }
 
     /// The tenant's name (validated; safe to echo).
-    pub fn name(&self) -> &str {
+    pub(crate) fn name(&self) -> &str {
         &self.0.name
     }
 
     /// The shared name, for keys of per-tenant maps.
-    pub fn key(&self) -> &Arc<str> {
+    pub(crate) fn key(&self) -> &Arc<str> {
         &self.0.name
     }
 
     /// Its metric label: its name, or `other` beyond `--max-tenant-labels`.
-    pub fn label(&self) -> &str {
+    pub(crate) fn label(&self) -> &str {
         &self.0.label
     }
 
     /// Its shared metric label.
-    pub fn label_arc(&self) -> &Arc<str> {
+    pub(crate) fn label_arc(&self) -> &Arc<str> {
         &self.0.label
     }
 
     /// Its weight (at least 1).
-    pub fn weight(&self) -> u32 {
+    pub(crate) fn weight(&self) -> u32 {
         self.0.policy.weight.max(1)
     }
 
     /// Its quota of concurrent reward RPCs, if any.
-    pub fn max_concurrent(&self) -> Option<usize> {
+    pub(crate) fn max_concurrent(&self) -> Option<usize> {
         self.0.policy.max_concurrent
     }
 
     /// Takes `images` from the tenant's images-per-second bucket, or says when to retry.
-    pub fn take_images(&self, images: usize) -> Result<(), QuotaRefusal> {
+    pub(crate) fn take_images(&self, images: usize) -> Result<(), QuotaRefusal> {
         let (Some(bucket), Some(rate)) = (&self.0.bucket, self.0.policy.images_per_second) else {
             return Ok(());
         };
@@ -180,7 +180,7 @@ impl Tenant {
 
 /// The tenants a server knows: the key file's, with their policies, and the bounded label set.
 #[derive(Debug)]
-pub struct TenantBook {
+pub(crate) struct TenantBook {
     max_labels: usize,
     /// The bucket burst: a tenant may always send one full request.
     burst: u32,
@@ -197,7 +197,7 @@ const MAX_REMEMBERED: usize = 4096;
 impl TenantBook {
     /// A book with no key-file tenants, `max_labels` labels for the others, and quota buckets
     /// that hold at least `burst` images.
-    pub fn new(max_labels: usize, burst: usize) -> Self {
+    pub(crate) fn new(max_labels: usize, burst: usize) -> Self {
         Self {
             max_labels,
             burst: u32::try_from(burst).unwrap_or(u32::MAX),
@@ -207,7 +207,7 @@ impl TenantBook {
     }
 
     /// Replaces the key file's tenants (at start and on reload); their metric series start at 0.
-    pub fn set_policies(&self, policies: &[(String, TenantPolicy)]) {
+    pub(crate) fn set_policies(&self, policies: &[(String, TenantPolicy)]) {
         let mut known = self.known.lock().unwrap_or_else(|p| p.into_inner());
         for (name, policy) in policies {
             let name: Arc<str> = Arc::from(name.as_str());
@@ -224,7 +224,7 @@ impl TenantBook {
 
     /// The tenant named `name` (checked by the caller), created with the default policy and
     /// the next free label (or `other`) when first seen.
-    pub fn resolve(&self, name: &str) -> Tenant {
+    pub(crate) fn resolve(&self, name: &str) -> Tenant {
         let mut known = self.known.lock().unwrap_or_else(|p| p.into_inner());
         if let Some(t) = known.get(name) {
             return t.clone();

@@ -26,7 +26,7 @@ use crate::tenancy::tenant::{TenantPolicy, check_name};
 
 /// Why a request was refused.
 #[derive(Debug, Error, Clone, Copy, PartialEq, Eq)]
-pub enum AuthError {
+pub(crate) enum AuthError {
     /// No `authorization: Bearer` metadata.
     #[error("this server requires an API key: send `authorization: Bearer <key>` metadata")]
     Missing,
@@ -37,7 +37,7 @@ pub enum AuthError {
 
 impl AuthError {
     /// The metric label of this refusal.
-    pub fn label(self) -> &'static str {
+    pub(crate) fn label(self) -> &'static str {
         match self {
             Self::Missing => "missing",
             Self::Invalid => "invalid",
@@ -57,7 +57,7 @@ struct KeySet {
 }
 
 /// The API keys in force, reloadable.
-pub struct ApiKeys {
+pub(crate) struct ApiKeys {
     path: PathBuf,
     current: RwLock<Arc<KeySet>>,
 }
@@ -185,7 +185,7 @@ fn read_keys(path: &Path) -> Result<KeySet, String> {
 
 impl ApiKeys {
     /// Loads the key file at `path`; a missing, unreadable or empty file is a start-up error.
-    pub fn load(path: &Path) -> Result<Self, StartupError> {
+    pub(crate) fn load(path: &Path) -> Result<Self, StartupError> {
         let keys = read_keys(path).map_err(|e| {
             StartupError::Serve(format!(
                 "API key file {} cannot be used: {e}",
@@ -199,12 +199,12 @@ impl ApiKeys {
     }
 
     /// Number of keys in force.
-    pub fn len(&self) -> usize {
+    pub(crate) fn len(&self) -> usize {
         self.keys().digests.len()
     }
 
     /// The tenants of the keys in force, with their policies.
-    pub fn policies(&self) -> Vec<(String, TenantPolicy)> {
+    pub(crate) fn policies(&self) -> Vec<(String, TenantPolicy)> {
         self.keys().policies.clone()
     }
 
@@ -217,7 +217,7 @@ impl ApiKeys {
 
     /// Re-reads the file if its size or modification time changed. Returns whether new keys are
     /// in force; a file that cannot be used is logged and the old keys kept.
-    pub fn reload_if_changed(&self) -> bool {
+    pub(crate) fn reload_if_changed(&self) -> bool {
         let now = stamp(&self.path);
         if now.is_some() && now == self.keys().stamp {
             return false;
@@ -240,7 +240,7 @@ impl ApiKeys {
     }
 
     /// Checks the request's `authorization` metadata; returns the key's tenant.
-    pub fn check(&self, headers: &HeaderMap) -> Result<String, AuthError> {
+    pub(crate) fn check(&self, headers: &HeaderMap) -> Result<String, AuthError> {
         let value = headers
             .get(http::header::AUTHORIZATION)
             .ok_or(AuthError::Missing)?;

@@ -45,7 +45,7 @@ pub struct ConnectionLimits {
 
 /// What the request layer and the socket share about one connection.
 #[derive(Debug)]
-pub struct ConnectionState {
+pub(crate) struct ConnectionState {
     opened: Instant,
     /// Requests in flight on this connection.
     active: AtomicUsize,
@@ -55,7 +55,7 @@ pub struct ConnectionState {
 
 impl ConnectionState {
     /// Marks a request in flight until the guard is dropped.
-    pub fn enter(self: &Arc<Self>) -> ActiveGuard {
+    pub(crate) fn enter(self: &Arc<Self>) -> ActiveGuard {
         self.active.fetch_add(1, Ordering::SeqCst);
         ActiveGuard(self.clone())
     }
@@ -72,7 +72,7 @@ impl ConnectionState {
 }
 
 /// A request in flight on a connection.
-pub struct ActiveGuard(Arc<ConnectionState>);
+pub(crate) struct ActiveGuard(Arc<ConnectionState>);
 
 impl Drop for ActiveGuard {
     fn drop(&mut self) {
@@ -84,7 +84,7 @@ impl Drop for ActiveGuard {
 
 /// The connection info tonic puts into every request's extensions.
 #[derive(Debug, Clone)]
-pub struct ConnectionInfo {
+pub(crate) struct ConnectionInfo {
     /// The connection's shared state.
     pub state: Arc<ConnectionState>,
     /// The peer's address, if the socket knows it.
@@ -94,7 +94,7 @@ pub struct ConnectionInfo {
 }
 
 /// An accepted TCP connection under [`ConnectionLimits`].
-pub struct Watched {
+pub(crate) struct Watched {
     stream: TcpStream,
     limits: ConnectionLimits,
     state: Arc<ConnectionState>,
@@ -104,7 +104,7 @@ pub struct Watched {
 
 impl Watched {
     /// Wraps an accepted stream; its handshake clock starts now.
-    pub fn new(stream: TcpStream, limits: ConnectionLimits) -> Self {
+    pub(crate) fn new(stream: TcpStream, limits: ConnectionLimits) -> Self {
         Self {
             stream,
             limits,
@@ -224,7 +224,7 @@ fn common_name(der: &[u8]) -> Option<String> {
 }
 
 /// One accepted connection, plain or TLS.
-pub enum Conn {
+pub(crate) enum Conn {
     /// Plaintext HTTP/2.
     Plain(Watched),
     /// HTTP/2 over TLS.
@@ -330,7 +330,7 @@ async fn accept(listener: &TcpListener, logged: &mut Option<Instant>) -> TcpStre
 const HANDSHAKED_BACKLOG: usize = 256;
 
 /// The server's incoming connections: plain, or TLS when `tls` is given.
-pub fn incoming(
+pub(crate) fn incoming(
     listener: TcpListener,
     limits: ConnectionLimits,
     tls: Option<Arc<Tls>>,

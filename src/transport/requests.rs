@@ -51,7 +51,7 @@ use crate::tenancy::tenant::{TenantBook, check_name};
 use crate::tenancy::{Caller, Tenant};
 
 /// The request header naming a tenant when no API keys are configured (cooperative).
-pub const TENANT_HEADER: &str = "x-reward-tenant";
+pub(crate) const TENANT_HEADER: &str = "x-reward-tenant";
 
 /// The reward RPCs, as they appear in `/reward.v1.RewardService/<name>` paths; a test checks
 /// that this is every method of the proto's service.
@@ -62,19 +62,19 @@ const DEADLINE_MARGIN: Duration = Duration::from_millis(2);
 
 /// Requests in flight, shared by the layer and the shutdown logic.
 #[derive(Debug, Default)]
-pub struct InFlight {
+pub(crate) struct InFlight {
     count: AtomicUsize,
     idle: Notify,
 }
 
 impl InFlight {
     /// Requests whose response has not been fully sent.
-    pub fn count(&self) -> usize {
+    pub(crate) fn count(&self) -> usize {
         self.count.load(Ordering::SeqCst)
     }
 
     /// Completes when no request is in flight.
-    pub async fn drained(&self) {
+    pub(crate) async fn drained(&self) {
         loop {
             let notified = self.idle.notified();
             if self.count() == 0 {
@@ -104,7 +104,7 @@ impl Drop for InFlightGuard {
 
 /// The layer's settings.
 #[derive(Debug, Clone)]
-pub struct RequestLimits {
+pub(crate) struct RequestLimits {
     /// Most reward RPCs running at once.
     pub max_concurrent: usize,
     /// Deadline of a request whose caller sets none (or a later one).
@@ -125,7 +125,7 @@ pub struct RequestLimits {
 
 /// Adds [`Requests`] accounting to a service.
 #[derive(Debug, Clone)]
-pub struct RequestsLayer {
+pub(crate) struct RequestsLayer {
     limits: RequestLimits,
     in_flight: Arc<InFlight>,
     running: FairPool,
@@ -137,7 +137,7 @@ pub struct RequestsLayer {
 
 impl RequestsLayer {
     /// A layer enforcing `limits`, counting requests in `in_flight`.
-    pub fn new(limits: RequestLimits, in_flight: Arc<InFlight>) -> Self {
+    pub(crate) fn new(limits: RequestLimits, in_flight: Arc<InFlight>) -> Self {
         Self {
             running: FairPool::new(limits.max_concurrent as u64, limits.fair_reserve),
             body_bytes: FairPool::new(limits.max_request_bytes, limits.fair_reserve),
@@ -252,13 +252,13 @@ impl<S> tower::Layer<S> for RequestsLayer {
 
 /// The service made by [`RequestsLayer`].
 #[derive(Debug, Clone)]
-pub struct Requests<S> {
+pub(crate) struct Requests<S> {
     inner: S,
     layer: RequestsLayer,
 }
 
 /// The metric label of a gRPC code.
-pub fn code_label(code: Code) -> &'static str {
+pub(crate) fn code_label(code: Code) -> &'static str {
     match code {
         Code::Ok => "ok",
         Code::Cancelled => "cancelled",
@@ -281,7 +281,7 @@ pub fn code_label(code: Code) -> &'static str {
 }
 
 /// The caller's deadline from a `grpc-timeout` header (`<digits><unit>`), if any.
-pub fn grpc_timeout(headers: &HeaderMap) -> Option<Duration> {
+pub(crate) fn grpc_timeout(headers: &HeaderMap) -> Option<Duration> {
     let value = headers.get("grpc-timeout")?.to_str().ok()?;
     let (digits, unit) = value.split_at(value.len().checked_sub(1)?);
     let n: u64 = digits.parse().ok().filter(|_| digits.len() <= 8)?;

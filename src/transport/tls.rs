@@ -101,14 +101,14 @@ struct Loaded {
 }
 
 /// The TLS configuration in force, reloadable.
-pub struct Tls {
+pub(crate) struct Tls {
     files: TlsFiles,
     current: RwLock<Loaded>,
 }
 
 impl Tls {
     /// Loads the files; any problem is a start-up error naming the file.
-    pub fn load(files: TlsFiles) -> Result<Self, StartupError> {
+    pub(crate) fn load(files: TlsFiles) -> Result<Self, StartupError> {
         let stamp = files.stamp();
         let config = build(&files)
             .map_err(|e| StartupError::Serve(format!("TLS files cannot be used: {e}")))?;
@@ -122,18 +122,18 @@ impl Tls {
     }
 
     /// Whether clients must present a certificate.
-    pub fn mutual(&self) -> bool {
+    pub(crate) fn mutual(&self) -> bool {
         self.files.client_ca.is_some()
     }
 
     /// An acceptor for the next handshake, with the configuration in force now.
-    pub fn acceptor(&self) -> TlsAcceptor {
+    pub(crate) fn acceptor(&self) -> TlsAcceptor {
         let loaded = self.current.read().unwrap_or_else(|p| p.into_inner());
         TlsAcceptor::from(loaded.config.clone())
     }
 
     /// Reloads the files if any changed; returns whether a new configuration is in force.
-    pub fn reload_if_changed(&self) -> bool {
+    pub(crate) fn reload_if_changed(&self) -> bool {
         let stamp = self.files.stamp();
         if stamp == self.current.read().unwrap_or_else(|p| p.into_inner()).stamp {
             return false;

@@ -87,6 +87,8 @@ spec:
           value: "201326592"
         - name: REWARD_TEXT_CACHE_BYTES
           value: "67108864"
+        - name: REWARD_DRAIN_DELAY
+          value: 5s
         - name: REWARD_SHUTDOWN_GRACE
           value: 20s
         - name: REWARD_ORT_SPINNING

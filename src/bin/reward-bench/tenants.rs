@@ -304,38 +304,42 @@ pub fn render(r: &TenantsReport) -> String {
             b.calls
         );
     }
-    let big = (0..r.tenants.len())
-        .max_by_key(|&i| r.tenants[i].callers)
-        .expect("a tenant");
-    let small = (0..r.tenants.len())
-        .min_by_key(|&i| r.tenants[i].callers)
-        .expect("a tenant");
-    let full_batch_ms = 1e3 * r.max_batch as f64 / r.alone[big].items_per_second.max(1e-9);
     let verdict = |ok: bool| if ok { "met" } else { "MISSED" };
-    let p50_bound = r.alone[small].p50_ms + 2.0 * full_batch_ms;
-    out += &format!(
-        "\n{} refused {} of {} calls together (target 0: {})\n",
-        r.tenants[small].name,
-        r.together[small].refused,
-        r.together[small].calls,
-        verdict(r.together[small].refused == 0)
-    );
-    out += &format!(
-        "{} p50 together {:.1} ms; alone {:.1} ms + 2 full batches of {:.1} ms = {:.1} ms ({})\n",
-        r.tenants[small].name,
-        r.together[small].p50_ms,
-        r.alone[small].p50_ms,
-        full_batch_ms,
-        p50_bound,
-        verdict(r.together[small].p50_ms <= p50_bound)
-    );
-    let kept = r.together[big].items_per_second / r.alone[big].items_per_second.max(1e-9);
-    out += &format!(
-        "{} throughput together / alone: {:.3} (target at least 0.95: {})\n",
-        r.tenants[big].name,
-        kept,
-        verdict(kept >= 0.95)
-    );
+    // The polite-against-greedy targets need tenants of different sizes.
+    let sizes: Vec<usize> = r.tenants.iter().map(|t| t.callers).collect();
+    if sizes.iter().min() != sizes.iter().max() {
+        let big = (0..r.tenants.len())
+            .max_by_key(|&i| r.tenants[i].callers)
+            .expect("a tenant");
+        let small = (0..r.tenants.len())
+            .min_by_key(|&i| r.tenants[i].callers)
+            .expect("a tenant");
+        let full_batch_ms = 1e3 * r.max_batch as f64 / r.alone[big].items_per_second.max(1e-9);
+        let p50_bound = r.alone[small].p50_ms + 2.0 * full_batch_ms;
+        out += &format!(
+            "\n{} refused {} of {} calls together (target 0: {})\n",
+            r.tenants[small].name,
+            r.together[small].refused,
+            r.together[small].calls,
+            verdict(r.together[small].refused == 0)
+        );
+        out += &format!(
+            "{} p50 together {:.1} ms; alone {:.1} ms + 2 full batches of {:.1} ms = {:.1} ms ({})\n",
+            r.tenants[small].name,
+            r.together[small].p50_ms,
+            r.alone[small].p50_ms,
+            full_batch_ms,
+            p50_bound,
+            verdict(r.together[small].p50_ms <= p50_bound)
+        );
+        let kept = r.together[big].items_per_second / r.alone[big].items_per_second.max(1e-9);
+        out += &format!(
+            "{} throughput together / alone: {:.3} (target at least 0.95: {})\n",
+            r.tenants[big].name,
+            kept,
+            verdict(kept >= 0.95)
+        );
+    }
     let total: f64 = r.together.iter().map(|t| t.items_per_second).sum();
     let weights: u32 = r.tenants.iter().map(|t| t.weight).sum();
     if r.tenants.iter().any(|t| t.weight != 1) {

@@ -4,11 +4,10 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use clap::{Parser, Subcommand};
-use reward_server::batcher::BatcherConfig;
 use reward_server::device::{Device, OpenVinoPrecision, Provider};
 use reward_server::io_binding::IoBindingMode;
 use reward_server::model_dir::Precision;
-use reward_server::{EngineConfig, ServerConfig};
+use reward_server::{DEFAULT_MAX_BATCH, EngineConfig, Limits, ServerConfig};
 
 /// A gRPC reward server for robot learning: frozen CLIP (ONNX) with dynamic batching.
 #[derive(Parser, Debug)]
@@ -70,12 +69,9 @@ pub struct Args {
     /// binds on every provider (it saves nothing on the CPU); off never binds.
     #[arg(long, env = "REWARD_IO_BINDING", default_value = "auto")]
     io_binding: IoBindingMode,
-    /// Longest a job waits for company that is already on its way, e.g. "5ms".
-    #[arg(long, env = "REWARD_MAX_DELAY", default_value = "5ms", value_parser = humantime::parse_duration)]
-    max_delay: Duration,
-    /// Most jobs waiting per tower; more are refused with RESOURCE_EXHAUSTED.
-    #[arg(long, env = "REWARD_QUEUE_SIZE", default_value_t = 1024, value_parser = positive)]
-    queue_size: usize,
+    /// Every bound a request can make the server spend (docs/resource-bounds.md).
+    #[command(flatten)]
+    limits: Limits,
     /// Intra-op threads of each ONNX session (default: all cores).
     #[arg(long, env = "REWARD_THREADS", value_parser = positive)]
     threads: Option<usize>,
@@ -95,49 +91,13 @@ pub struct Args {
     /// The same as --precision int8 (onnx/*_quantized.onnx); refused with another --precision.
     #[arg(long, env = "REWARD_QUANTIZED")]
     quantized: bool,
-    /// Most images in one request.
-    #[arg(long, env = "REWARD_MAX_IMAGES", default_value_t = 256)]
-    max_images_per_request: usize,
-    /// Most pixels in one image (width x height).
-    #[arg(long, env = "REWARD_MAX_PIXELS", default_value_t = 4096 * 4096)]
-    max_pixels_per_image: u64,
-    /// Largest request message in bytes (gRPC's usual default is 4 MiB).
-    #[arg(long, env = "REWARD_MAX_MESSAGE_BYTES", default_value_t = 64 * 1024 * 1024)]
-    max_message_bytes: usize,
     /// Close client connections after this long (e.g. "5m") so clients re-resolve DNS and spread
     /// over replicas added since; off by default.
     #[arg(long, env = "REWARD_MAX_CONNECTION_AGE", value_parser = humantime::parse_duration)]
     max_connection_age: Option<Duration>,
-    /// Prompts kept in the text-embedding cache (0 disables it).
-    #[arg(long, env = "REWARD_TEXT_CACHE", default_value_t = 4096)]
-    text_cache: usize,
-    /// Most bytes the text-embedding cache holds, prompts and embeddings together.
-    #[arg(long, env = "REWARD_TEXT_CACHE_BYTES", default_value_t = 64 << 20)]
-    text_cache_bytes: usize,
-    /// Most bytes of image preprocessing in flight server-wide (decoded pixels, resize buffers,
-    /// tensors); images wait for their share, and one that could never fit is refused.
-    #[arg(long, env = "REWARD_MAX_DECODE_BYTES", default_value_t = 512 << 20)]
-    max_decode_bytes: u64,
     /// Most images preprocessed at once (default: all cores).
     #[arg(long, env = "REWARD_DECODE_THREADS", value_parser = positive)]
     decode_threads: Option<usize>,
-    /// Most texts in one Embed request.
-    #[arg(long, env = "REWARD_MAX_TEXTS", default_value_t = 256)]
-    max_texts_per_request: usize,
-    /// Most custom templates in one request.
-    #[arg(long, env = "REWARD_MAX_TEMPLATES", default_value_t = 128)]
-    max_templates: usize,
-    /// Longest custom template in bytes.
-    #[arg(long, env = "REWARD_MAX_TEMPLATE_BYTES", default_value_t = 1024)]
-    max_template_bytes: usize,
-    /// Most reward RPCs running at once; more are refused with RESOURCE_EXHAUSTED before their
-    /// message is read.
-    #[arg(long, env = "REWARD_MAX_CONCURRENT_REQUESTS", default_value_t = 64)]
-    max_concurrent_requests: usize,
-    /// Most bytes of request messages held at once, server-wide; a message that arrives while
-    /// the budget is spent is refused with RESOURCE_EXHAUSTED. At least --max-message-bytes.
-    #[arg(long, env = "REWARD_MAX_INFLIGHT_REQUEST_BYTES", default_value_t = 256 << 20)]
-    max_inflight_request_bytes: u64,
     /// Deadline of every request whose caller sets none or a later one (e.g. "60s"; "0s": only
     /// the caller's). Requests past it end DEADLINE_EXCEEDED and their queued jobs are dropped.
     #[arg(long, env = "REWARD_REQUEST_TIMEOUT", default_value = "60s", value_parser = humantime::parse_duration)]
@@ -172,11 +132,6 @@ pub struct Args {
     /// Require client certificates signed by this PEM CA (mutual TLS); needs --tls-cert.
     #[arg(long, env = "REWARD_TLS_CLIENT_CA", requires = "tls_cert")]
     tls_client_ca: Option<PathBuf>,
-    /// The part of each bounded pool (concurrent requests, request bytes, queue slots), 0 to 0.9,
-    /// kept for tenants within their weighted fair share: a tenant alone uses the rest, and one
-    /// over its share is refused (TENANT_OVER_SHARE) before one within it (docs/sharing.md).
-    #[arg(long, env = "REWARD_FAIR_RESERVE", default_value_t = 0.25)]
-    fair_reserve: f64,
     /// Name each request's tenant by its client certificate's subject common name (needs
     /// mutual TLS: --tls-client-ca). An API key's tenant still wins.
     #[arg(long, env = "REWARD_TENANT_FROM_CLIENT_CERT")]
@@ -185,6 +140,12 @@ pub struct Args {
     /// share the label `other`, so a caller inventing names cannot grow the metrics.
     #[arg(long, env = "REWARD_MAX_TENANT_LABELS", default_value_t = 32)]
     max_tenant_labels: usize,
+    /// After SIGTERM, how long health reports NOT_SERVING while the server still accepts and
+    /// serves, before it drains (GOAWAY): time for balancers that poll health to stop routing
+    /// here. Kubernetes' preStop and terminationGracePeriodSeconds must cover it plus
+    /// --shutdown-grace.
+    #[arg(long, env = "REWARD_DRAIN_DELAY", default_value = "0s", value_parser = humantime::parse_duration)]
+    drain_delay: Duration,
     /// Longest SIGTERM waits for in-flight requests (e.g. "10s") before closing what is left.
     #[arg(long, env = "REWARD_SHUTDOWN_GRACE", default_value = "10s", value_parser = humantime::parse_duration)]
     shutdown_grace: Duration,
@@ -308,18 +269,7 @@ impl Args {
                 }
             }
         }
-        let batcher = BatcherConfig {
-            max_batch: self.max_batch.unwrap_or(32),
-            max_delay: self.max_delay,
-            queue_size: self.queue_size,
-            fair_reserve: self.fair_reserve,
-        };
-        if !(0.0..=0.9).contains(&self.fair_reserve) {
-            return Err(format!(
-                "--fair-reserve {} is outside 0 to 0.9: it is the part of each pool kept for tenants within their share",
-                self.fair_reserve
-            ));
-        }
+
         let mut engine = EngineConfig::new(model);
         engine.precision = Precision::from_flags(self.precision, self.quantized)?;
         engine.ort_lib = self.ort_lib;
@@ -349,19 +299,11 @@ impl Args {
             openvino_precision: self.openvino_precision,
             openvino_cache_dir: self.openvino_cache_dir,
         };
-        engine.vision = batcher;
-        engine.text = batcher;
-        engine.max_images_per_request = self.max_images_per_request;
-        engine.max_pixels_per_image = self.max_pixels_per_image;
-        engine.text_cache_size = self.text_cache;
-        engine.text_cache_bytes = self.text_cache_bytes;
-        engine.max_decode_bytes = self.max_decode_bytes;
+        engine.max_batch = self.max_batch.unwrap_or(DEFAULT_MAX_BATCH);
+        engine.limits = self.limits;
         if let Some(t) = self.decode_threads {
             engine.decode_threads = t;
         }
-        engine.max_texts_per_request = self.max_texts_per_request;
-        engine.max_templates = self.max_templates;
-        engine.max_template_bytes = self.max_template_bytes;
         engine.pad_text_to_context = self.pad_text_to_context;
         engine.heads = heads;
         engine.prompts = self.prompts;
@@ -370,11 +312,9 @@ impl Args {
                 .then_some(self.head_reload_interval),
             listen: self.listen,
             metrics_listen: (!self.no_metrics).then_some(self.metrics_listen),
-            max_message_bytes: self.max_message_bytes,
             max_connection_age: self.max_connection_age,
             shutdown_grace: self.shutdown_grace,
-            max_concurrent_requests: self.max_concurrent_requests,
-            max_inflight_request_bytes: self.max_inflight_request_bytes,
+            drain_delay: self.drain_delay,
             request_timeout: (!self.request_timeout.is_zero()).then_some(self.request_timeout),
             api_key_file: self.api_key_file,
             max_concurrent_streams: self.max_concurrent_streams,
@@ -393,7 +333,6 @@ impl Args {
                 handshake_timeout: self.handshake_timeout,
                 idle_timeout: self.idle_timeout,
             },
-            fair_reserve: self.fair_reserve,
             tenant_from_client_cert: self.tenant_from_client_cert,
             max_tenant_labels: self.max_tenant_labels,
             engine,
