@@ -199,4 +199,35 @@ mod tests {
             "empty flows whose tag passed are forgotten"
         );
     }
+
+    proptest::proptest! {
+        /// Whatever is pushed and popped: nothing is lost or duplicated, each tenant's jobs come
+        /// out in the order they went in, and no pop returns more than asked.
+        #[test]
+        fn jobs_are_conserved_and_each_tenant_keeps_its_order(
+            ops in proptest::collection::vec((0usize..3, 1u32..4, 0usize..6, 0usize..8), 1..100),
+        ) {
+            let mut q = FairQueue::default();
+            let names: Vec<Arc<str>> = (0..3).map(|i| name(&format!("t{i}"))).collect();
+            let mut next = [0u32; 3];
+            let mut seen = [0u32; 3];
+            let mut pushed = 0usize;
+            let mut popped = 0usize;
+            for (tenant, weight, n, take) in ops {
+                let jobs: Vec<(usize, u32)> = (0..n).map(|_| { next[tenant] += 1; (tenant, next[tenant]) }).collect();
+                pushed += jobs.len();
+                q.push(&names[tenant], weight, jobs);
+                let mut out = Vec::new();
+                q.pop(take, &mut out);
+                proptest::prop_assert!(out.len() <= take);
+                for (t, (owner, seq)) in out {
+                    proptest::prop_assert_eq!(&*t, &*names[owner]);
+                    seen[owner] += 1;
+                    proptest::prop_assert_eq!(seq, seen[owner], "per-tenant FIFO");
+                    popped += 1;
+                }
+                proptest::prop_assert_eq!(q.len(), pushed - popped);
+            }
+        }
+    }
 }

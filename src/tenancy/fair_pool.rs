@@ -313,4 +313,35 @@ mod tests {
         drop(whole);
         assert_eq!(pool.used(), 0);
     }
+
+    proptest::proptest! {
+        /// Whatever tenants ask and release, in any order: the pool never holds more than its
+        /// capacity, a tenant with its own quota never more than the quota, and every unit
+        /// comes back.
+        #[test]
+        fn usage_is_bounded_and_conserved(
+            capacity in 1u64..200,
+            reserve in 0.0f64..0.9,
+            steps in proptest::collection::vec((0usize..4, 1u32..4, 0u64..40, proptest::bool::ANY), 1..200),
+        ) {
+            let pool = FairPool::new(capacity, reserve);
+            let names: Vec<Arc<str>> = (0..4).map(|i| name(&format!("t{i}"))).collect();
+            let mut held: Vec<PoolPermit> = Vec::new();
+            for (tenant, weight, units, release) in steps {
+                if release && !held.is_empty() {
+                    held.remove(units as usize % held.len());
+                } else if let Ok(p) = pool.try_acquire(&names[tenant], weight, Some(30), units) {
+                    held.push(p);
+                }
+                proptest::prop_assert!(pool.used() <= capacity);
+                for n in &names {
+                    proptest::prop_assert!(pool.held_by(n) <= 30);
+                }
+                let sum: u64 = held.iter().map(|p| p.units()).sum();
+                proptest::prop_assert_eq!(sum, pool.used());
+            }
+            drop(held);
+            proptest::prop_assert_eq!(pool.used(), 0);
+        }
+    }
 }

@@ -359,4 +359,28 @@ mod tests {
         assert_eq!(policies[0].1.max_concurrent, Some(8));
         assert_eq!(policies[1].1, TenantPolicy::default());
     }
+
+    proptest::proptest! {
+        /// Arbitrary key files never panic the parser, and a refused one names a line (or says
+        /// it holds no keys) without echoing control characters.
+        #[test]
+        fn arbitrary_key_files_parse_or_are_refused_naming_the_line(text in "(\\PC|[ =\n#\t\u{1b}])*") {
+            let dir = tempfile::tempdir().unwrap();
+            let path = dir.path().join("keys");
+            std::fs::write(&path, &text).unwrap();
+            match read_keys(&path) {
+                Ok(keys) => {
+                    proptest::prop_assert!(!keys.digests.is_empty());
+                    proptest::prop_assert_eq!(keys.digests.len(), keys.tenant_of.len());
+                    for (name, _) in &keys.policies {
+                        proptest::prop_assert!(check_name(name).is_ok());
+                    }
+                }
+                Err(e) => {
+                    proptest::prop_assert!(e.starts_with("line ") || e == "holds no keys", "{}", e);
+                    proptest::prop_assert!(!e.contains('\u{1b}'), "{}", e);
+                }
+            }
+        }
+    }
 }
