@@ -164,7 +164,7 @@ fn describe() {
     metrics::gauge!("reward_text_cache_bytes").set(0.0);
     metrics::gauge!("reward_requests_in_flight").set(0.0);
     metrics::counter!("reward_accept_errors_total").increment(0);
-    for reason in ["handshake", "idle"] {
+    for reason in ["handshake", "idle", "header"] {
         metrics::counter!("reward_connections_closed_total", "reason" => reason).increment(0);
     }
     // The security series too, TLS and keys on or not: one dashboard for every deployment.

@@ -6,8 +6,11 @@
 //! - it must deliver the 24-byte HTTP/2 preface within `--handshake-timeout`;
 //! - it is closed after `--idle-timeout` with no request in flight. The request layer marks
 //!   requests in and out through the [`ConnectionState`] it finds in each request's extensions,
-//!   so a connection whose headers never complete counts as idle, and one with a slow request
-//!   in flight never does.
+//!   so one with a slow request in flight never counts as idle;
+//! - a request's HEADERS must complete within `--header-timeout`: the plaintext stream (after
+//!   TLS) is scanned frame by frame ([`FrameScanner`]), and a HEADERS frame without END_HEADERS
+//!   whose CONTINUATION frames do not end it in time closes the connection (reason `header`),
+//!   where it would otherwise hold the connection for the whole idle timeout.
 //!
 //! A closed connection is an I/O error to hyper, which drops it; requests in flight on other
 //! connections are untouched.
@@ -41,6 +44,8 @@ pub struct ConnectionLimits {
     pub handshake_timeout: Duration,
     /// Longest a connection may stay open with no request in flight.
     pub idle_timeout: Duration,
+    /// Longest a request's HEADERS (with their CONTINUATION frames) may take to complete.
+    pub header_timeout: Duration,
 }
 
 /// What the request layer and the socket share about one connection.
@@ -51,6 +56,77 @@ pub(crate) struct ConnectionState {
     active: AtomicUsize,
     /// When the last request ended, in milliseconds since `opened`.
     last_done_ms: AtomicU64,
+    /// When a HEADERS frame began that has not ended yet, in milliseconds since `opened`, plus
+    /// one (0: none open).
+    headers_open_ms: AtomicU64,
+    /// Where the plaintext stream's frames stand.
+    frames: std::sync::Mutex<FrameScanner>,
+}
+
+/// Follows the HTTP/2 frames a client sends, just enough to see HEADERS start and end.
+#[derive(Debug)]
+pub(crate) struct FrameScanner {
+    /// Bytes of the connection preface still to skip.
+    preface_left: u64,
+    /// The frame header being read.
+    head: [u8; 9],
+    head_have: usize,
+    /// Bytes of the current frame's payload still to skip.
+    payload_left: u64,
+}
+
+impl Default for FrameScanner {
+    fn default() -> Self {
+        Self {
+            preface_left: PREFACE_LEN,
+            head: [0; 9],
+            head_have: 0,
+            payload_left: 0,
+        }
+    }
+}
+
+/// HTTP/2 frame types and the END_HEADERS flag (RFC 9113, section 6).
+const HEADERS: u8 = 0x1;
+const CONTINUATION: u8 = 0x9;
+const END_HEADERS: u8 = 0x4;
+
+impl FrameScanner {
+    /// Reads `data`; returns `Some(true)` when a header block opened, `Some(false)` when one
+    /// closed (the last such event in `data`), `None` when neither happened.
+    fn feed(&mut self, mut data: &[u8]) -> Option<bool> {
+        let mut event = None;
+        while !data.is_empty() {
+            if self.preface_left > 0 || self.payload_left > 0 {
+                let skip = if self.preface_left > 0 {
+                    &mut self.preface_left
+                } else {
+                    &mut self.payload_left
+                };
+                let n = (*skip).min(data.len() as u64);
+                *skip -= n;
+                data = &data[n as usize..];
+                continue;
+            }
+            let n = (9 - self.head_have).min(data.len());
+            self.head[self.head_have..self.head_have + n].copy_from_slice(&data[..n]);
+            self.head_have += n;
+            data = &data[n..];
+            if self.head_have < 9 {
+                break;
+            }
+            self.head_have = 0;
+            let [l0, l1, l2, kind, flags, ..] = self.head;
+            self.payload_left = u64::from(u32::from_be_bytes([0, l0, l1, l2]));
+            let ends = flags & END_HEADERS != 0;
+            match kind {
+                HEADERS => event = Some(!ends),
+                CONTINUATION if ends => event = Some(false),
+                _ => {}
+            }
+        }
+        event
+    }
 }
 
 impl ConnectionState {
@@ -58,6 +134,35 @@ impl ConnectionState {
     pub(crate) fn enter(self: &Arc<Self>) -> ActiveGuard {
         self.active.fetch_add(1, Ordering::SeqCst);
         ActiveGuard(self.clone())
+    }
+
+    /// Notes plaintext bytes the client sent (after TLS), for the header deadline.
+    fn scan(&self, data: &[u8]) {
+        let event = self
+            .frames
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .feed(data);
+        match event {
+            Some(true) => {
+                let ms = self.opened.elapsed().as_millis() as u64 + 1;
+                self.headers_open_ms.store(ms, Ordering::SeqCst);
+            }
+            Some(false) => self.headers_open_ms.store(0, Ordering::SeqCst),
+            None => {}
+        }
+    }
+
+    /// How long a header block has been open, if one is.
+    fn headers_open_for(&self) -> Option<Duration> {
+        match self.headers_open_ms.load(Ordering::SeqCst) {
+            0 => None,
+            ms => Some(
+                self.opened
+                    .elapsed()
+                    .saturating_sub(Duration::from_millis(ms - 1)),
+            ),
+        }
     }
 
     /// How long the connection has had nothing in flight, if nothing is in flight.
@@ -112,6 +217,8 @@ impl Watched {
                 opened: Instant::now(),
                 active: AtomicUsize::new(0),
                 last_done_ms: AtomicU64::new(0),
+                headers_open_ms: AtomicU64::new(0),
+                frames: std::sync::Mutex::new(FrameScanner::default()),
             }),
             read: 0,
             timer: Box::pin(tokio::time::sleep(limits.handshake_timeout)),
@@ -141,6 +248,16 @@ impl Watched {
                     // Busy: look again after one idle period.
                     None => self.limits.idle_timeout,
                 }
+            };
+            let next = match self.state.headers_open_for() {
+                Some(open) if open >= self.limits.header_timeout => {
+                    return Some((
+                        "header",
+                        "a request's headers did not complete within --header-timeout",
+                    ));
+                }
+                Some(open) => next.min(self.limits.header_timeout - open),
+                None => next,
             };
             let when = tokio::time::Instant::now() + next;
             self.timer.as_mut().reset(when);
@@ -256,10 +373,18 @@ impl AsyncRead for Conn {
         cx: &mut Context<'_>,
         buf: &mut ReadBuf<'_>,
     ) -> Poll<std::io::Result<()>> {
-        match self.get_mut() {
-            Self::Plain(w) => Pin::new(w).poll_read(cx, buf),
-            Self::Tls(t) => Pin::new(t.as_mut()).poll_read(cx, buf),
+        let before = buf.filled().len();
+        let (polled, state) = match self.get_mut() {
+            Self::Plain(w) => (Pin::new(&mut *w).poll_read(cx, buf), w.state.clone()),
+            Self::Tls(t) => {
+                let state = t.get_ref().0.state.clone();
+                (Pin::new(t.as_mut()).poll_read(cx, buf), state)
+            }
+        };
+        if let Poll::Ready(Ok(())) = &polled {
+            state.scan(&buf.filled()[before..]);
         }
+        polled
     }
 }
 
@@ -377,4 +502,36 @@ pub(crate) fn incoming(
     Box::pin(futures_util::stream::unfold(rx, |mut rx| async move {
         rx.recv().await.map(|conn| (Ok(conn), rx))
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(kind: u8, flags: u8, payload: usize) -> Vec<u8> {
+        let len = (payload as u32).to_be_bytes();
+        let mut f = vec![len[1], len[2], len[3], kind, flags, 0, 0, 0, 1];
+        f.resize(9 + payload, 0xab);
+        f
+    }
+
+    #[test]
+    fn the_scanner_sees_header_blocks_open_and_close_across_reads() {
+        let mut s = FrameScanner::default();
+        let mut bytes = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n".to_vec();
+        bytes.extend(frame(0x4, 0, 6)); // SETTINGS
+        assert_eq!(s.feed(&bytes), None);
+        let open = frame(HEADERS, 0, 10);
+        // Split mid-header: nothing is known until the 9 bytes are in.
+        assert_eq!(s.feed(&open[..5]), None);
+        assert_eq!(s.feed(&open[5..]), Some(true));
+        assert_eq!(s.feed(&frame(CONTINUATION, 0, 3)), None);
+        assert_eq!(s.feed(&frame(CONTINUATION, END_HEADERS, 3)), Some(false));
+        // A whole header block in one frame opens nothing.
+        assert_eq!(s.feed(&frame(HEADERS, END_HEADERS | 0x1, 20)), Some(false));
+        // A DATA frame's payload that looks like a HEADERS frame is skipped, not parsed.
+        let mut data = frame(0x0, 0, 9);
+        data[9..].copy_from_slice(&frame(HEADERS, 0, 0));
+        assert_eq!(s.feed(&data), None);
+    }
 }

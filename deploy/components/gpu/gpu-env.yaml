@@ -22,10 +22,10 @@
 # The intra-op threads only run what the GPU providers leave to the CPU; spinning would burn the
 # pod's cores and make the HPA's CPU figure mean nothing.
 - op: test
-  path: /spec/template/spec/containers/0/env/10/name
+  path: /spec/template/spec/containers/0/env/11/name
   value: REWARD_ORT_SPINNING
 - op: replace
-  path: /spec/template/spec/containers/0/env/10/value
+  path: /spec/template/spec/containers/0/env/11/value
   value: "false"
 # CUDA on the pod's GPU (the device plugin makes it GPU 0 inside the container), with no CPU
 # fallback: a GPU pod that cannot use its GPU stops at start-up with one line saying why, and

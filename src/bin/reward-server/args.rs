@@ -118,8 +118,11 @@ pub struct Args {
     /// Longest a new connection may take to send the HTTP/2 preface.
     #[arg(long, env = "REWARD_HANDSHAKE_TIMEOUT", default_value = "10s", value_parser = humantime::parse_duration)]
     handshake_timeout: Duration,
-    /// Longest a connection may stay open with no request in flight (slow or silent clients,
-    /// headers that never complete).
+    /// Longest a request's HEADERS may take to complete (a HEADERS frame whose CONTINUATION
+    /// frames never end it); the connection is then closed.
+    #[arg(long, env = "REWARD_HEADER_TIMEOUT", default_value = "10s", value_parser = humantime::parse_duration)]
+    header_timeout: Duration,
+    /// Longest a connection may stay open with no request in flight (slow or silent clients).
     #[arg(long, env = "REWARD_IDLE_TIMEOUT", default_value = "5m", value_parser = humantime::parse_duration)]
     idle_timeout: Duration,
     /// Serve gRPC over TLS with this PEM certificate chain (with --tls-key). Re-read when it
@@ -332,6 +335,7 @@ impl Args {
             connections: reward_server::connection::ConnectionLimits {
                 handshake_timeout: self.handshake_timeout,
                 idle_timeout: self.idle_timeout,
+                header_timeout: self.header_timeout,
             },
             tenant_from_client_cert: self.tenant_from_client_cert,
             max_tenant_labels: self.max_tenant_labels,
