@@ -8,6 +8,7 @@
 
 use reward_server::client::{Client, ConnectArgs, ConnectError};
 use tonic::{Code, Status};
+use tonic_types::StatusExt;
 
 /// Largest response the training tools accept (an `Embed` of 256 images of 512 floats is
 /// 0.5 MiB; this leaves room for big batches and wide models).
@@ -36,10 +37,19 @@ impl RpcError {
     }
 }
 
-/// One line for a failed call: the RPC, the gRPC code and the server's message; a refused API
-/// key also says where the key comes from.
+/// One line for a failed call: the RPC, the gRPC code, the server's stable reason and retry
+/// delay (from its `google.rpc` details) and its message; a refused API key also says where the
+/// key comes from.
 fn describe(rpc: &str, status: &Status) -> String {
     let mut message = status.message().to_string();
+    let details = status.get_error_details();
+    let reason = details
+        .error_info()
+        .map(|i| format!(", {}", i.reason))
+        .unwrap_or_default();
+    if let Some(delay) = details.retry_info().and_then(|r| r.retry_delay) {
+        message = format!("{message} (retry in {} ms)", delay.as_millis());
+    }
     // A call that failed below gRPC (a refused TLS handshake, a dropped connection) says only
     // "transport error"; its causes say what happened.
     let mut cause = std::error::Error::source(status);
@@ -64,7 +74,7 @@ fn describe(rpc: &str, status: &Status) -> String {
              gRPC; a TLS server needs https:// or --tls-ca, one that asks for client \
              certificates also --tls-client-cert and --tls-client-key)"
         ),
-        code => format!("reward server: {rpc} failed ({code:?}): {message}"),
+        code => format!("reward server: {rpc} failed ({code:?}{reason}): {message}"),
     }
 }
 
@@ -93,6 +103,27 @@ mod tests {
         assert_eq!(
             other.to_string(),
             "reward server: Similarity failed (InvalidArgument): images[3]: bad"
+        );
+    }
+
+    #[test]
+    fn the_servers_reason_and_retry_delay_are_printed() {
+        let mut details = tonic_types::ErrorDetails::new();
+        details.set_error_info(
+            "QUEUE_FULL",
+            "reward-server",
+            std::collections::HashMap::new(),
+        );
+        details.set_retry_info(Some(std::time::Duration::from_millis(40)));
+        let status = Status::with_error_details(
+            Code::ResourceExhausted,
+            "vision queue is full (1024 jobs waiting, --queue-size); retry later",
+            details,
+        );
+        let text = RpcError::status("Similarity", status).to_string();
+        assert_eq!(
+            text,
+            "reward server: Similarity failed (ResourceExhausted, QUEUE_FULL): vision queue is full (1024 jobs waiting, --queue-size); retry later (retry in 40 ms)"
         );
     }
 }
