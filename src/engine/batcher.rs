@@ -257,10 +257,12 @@ impl<I: Send + 'static> Batcher<I> {
         }
     }
 
-    /// How long `count` more items of `caller`'s tenant would wait for their rows: the batches
-    /// ahead of them in fair order (the tenant's own backlog, scaled by its share, at most the
-    /// whole queue), plus their own.
-    pub(crate) fn estimated_wait(&self, caller: &Caller, count: usize) -> Option<Duration> {
+    /// How long `caller`'s next items would wait for the batches ahead of them: its tenant's own
+    /// backlog scaled by its share (fair order serves the others' items in between), at most the
+    /// whole queue, in full batches of the recent batch time. Zero with nothing queued ahead, so
+    /// a slow recent batch never refuses a request into an empty queue (and the estimate always
+    /// recovers: refusals empty the queue, and the next batch updates the time).
+    pub(crate) fn estimated_wait(&self, caller: &Caller) -> Option<Duration> {
         let batch = self.batch_time()?;
         let (own, total, weights) = {
             let queue = self.shared.lock();
@@ -271,15 +273,15 @@ impl<I: Send + 'static> Batcher<I> {
                 queue.jobs.weights_with(t.name(), t.weight()),
             )
         };
-        let scaled = ((own + count) as u64 * weights / u64::from(caller.tenant.weight())) as usize;
-        let ahead = scaled.min(total + count);
-        let batches = ahead.div_ceil(self.config.max_batch).max(1) as u32;
+        let scaled = (own as u64 * weights / u64::from(caller.tenant.weight())) as usize;
+        let ahead = scaled.min(total);
+        let batches = ahead.div_ceil(self.config.max_batch) as u32;
         Some(batch * batches)
     }
 
     /// The retry delay to give a refused caller: its estimated wait, at least 10 ms.
-    fn retry_after(&self, caller: &Caller, count: usize) -> Duration {
-        self.estimated_wait(caller, count)
+    fn retry_after(&self, caller: &Caller) -> Duration {
+        self.estimated_wait(caller)
             .unwrap_or(Duration::from_millis(100))
             .max(Duration::from_millis(10))
     }
@@ -320,7 +322,7 @@ impl<I: Send + 'static> Batcher<I> {
             ));
         }
         if let Some(deadline) = caller.deadline
-            && let Some(wait) = self.estimated_wait(caller, count)
+            && let Some(wait) = self.estimated_wait(caller)
         {
             let left = deadline.saturating_duration_since(Instant::now());
             if left < wait {
@@ -338,7 +340,7 @@ impl<I: Send + 'static> Batcher<I> {
             .try_acquire(tenant.key(), tenant.weight(), None, count as u64)
             .map_err(|refusal| {
                 metrics::counter!("reward_queue_rejected_total", "tower" => self.name).increment(1);
-                let retry_after = self.retry_after(caller, count);
+                let retry_after = self.retry_after(caller);
                 match refusal {
                     PoolRefusal::OverShare { held, share } => ServiceError::OverShare {
                         pool: crate::error::Pool::Queue(self.name),
@@ -759,5 +761,31 @@ mod tests {
         drop(b.reserve(&c(), 2).unwrap());
         b.run_all(&c(), vec![8, 9, 10]).await.unwrap();
         assert_eq!(batches.lock().unwrap().concat(), vec![0, 1, 11, 8, 9, 10]);
+    }
+
+    #[tokio::test]
+    async fn a_short_deadline_is_refused_only_behind_a_backlog_and_never_sticks() {
+        let (b, _) = spawn(config(1, 0, 100), Duration::from_millis(60));
+        // One batch sets the recent batch time (60 ms).
+        b.run_all(&c(), vec![0]).await.unwrap();
+        let short = |ms| Caller {
+            tenant: crate::tenancy::Tenant::anonymous("local"),
+            deadline: Some(Instant::now() + Duration::from_millis(ms)),
+        };
+        // Nothing queued ahead: admitted, whatever the recent batch time.
+        let alone = b.submit(&short(10), 1).unwrap();
+        // Behind a backlog of the same tenant: 3 batches of 60 ms do not fit 100 ms.
+        let backlog: Vec<_> = (0..3).map(|i| b.submit(&c(), 10 + i).unwrap()).collect();
+        let err = b.submit(&short(100), 2).unwrap_err();
+        assert!(
+            matches!(err, ServiceError::DeadlineTooShort { .. }),
+            "{err:?}"
+        );
+        drop(alone);
+        for r in backlog {
+            r.await.unwrap().unwrap();
+        }
+        // The queue drained: the same deadline is admitted again.
+        assert!(b.submit(&short(100), 3).is_ok());
     }
 }

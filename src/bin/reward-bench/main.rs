@@ -106,6 +106,10 @@ struct Args {
     /// interleaved with the same on the binary under test.
     #[arg(long, requires = "tenants")]
     baseline_binary: Option<PathBuf>,
+    /// With --tenants: give every call this deadline (ms) and count how many were refused at
+    /// once as too short and how many were admitted but missed it anyway.
+    #[arg(long, requires = "tenants")]
+    deadline_ms: Option<u64>,
 }
 
 /// Runs the benchmark; an error (a provider that cannot start, a missing model, a server that
@@ -158,7 +162,8 @@ fn bench(args: Args) -> anyhow::Result<()> {
     };
     if let Some(spec) = &args.tenants {
         let tenants = tenants::parse(spec, args.weights.as_deref())?;
-        let report = tenants::run(&config, tenants, args.baseline_binary)?;
+        let deadline = args.deadline_ms.map(std::time::Duration::from_millis);
+        let report = tenants::run(&config, tenants, args.baseline_binary, deadline)?;
         println!("{}", tenants::render(&report));
         return Ok(());
     }

@@ -78,6 +78,10 @@ pub struct TenantRun {
     pub calls: u64,
     /// Calls refused (RESOURCE_EXHAUSTED or DEADLINE_EXCEEDED).
     pub refused: u64,
+    /// Of those, refused at once because the deadline was shorter than the estimated wait.
+    pub too_short: u64,
+    /// Of those, admitted but past their deadline anyway (the estimate was optimistic).
+    pub missed: u64,
 }
 
 /// Medians over rounds.
@@ -95,6 +99,8 @@ pub struct TenantsReport {
     pub max_batch: usize,
     /// Rounds run.
     pub rounds: usize,
+    /// Every call's deadline, if one was set.
+    pub call_deadline: Option<Duration>,
 }
 
 fn median_runs(runs: &[TenantRun]) -> TenantRun {
@@ -104,6 +110,8 @@ fn median_runs(runs: &[TenantRun]) -> TenantRun {
         p99_ms: median(runs.iter().map(|r| r.p99_ms).collect()),
         calls: runs.iter().map(|r| r.calls).sum::<u64>() / runs.len() as u64,
         refused: runs.iter().map(|r| r.refused).sum::<u64>() / runs.len() as u64,
+        too_short: runs.iter().map(|r| r.too_short).sum::<u64>() / runs.len() as u64,
+        missed: runs.iter().map(|r| r.missed).sum::<u64>() / runs.len() as u64,
     }
 }
 
@@ -114,6 +122,7 @@ async fn window(
     tenants: &[(usize, &TenantLoad)],
     keyed: bool,
     seconds: f64,
+    call_deadline: Option<Duration>,
 ) -> anyhow::Result<Vec<TenantRun>> {
     let endpoint = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))?;
     let warmup = Duration::from_secs(1);
@@ -137,12 +146,16 @@ async fn window(
                     };
                     let mut h = histogram();
                     let (mut share, mut calls, mut refused) = (0.0f64, 0u64, 0u64);
+                    let (mut too_short, mut missed) = (0u64, 0u64);
                     loop {
                         let t = Instant::now();
                         if t >= deadline {
                             break;
                         }
                         let mut r = tonic::Request::new(request.clone());
+                        if let Some(d) = call_deadline {
+                            r.set_timeout(d);
+                        }
                         if keyed {
                             r.metadata_mut()
                                 .insert("authorization", format!("Bearer {key}").parse()?);
@@ -168,6 +181,17 @@ async fn window(
                                 ) =>
                             {
                                 refused += u64::from(counted);
+                                if s.code() == tonic::Code::DeadlineExceeded {
+                                    let reason = s
+                                        .get_error_details()
+                                        .error_info()
+                                        .map(|i| i.reason.clone());
+                                    if reason.as_deref() == Some("DEADLINE_TOO_SHORT") {
+                                        too_short += u64::from(counted);
+                                    } else {
+                                        missed += u64::from(counted);
+                                    }
+                                }
                                 // A well-behaved sweep honours RetryInfo.
                                 let delay = s
                                     .get_error_details()
@@ -176,37 +200,51 @@ async fn window(
                                     .unwrap_or(Duration::from_millis(5));
                                 tokio::time::sleep(delay.min(Duration::from_millis(200))).await;
                             }
+                            // The client's own timer ended the call first: past its deadline.
+                            Err(s)
+                                if call_deadline.is_some()
+                                    && s.code() == tonic::Code::Cancelled =>
+                            {
+                                refused += u64::from(counted);
+                                missed += u64::from(counted);
+                            }
                             Err(s) => anyhow::bail!("a call failed: {s}"),
                         }
                         calls += u64::from(counted);
                     }
-                    Ok::<_, anyhow::Error>((h, share, calls, refused))
+                    Ok::<_, anyhow::Error>((h, share, calls, refused, too_short, missed))
                 }),
             ));
         }
     }
-    let mut per: Vec<(Histogram<u64>, f64, u64, u64)> =
-        tenants.iter().map(|_| (histogram(), 0.0, 0, 0)).collect();
+    let mut per: Vec<(Histogram<u64>, f64, u64, u64, u64, u64)> = tenants
+        .iter()
+        .map(|_| (histogram(), 0.0, 0, 0, 0, 0))
+        .collect();
     for (index, task) in tasks {
         let slot = tenants
             .iter()
             .position(|(i, _)| *i == index)
             .expect("an active tenant");
-        let (h, share, calls, refused) = task.await??;
+        let (h, share, calls, refused, too_short, missed) = task.await??;
         per[slot].0.add(h).ok();
         per[slot].1 += share;
         per[slot].2 += calls;
         per[slot].3 += refused;
+        per[slot].4 += too_short;
+        per[slot].5 += missed;
     }
     let elapsed = deadline.saturating_duration_since(started).as_secs_f64();
     Ok(per
         .into_iter()
-        .map(|(h, share, calls, refused)| TenantRun {
+        .map(|(h, share, calls, refused, too_short, missed)| TenantRun {
             items_per_second: share / elapsed,
             p50_ms: h.value_at_quantile(0.5) as f64 / 1e3,
             p99_ms: h.value_at_quantile(0.99) as f64 / 1e3,
             calls,
             refused,
+            too_short,
+            missed,
         })
         .collect())
 }
@@ -216,6 +254,7 @@ pub fn run(
     config: &BenchConfig,
     tenants: Vec<TenantLoad>,
     baseline: Option<PathBuf>,
+    call_deadline: Option<Duration>,
 ) -> anyhow::Result<TenantsReport> {
     let dir = tempfile::tempdir()?;
     let keys = dir.path().join("keys");
@@ -241,12 +280,24 @@ pub fn run(
     for round in 0..config.rounds {
         bar.set_message(format!("round {}", round + 1));
         for (i, t) in tenants.iter().enumerate() {
-            let run = runtime.block_on(window(&served.addr, &[(i, t)], true, config.seconds))?;
+            let run = runtime.block_on(window(
+                &served.addr,
+                &[(i, t)],
+                true,
+                config.seconds,
+                call_deadline,
+            ))?;
             alone[i].push(run[0].clone());
             bar.inc(1);
         }
         let all: Vec<(usize, &TenantLoad)> = tenants.iter().enumerate().collect();
-        let runs = runtime.block_on(window(&served.addr, &all, true, config.seconds))?;
+        let runs = runtime.block_on(window(
+            &served.addr,
+            &all,
+            true,
+            config.seconds,
+            call_deadline,
+        ))?;
         for (i, r) in runs.into_iter().enumerate() {
             together[i].push(r);
         }
@@ -256,14 +307,26 @@ pub fn run(
             let first = [(0, &tenants[0])];
             let old_server = serve_with(config, old, &[])?;
             base.0.push(
-                runtime.block_on(window(&old_server.addr, &first, false, config.seconds))?[0]
+                runtime.block_on(window(
+                    &old_server.addr,
+                    &first,
+                    false,
+                    config.seconds,
+                    call_deadline,
+                ))?[0]
                     .clone(),
             );
             drop(old_server);
             bar.inc(1);
             let new_server = serve_with(config, &config.server_binary, &[])?;
             base.1.push(
-                runtime.block_on(window(&new_server.addr, &first, false, config.seconds))?[0]
+                runtime.block_on(window(
+                    &new_server.addr,
+                    &first,
+                    false,
+                    config.seconds,
+                    call_deadline,
+                ))?[0]
                     .clone(),
             );
             drop(new_server);
@@ -278,6 +341,7 @@ pub fn run(
         tenants,
         max_batch: config.max_batch,
         rounds: config.rounds,
+        call_deadline,
     })
 }
 
@@ -352,6 +416,20 @@ pub fn render(r: &TenantsReport) -> String {
                 100.0 * share,
                 100.0 * expect,
                 verdict((share - expect).abs() <= 0.05)
+            );
+        }
+    }
+    if let Some(d) = r.call_deadline {
+        for (i, t) in r.tenants.iter().enumerate() {
+            let b = &r.together[i];
+            out += &format!(
+                "{} with a {} ms deadline, together: {} refused at once as too short (DEADLINE_TOO_SHORT), {} admitted and missed anyway ({:.2}% of {} calls: the estimate was optimistic)\n",
+                t.name,
+                d.as_millis(),
+                b.too_short,
+                b.missed,
+                100.0 * b.missed as f64 / b.calls.max(1) as f64,
+                b.calls
             );
         }
     }
