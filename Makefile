@@ -79,7 +79,14 @@ serve-openvino: venv openvino-venv
 ## test: every test that runs without a GPU or downloads (Rust, then Python client and deployment)
 test: venv openvino-venv
 	@test -n "$(OPENVINO_LIB)" || { echo "no libonnxruntime.so in $(OPENVINO_VENV): make openvino-venv failed"; exit 1; }
-	REWARD_TEST_OPENVINO_LIB=$(abspath $(OPENVINO_LIB)) $(CARGO) test --workspace --all-targets
+	$(CARGO) test --workspace --all-targets
+	REWARD_TEST_OPENVINO_LIB=$(abspath $(OPENVINO_LIB)) $(CARGO) test --workspace --test openvino --test bench_device --test io_binding -- --ignored
+	@if command -v ffmpeg >/dev/null && command -v ffprobe >/dev/null; then \
+		echo "$(CARGO) test --workspace --test trajectory -- --ignored"; \
+		$(CARGO) test --workspace --test trajectory -- --ignored; \
+	else \
+		echo "WARNING: ffmpeg is not installed: the video test is SKIPPED (apt-get install ffmpeg)"; \
+	fi
 	$(MAKE) test-python test-deploy
 
 # The binary `cargo test --workspace --all-targets` builds (with the tests' feature set), so

@@ -55,8 +55,9 @@ fn items_per_second(report: &serde_json::Value, name: &str) -> f64 {
 }
 
 #[test]
+#[ignore = "needs the onnxruntime-openvino wheel (make openvino-venv); make test runs it"]
 fn openvino_runs_beside_the_cpu_provider_and_the_ratios_are_reported() {
-    let Some(lib) = openvino_lib() else { return };
+    let lib = openvino_lib();
     let dir = tempfile::tempdir().unwrap();
     let json = dir.path().join("bench.json");
     let (ok, stdout, stderr) = bench(&[

@@ -1,13 +1,13 @@
 //! `--io-binding`: the vision tower run through ONNX Runtime's I/O binding gives the rows plain
 //! `Session::run` gives, at every batch size, in process and through the real binary (on the CPU
 //! provider, and on OpenVINO when its library is installed); `auto` binds nothing on the CPU; the
-//! start log says what is bound; a bad mode is refused by name (`reward-bench
-//! --compare-io-binding` is in `tests/bench_device.rs`). The page-locked memory that CUDA and
+//! start log says what is bound (a bad mode is refused by name: `tests/startup.rs`;
+//! `reward-bench --compare-io-binding` is in `tests/bench_device.rs`). The page-locked memory that CUDA and
 //! TensorRT bind to needs an NVIDIA GPU: `scripts/gpu-check.sh` runs that path.
 
 mod common;
 
-use common::{TestServer, frame, last_line, max_diff, openvino_lib, repo, run_to_exit, tiny_clip};
+use common::{TestServer, frame, max_diff, openvino_lib, repo};
 use reward_server::batcher::BatchModel;
 use reward_server::clip_model::{SessionOptions, VisionTower};
 use reward_server::io_binding::{HostMemory, IoBindingMode};
@@ -106,8 +106,9 @@ async fn the_bound_server_serves_the_plain_servers_rows_and_logs_what_it_binds()
 }
 
 #[tokio::test]
+#[ignore = "needs the onnxruntime-openvino wheel (make openvino-venv); make test runs it"]
 async fn openvino_bound_serves_openvinos_plain_rows() {
-    let Some(lib) = openvino_lib() else { return };
+    let lib = openvino_lib();
     let lib = lib.to_str().unwrap();
     let start = |mode: &str| {
         TestServer::start(&[
@@ -145,21 +146,4 @@ async fn openvino_bound_serves_openvinos_plain_rows() {
             .execution_provider_line()
             .contains("io_binding=ordinary")
     );
-}
-
-#[test]
-fn a_bad_mode_is_refused_by_name() {
-    let model = tiny_clip();
-    let (ok, code, stderr) = run_to_exit(
-        &["--model", model.to_str().unwrap(), "--io-binding", "pinned"],
-        &[],
-    );
-    assert!(!ok);
-    assert_eq!(code, Some(2));
-    assert!(stderr.contains("auto, on or off"), "{stderr}");
-    let (ok, code, stderr) = run_to_exit(
-        &["--model", model.to_str().unwrap()],
-        &[("REWARD_IO_BINDING", "sometimes")],
-    );
-    assert!(!ok && code == Some(2), "{}", last_line(&stderr));
 }

@@ -1,9 +1,9 @@
 //! `--device openvino` with the `onnxruntime-openvino` wheel's library (`make openvino-venv`):
 //! the real binary serving snake-clip on OpenVINO, at its default f32 and with bf16 inference,
 //! against the same model on ONNX Runtime's CPU provider; the start-up of a device OpenVINO
-//! does not have; and `--openvino-cache-dir`. Without that library (a bare `cargo test` on a
-//! fresh clone) the OpenVINO tests say they are skipped; `make test` installs it and always runs
-//! them.
+//! does not have; and `--openvino-cache-dir`. Every test here needs that library, so a bare
+//! `cargo test` lists them as ignored; `make test` installs it and runs them with `--ignored`.
+//! The OpenVINO flags on the CPU provider, and a bad cache folder, are in `startup.rs`.
 
 mod common;
 
@@ -13,6 +13,7 @@ use std::time::SystemTime;
 
 use common::{
     TestServer, cosine, encoded, frame, last_line, openvino_lib, repo, run_to_exit as run,
+    snake_clip,
 };
 use reward_server::proto::{EmbedRequest, InfoRequest};
 
@@ -68,10 +69,6 @@ fn picks(images: &[Vec<f32>], texts: &[Vec<f32>]) -> Vec<usize> {
         .collect()
 }
 
-fn snake_clip() -> std::path::PathBuf {
-    repo().join("models/snake-clip")
-}
-
 fn start_openvino(lib: &Path, extra: &[&str]) -> TestServer {
     let lib = lib.to_str().unwrap();
     let mut args = vec!["--device", "openvino", "--ort-lib", lib];
@@ -80,8 +77,9 @@ fn start_openvino(lib: &Path, extra: &[&str]) -> TestServer {
 }
 
 #[tokio::test]
+#[ignore = "needs the onnxruntime-openvino wheel (make openvino-venv); make test runs it"]
 async fn openvino_serves_the_cpu_providers_embeddings_and_zero_shot_picks() {
-    let Some(lib) = openvino_lib() else { return };
+    let lib = openvino_lib();
     let cpu = TestServer::start_with_model(&snake_clip(), &[]);
     let f32 = start_openvino(&lib, &[]);
     let bf16 = start_openvino(&lib, &["--openvino-precision", "bf16"]);
@@ -155,8 +153,9 @@ async fn openvino_serves_the_cpu_providers_embeddings_and_zero_shot_picks() {
 }
 
 #[test]
+#[ignore = "needs the onnxruntime-openvino wheel (make openvino-venv); make test runs it"]
 fn an_openvino_device_the_machine_lacks_stops_startup_in_one_line() {
-    let Some(lib) = openvino_lib() else { return };
+    let lib = openvino_lib();
     let model = snake_clip();
     let (model, lib) = (model.to_str().unwrap(), lib.to_str().unwrap());
     // No Intel GPU or NPU on a CI machine (this test assumes as much; it fails, saying so, on
@@ -180,8 +179,9 @@ fn an_openvino_device_the_machine_lacks_stops_startup_in_one_line() {
 }
 
 #[tokio::test]
+#[ignore = "needs the onnxruntime-openvino wheel (make openvino-venv); make test runs it"]
 async fn a_missing_openvino_device_falls_back_to_the_cpu_when_listed() {
-    let Some(lib) = openvino_lib() else { return };
+    let lib = openvino_lib();
     let server = TestServer::start_with_model(
         &snake_clip(),
         &[
@@ -199,27 +199,6 @@ async fn a_missing_openvino_device_falls_back_to_the_cpu_when_listed() {
             .iter()
             .any(|l| l.contains("trying the next one of --device") && l.contains("openvino:GPU")),
         "the fallback is logged"
-    );
-}
-
-#[test]
-fn openvino_precision_without_openvino_is_ignored_with_a_warning() {
-    let model = snake_clip();
-    let model = model.to_str().unwrap();
-    let (ok, code, stderr) = run(&["--model", model, "--openvino-precision", "int8"], &[]);
-    assert!(!ok && code == Some(2), "{stderr}");
-    assert!(
-        stderr.contains("unknown OpenVINO precision \"int8\": use fp32, fp16, bf16 or accuracy"),
-        "{stderr}"
-    );
-    let server = TestServer::start_with_model(&snake_clip(), &["--openvino-precision", "bf16"]);
-    assert!(
-        server
-            .stderr()
-            .iter()
-            .any(|l| l.contains("--openvino-precision only applies to --device openvino")),
-        "{:?}",
-        server.stderr()
     );
 }
 
@@ -242,8 +221,9 @@ fn start_cached(lib: &Path, dir: &Path) -> TestServer {
 }
 
 #[tokio::test]
+#[ignore = "needs the onnxruntime-openvino wheel (make openvino-venv); make test runs it"]
 async fn openvino_caches_each_tower_once_not_once_per_input_shape() {
-    let Some(lib) = openvino_lib() else { return };
+    let lib = openvino_lib();
     let root = tempfile::tempdir().unwrap();
     // Not there yet: the server makes it.
     let dir = root.path().join("openvino-cache");
@@ -313,8 +293,9 @@ async fn openvino_caches_each_tower_once_not_once_per_input_shape() {
 }
 
 #[tokio::test]
+#[ignore = "needs the onnxruntime-openvino wheel (make openvino-venv); make test runs it"]
 async fn a_warm_openvino_cache_serves_the_same_embeddings() {
-    let Some(lib) = openvino_lib() else { return };
+    let lib = openvino_lib();
     let dir = tempfile::tempdir().unwrap();
     let cold = start_cached(&lib, dir.path());
     let (images, texts, _) = embed(&cold).await;
@@ -359,59 +340,5 @@ async fn a_warm_openvino_cache_serves_the_same_embeddings() {
     assert_eq!(
         warned, rewritten,
         "the warning about the missing IR frontend is {warned}, yet the blobs were rewritten: {rewritten}"
-    );
-}
-
-#[test]
-fn a_bad_openvino_cache_dir_stops_startup_in_one_line() {
-    // The folder is checked before the provider is looked for: this runs on any library.
-    let root = tempfile::tempdir().unwrap();
-    let file = root.path().join("a-file");
-    std::fs::write(&file, "not a folder").unwrap();
-    let below_file = file.join("cache");
-    let model = snake_clip();
-    for (path, problem) in [
-        (&file, "not a folder".to_string()),
-        (&below_file, "cannot create the folder: ".to_string()),
-    ] {
-        let path = path.to_str().unwrap();
-        let (ok, code, stderr) = run(
-            &[
-                "--model",
-                model.to_str().unwrap(),
-                "--device",
-                "openvino",
-                "--openvino-cache-dir",
-                path,
-            ],
-            &[],
-        );
-        assert!(!ok && code == Some(1), "{stderr}");
-        let line = last_line(&stderr);
-        let expected = format!("reward-server: --openvino-cache-dir {path}: {problem}");
-        assert!(line.starts_with(&expected), "{line:?}, not {expected:?}");
-        assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
-    }
-    assert!(file.is_file(), "the file is left alone");
-}
-
-#[test]
-fn an_openvino_cache_dir_without_openvino_is_ignored_with_a_warning() {
-    let root = tempfile::tempdir().unwrap();
-    let dir = root.path().join("never-made");
-    let server = TestServer::start_with_model(
-        &snake_clip(),
-        &["--openvino-cache-dir", dir.to_str().unwrap()],
-    );
-    let logged = server.stderr();
-    assert!(
-        logged
-            .iter()
-            .any(|l| l.contains("--openvino-cache-dir only applies to --device openvino: ignored")),
-        "{logged:?}"
-    );
-    assert!(
-        !dir.exists(),
-        "the CPU provider made an OpenVINO cache folder"
     );
 }

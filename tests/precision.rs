@@ -1,12 +1,10 @@
 //! `--precision fp32|fp16|int8`: the real binary serving tiny-clip's fp16 twins
-//! (`onnx/*_fp16.onnx`, from `tools/export_clip.py --fp16-only`) against its fp32 graphs, and the
-//! start-up errors of a missing twin or conflicting flags.
+//! (`onnx/*_fp16.onnx`, from `tools/export_clip.py --fp16-only`) against its fp32 graphs, and
+//! the int8 graphs (the start-up errors of a missing twin or conflicting flags: `startup.rs`).
 
 mod common;
 
-use common::{
-    TestServer, copy_tiny_clip, cosine, encoded, frame, last_line, repo, run_to_exit as run,
-};
+use common::{TestServer, cosine, encoded, frame, repo};
 use reward_server::proto::{EmbedRequest, InfoRequest, InfoResponse};
 
 /// Least cosine of an fp16 row to its fp32 row (the export check's bound).
@@ -117,77 +115,4 @@ async fn quantized_is_the_int8_precision() {
             .onnx_file
             .ends_with("onnx/vision_model_quantized.onnx")
     );
-}
-
-#[test]
-fn a_missing_twin_stops_start_up_naming_the_file_and_the_command_that_makes_it() {
-    let dir = tempfile::tempdir().unwrap();
-    copy_tiny_clip(dir.path()); // the fp32 graphs only
-    let model = dir.path().to_str().unwrap();
-    for (args, env, file, command) in [
-        (
-            vec!["--model", model, "--precision", "fp16"],
-            vec![],
-            "onnx/vision_model_fp16.onnx",
-            format!("tools/export_clip.py --fp16-only {model}"),
-        ),
-        (
-            vec!["--model", model],
-            vec![("REWARD_PRECISION", "fp16")],
-            "onnx/vision_model_fp16.onnx",
-            format!("tools/export_clip.py --fp16-only {model}"),
-        ),
-        (
-            vec!["--model", model, "--precision", "int8"],
-            vec![],
-            "onnx/vision_model_quantized.onnx",
-            "--quantize".to_string(),
-        ),
-    ] {
-        let (ok, _, err) = run(&args, &env);
-        assert!(!ok, "{args:?} {env:?} started");
-        let line = last_line(&err);
-        assert!(
-            line.contains(file) && line.contains("is missing") && line.contains(&command),
-            "{args:?} {env:?}: {err}"
-        );
-    }
-    // With only the text twin missing, that is the file named.
-    std::fs::copy(
-        common::tiny_clip().join("onnx/vision_model_fp16.onnx"),
-        dir.path().join("onnx/vision_model_fp16.onnx"),
-    )
-    .unwrap();
-    let (ok, _, err) = run(&["--model", model, "--precision", "fp16"], &[]);
-    assert!(!ok);
-    assert!(
-        last_line(&err).contains("onnx/text_model_fp16.onnx is missing"),
-        "{err}"
-    );
-}
-
-#[test]
-fn quantized_with_another_precision_is_refused_naming_both_flags() {
-    let tiny = common::tiny_clip();
-    let model = tiny.to_str().unwrap();
-    for (args, env) in [
-        (
-            vec!["--model", model, "--quantized", "--precision", "fp16"],
-            vec![],
-        ),
-        (
-            vec!["--model", model, "--precision", "fp32"],
-            vec![("REWARD_QUANTIZED", "true")],
-        ),
-    ] {
-        let (ok, code, err) = run(&args, &env);
-        assert!(!ok && code == Some(2), "{args:?} {env:?}: {code:?} {err}");
-        assert!(
-            err.contains("--quantized") && err.contains("--precision"),
-            "{args:?}: {err}"
-        );
-    }
-    let (ok, code, err) = run(&["--model", model, "--precision", "bf16"], &[]);
-    assert!(!ok && code == Some(2), "{err}");
-    assert!(err.contains("fp32, fp16 or int8"), "{err}");
 }

@@ -1,13 +1,12 @@
 //! Learned prompts (`--prompt NAME=PATH`) and client goal vectors (`goal_embedding`) against the
 //! real binary: the similarities are the cosines with the stored vector, names and exclusivity
-//! are checked, files reload, and a prompt tuned on another CLIP is refused at start.
+//! are checked, and files reload (a prompt tuned on another CLIP is refused at start: `startup.rs`).
 
 mod common;
 
-use std::path::Path;
 use std::time::{Duration, Instant};
 
-use common::{TestServer, cosine, frame, repo, server_binary, tiny_clip};
+use common::{TestServer, cosine, frame, goal_vector as vector, write_prompt};
 use reward_server::proto::{
     EmbedRequest, Embedding, InfoRequest, SimilarityRequest,
     reward_service_client::RewardServiceClient,
@@ -34,21 +33,6 @@ async fn reference(images: &[reward_server::proto::Image]) -> (String, Vec<Vec<f
         .map(|e| e.values)
         .collect();
     (info.model_fingerprint, rows)
-}
-
-/// A goal vector of `dim` values, not normalised (the server normalises).
-fn vector(dim: usize, seed: f32) -> Vec<f32> {
-    (0..dim)
-        .map(|i| ((i as f32 + seed) * 0.7).sin() * 3.0)
-        .collect()
-}
-
-fn write_prompt(path: &Path, embedding: &[f32], goal: &str, fingerprint: &str) {
-    let context = vec![0.25f32; 4 * 8];
-    let bytes = reward_server::prompts::to_bytes(embedding, (&context, 4), goal, 10, fingerprint);
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).unwrap();
-    std::fs::rename(tmp, path).unwrap();
 }
 
 async fn similarities(
@@ -184,33 +168,12 @@ async fn learned_prompts_and_goal_vectors_score_as_their_cosines() {
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
     std::fs::write(&file, b"half a file").unwrap();
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    server
+        .wait_for_metric(
+            "reward_prompt_reloads_total{prompt=\"red_W\",result=\"error\"}",
+            |n| n >= 1.0,
+            Duration::from_secs(10),
+        )
+        .await;
     assert!((score(&mut client).await - expected).abs() < 1e-5);
-    assert!(server.metric("reward_prompt_reloads_total{prompt=\"red_W\",result=\"error\"}") >= 1.0);
-}
-
-#[test]
-fn a_prompt_tuned_on_another_clip_is_refused_at_start_with_both_fingerprints() {
-    let dir = tempfile::tempdir().unwrap();
-    let file = dir.path().join("p.safetensors");
-    let foreign = "ab".repeat(32);
-    write_prompt(&file, &vector(32, 0.0), "a green L", &foreign);
-    let out = std::process::Command::new(server_binary())
-        .arg("--model")
-        .arg(tiny_clip())
-        .args(["--listen", "127.0.0.1:0", "--no-metrics", "--threads", "1"])
-        .arg("--prompt")
-        .arg(format!("green_L={}", file.display()))
-        .current_dir(repo())
-        .env("RUST_LOG", "error")
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    let last = stderr.lines().last().unwrap_or_default();
-    assert!(
-        last.contains("green_L") && last.contains(&foreign),
-        "{stderr}"
-    );
-    assert!(last.contains("the loaded model's is"), "{stderr}");
 }

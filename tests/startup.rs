@@ -1,10 +1,23 @@
-//! Start-up failures: one clear line on stderr, a non-zero exit, never a panic.
+//! Start-up of the real binary. A refusal (a missing or malformed model file or config, a device
+//! the library or machine lacks, bad flags, a prompt or head made for another CLIP, unusable TLS
+//! files) is one clear line on stderr naming what is at fault, and a non-zero exit, never a
+//! panic; a flag that does not apply is a warning. And what a start says: the default model
+//! found from any folder, random weights, a listed device fallback, JSON logs and build info.
 
+#[path = "common/certs.rs"]
+mod certs;
 mod common;
+#[path = "common/tls_files.rs"]
+mod tls_files;
 
 use std::process::Command;
 
-use common::{copy_tiny_clip, last_line, repo, tiny_clip};
+use certs::{Ca, write_atomically};
+use common::{
+    TestServer, copy_tiny_clip, goal_vector as vector, last_line, repo, run_to_exit, server_binary,
+    snake_clip, tiny_clip, write_prompt,
+};
+use tls_files::Files;
 
 fn run(args: &[&str], env: &[(&str, &str)]) -> (bool, String) {
     let (ok, _, stderr) = common::run_to_exit(args, env);
@@ -269,4 +282,326 @@ async fn json_logs_parse_and_build_info_names_version_and_model() {
         "{metrics}"
     );
     assert!(server.metric("process_open_fds") >= 3.0, "{metrics}");
+}
+
+fn start_with_config(edit: impl Fn(&std::path::Path)) -> (bool, String) {
+    let dir = tempfile::tempdir().unwrap();
+    copy_tiny_clip(dir.path());
+    edit(dir.path());
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_reward-server"))
+        .args(["--listen", "127.0.0.1:0", "--no-metrics", "--model"])
+        .arg(dir.path())
+        .current_dir(repo())
+        .env("RUST_LOG", "error")
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stderr).to_string(),
+    )
+}
+
+fn set_json(dir: &std::path::Path, file: &str, edit: impl Fn(&mut serde_json::Value)) {
+    let path = dir.join(file);
+    let mut json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    edit(&mut json);
+    std::fs::write(path, json.to_string()).unwrap();
+}
+
+/// Malformed model configs used to start and fail later, or silently serve wrong tensors.
+#[test]
+fn malformed_model_configs_refuse_to_start() {
+    const PRE: &str = "preprocessor_config.json";
+    type Edit = Box<dyn Fn(&std::path::Path)>;
+    let cases: Vec<(&str, Edit, &str)> = vec![
+        (
+            "size 2^32 + 64",
+            Box::new(|d| set_json(d, PRE, |j| j["size"] = serde_json::json!(4_294_967_360u64))),
+            "size",
+        ),
+        (
+            "rescale_factor \"x\"",
+            Box::new(|d| set_json(d, PRE, |j| j["rescale_factor"] = serde_json::json!("x"))),
+            "rescale_factor",
+        ),
+        (
+            "rescale_factor 0",
+            Box::new(|d| set_json(d, PRE, |j| j["rescale_factor"] = serde_json::json!(0))),
+            "rescale_factor",
+        ),
+        (
+            "an array",
+            Box::new(|d| std::fs::write(d.join(PRE), "[224]").unwrap()),
+            "not a JSON object",
+        ),
+        (
+            "max_position_embeddings 200",
+            Box::new(|d| {
+                set_json(d, "config.json", |j| {
+                    j["text_config"]["max_position_embeddings"] = serde_json::json!(200)
+                })
+            }),
+            "max_position_embeddings",
+        ),
+    ];
+    for (name, edit, field) in cases {
+        let (ok, stderr) = start_with_config(edit);
+        assert!(!ok, "{name}: started");
+        assert!(!stderr.contains("panicked"), "{name}: {stderr}");
+        let last = stderr.lines().last().unwrap_or_default();
+        assert!(
+            last.contains(field) && (last.contains(".json")),
+            "{name}: {last:?} (stderr {stderr:?})"
+        );
+    }
+}
+
+#[test]
+fn a_missing_twin_stops_start_up_naming_the_file_and_the_command_that_makes_it() {
+    let dir = tempfile::tempdir().unwrap();
+    copy_tiny_clip(dir.path()); // the fp32 graphs only
+    let model = dir.path().to_str().unwrap();
+    for (args, env, file, command) in [
+        (
+            vec!["--model", model, "--precision", "fp16"],
+            vec![],
+            "onnx/vision_model_fp16.onnx",
+            format!("tools/export_clip.py --fp16-only {model}"),
+        ),
+        (
+            vec!["--model", model],
+            vec![("REWARD_PRECISION", "fp16")],
+            "onnx/vision_model_fp16.onnx",
+            format!("tools/export_clip.py --fp16-only {model}"),
+        ),
+        (
+            vec!["--model", model, "--precision", "int8"],
+            vec![],
+            "onnx/vision_model_quantized.onnx",
+            "--quantize".to_string(),
+        ),
+    ] {
+        let (ok, _, err) = run_to_exit(&args, &env);
+        assert!(!ok, "{args:?} {env:?} started");
+        let line = last_line(&err);
+        assert!(
+            line.contains(file) && line.contains("is missing") && line.contains(&command),
+            "{args:?} {env:?}: {err}"
+        );
+    }
+    // With only the text twin missing, that is the file named.
+    std::fs::copy(
+        common::tiny_clip().join("onnx/vision_model_fp16.onnx"),
+        dir.path().join("onnx/vision_model_fp16.onnx"),
+    )
+    .unwrap();
+    let (ok, _, err) = run_to_exit(&["--model", model, "--precision", "fp16"], &[]);
+    assert!(!ok);
+    assert!(
+        last_line(&err).contains("onnx/text_model_fp16.onnx is missing"),
+        "{err}"
+    );
+}
+
+#[test]
+fn quantized_with_another_precision_is_refused_naming_both_flags() {
+    let tiny = common::tiny_clip();
+    let model = tiny.to_str().unwrap();
+    for (args, env) in [
+        (
+            vec!["--model", model, "--quantized", "--precision", "fp16"],
+            vec![],
+        ),
+        (
+            vec!["--model", model, "--precision", "fp32"],
+            vec![("REWARD_QUANTIZED", "true")],
+        ),
+    ] {
+        let (ok, code, err) = run_to_exit(&args, &env);
+        assert!(!ok && code == Some(2), "{args:?} {env:?}: {code:?} {err}");
+        assert!(
+            err.contains("--quantized") && err.contains("--precision"),
+            "{args:?}: {err}"
+        );
+    }
+    let (ok, code, err) = run_to_exit(&["--model", model, "--precision", "bf16"], &[]);
+    assert!(!ok && code == Some(2), "{err}");
+    assert!(err.contains("fp32, fp16 or int8"), "{err}");
+}
+
+#[test]
+fn a_bad_mode_is_refused_by_name() {
+    let model = tiny_clip();
+    let (ok, code, stderr) = run_to_exit(
+        &["--model", model.to_str().unwrap(), "--io-binding", "pinned"],
+        &[],
+    );
+    assert!(!ok);
+    assert_eq!(code, Some(2));
+    assert!(stderr.contains("auto, on or off"), "{stderr}");
+    let (ok, code, stderr) = run_to_exit(
+        &["--model", model.to_str().unwrap()],
+        &[("REWARD_IO_BINDING", "sometimes")],
+    );
+    assert!(!ok && code == Some(2), "{}", last_line(&stderr));
+}
+
+#[test]
+fn a_bad_openvino_cache_dir_stops_startup_in_one_line() {
+    // The folder is checked before the provider is looked for: this runs on any library.
+    let root = tempfile::tempdir().unwrap();
+    let file = root.path().join("a-file");
+    std::fs::write(&file, "not a folder").unwrap();
+    let below_file = file.join("cache");
+    let model = snake_clip();
+    for (path, problem) in [
+        (&file, "not a folder".to_string()),
+        (&below_file, "cannot create the folder: ".to_string()),
+    ] {
+        let path = path.to_str().unwrap();
+        let (ok, code, stderr) = run_to_exit(
+            &[
+                "--model",
+                model.to_str().unwrap(),
+                "--device",
+                "openvino",
+                "--openvino-cache-dir",
+                path,
+            ],
+            &[],
+        );
+        assert!(!ok && code == Some(1), "{stderr}");
+        let line = last_line(&stderr);
+        let expected = format!("reward-server: --openvino-cache-dir {path}: {problem}");
+        assert!(line.starts_with(&expected), "{line:?}, not {expected:?}");
+        assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+    }
+    assert!(file.is_file(), "the file is left alone");
+}
+
+#[test]
+fn openvino_precision_without_openvino_is_ignored_with_a_warning() {
+    let model = snake_clip();
+    let model = model.to_str().unwrap();
+    let (ok, code, stderr) = run_to_exit(&["--model", model, "--openvino-precision", "int8"], &[]);
+    assert!(!ok && code == Some(2), "{stderr}");
+    assert!(
+        stderr.contains("unknown OpenVINO precision \"int8\": use fp32, fp16, bf16 or accuracy"),
+        "{stderr}"
+    );
+    let server = TestServer::start_with_model(&snake_clip(), &["--openvino-precision", "bf16"]);
+    assert!(
+        server
+            .stderr()
+            .iter()
+            .any(|l| l.contains("--openvino-precision only applies to --device openvino")),
+        "{:?}",
+        server.stderr()
+    );
+}
+
+#[test]
+fn an_openvino_cache_dir_without_openvino_is_ignored_with_a_warning() {
+    let root = tempfile::tempdir().unwrap();
+    let dir = root.path().join("never-made");
+    let server = TestServer::start_with_model(
+        &snake_clip(),
+        &["--openvino-cache-dir", dir.to_str().unwrap()],
+    );
+    let logged = server.stderr();
+    assert!(
+        logged
+            .iter()
+            .any(|l| l.contains("--openvino-cache-dir only applies to --device openvino: ignored")),
+        "{logged:?}"
+    );
+    assert!(
+        !dir.exists(),
+        "the CPU provider made an OpenVINO cache folder"
+    );
+}
+
+#[test]
+fn a_prompt_tuned_on_another_clip_is_refused_at_start_with_both_fingerprints() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("p.safetensors");
+    let foreign = "ab".repeat(32);
+    write_prompt(&file, &vector(32, 0.0), "a green L", &foreign);
+    let out = std::process::Command::new(server_binary())
+        .arg("--model")
+        .arg(tiny_clip())
+        .args(["--listen", "127.0.0.1:0", "--no-metrics", "--threads", "1"])
+        .arg("--prompt")
+        .arg(format!("green_L={}", file.display()))
+        .current_dir(repo())
+        .env("RUST_LOG", "error")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let last = stderr.lines().last().unwrap_or_default();
+    assert!(
+        last.contains("green_L") && last.contains(&foreign),
+        "{stderr}"
+    );
+    assert!(last.contains("the loaded model's is"), "{stderr}");
+}
+
+#[test]
+fn a_head_for_another_model_is_refused_at_start() {
+    let dir = tempfile::tempdir().unwrap();
+    // A committed head is trained on snake-clip; tiny-clip must refuse it.
+    let head = repo().join("models/snake-clip/heads/synth/head.safetensors");
+    let copy = dir.path().join("h.safetensors");
+    std::fs::copy(&head, &copy).unwrap();
+    let out = Command::new(common::server_binary())
+        .args([
+            "--model",
+            "models/tiny-clip",
+            "--listen",
+            "127.0.0.1:0",
+            "--no-metrics",
+        ])
+        .args([
+            "--threads",
+            "1",
+            "--head",
+            &format!("synth={}", copy.display()),
+        ])
+        .current_dir(repo())
+        .env("RUST_LOG", "error")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    let last = stderr.lines().last().unwrap_or_default();
+    assert!(
+        last.contains("cannot load head synth") && last.contains("does not match the loaded model"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn unusable_tls_files_refuse_to_start() {
+    let ca = Ca::new("test CA");
+    let files = Files::new(&ca.issue(false));
+    // A key that belongs to another certificate.
+    write_atomically(&files.dir.path().join("tls.key"), &ca.issue(false).1);
+    let out = std::process::Command::new(common::server_binary())
+        .args(["--model", "models/tiny-clip"])
+        .args(["--listen", "127.0.0.1:0", "--no-metrics"])
+        .args([
+            "--tls-cert",
+            &files.path("tls.crt"),
+            "--tls-key",
+            &files.path("tls.key"),
+        ])
+        .current_dir(repo())
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let last = stderr.lines().last().unwrap_or_default();
+    assert!(last.contains("TLS") && last.contains("tls.crt"), "{stderr}");
 }

@@ -498,21 +498,42 @@ struct Watched {
     retry_after: Duration,
     /// Bytes taken for the message being received that have not arrived yet.
     reserved: u64,
-    /// Whether the first frame has been looked at for a message header.
+    /// Whether the message header has been read whole.
     header_seen: bool,
+    /// The message header's bytes gathered so far (at most 5).
+    header: Vec<u8>,
+    /// Bytes that arrived before the header was whole (not yet taken).
+    charged: u64,
 }
 
 impl Watched {
     /// Bytes to take from the budget for a data frame of `n` bytes starting with `data`.
+    ///
+    /// The 5-byte message header may be split across frames (several streams share a
+    /// connection's flow-control window, so a first frame can be tiny): its bytes are gathered,
+    /// free (at most 4 bytes a stream), until all 5 are in, and then the whole message is taken
+    /// at once. Charging those few bytes early would make a pool that is otherwise empty look
+    /// busy, and refuse a large message an empty pool admits.
     fn bytes_to_take(&mut self, data: &[u8], limit: u64) -> u64 {
         let n = data.len() as u64;
-        if !std::mem::replace(&mut self.header_seen, true) && data.len() >= 5 {
-            let length = u32::from_be_bytes([data[1], data[2], data[3], data[4]]);
+        if !self.header_seen {
+            let need = 5 - self.header.len();
+            self.header.extend_from_slice(&data[..need.min(data.len())]);
+            if self.header.len() < 5 {
+                self.charged += n;
+                return 0;
+            }
+            self.header_seen = true;
+            let h = &self.header;
+            let length = u32::from_be_bytes([h[1], h[2], h[3], h[4]]);
             let whole = 5 + u64::from(length);
-            if whole <= limit && whole >= n {
-                self.reserved = whole - n;
+            let already = self.charged;
+            if whole <= limit && whole >= already + n {
+                self.reserved = whole - already - n;
                 return whole;
             }
+            // No whole-message reservation: the bytes that came free are taken now.
+            return n + already;
         }
         let covered = n.min(self.reserved);
         self.reserved -= covered;
@@ -703,6 +724,8 @@ where
                 retry_after,
                 reserved: 0,
                 header_seen: false,
+                header: Vec::with_capacity(5),
+                charged: 0,
             })
         });
         Box::pin(async move {
@@ -764,6 +787,8 @@ mod tests {
             retry_after: Duration::ZERO,
             reserved: 0,
             header_seen: false,
+            header: Vec::new(),
+            charged: 0,
         }
     }
 
@@ -794,10 +819,25 @@ mod tests {
         let mut w = watched();
         assert_eq!(w.bytes_to_take(&message(10_000, 100), 4096), 105);
         assert_eq!(w.bytes_to_take(&[0; 100], 4096), 100);
-        // A header split across frames.
+        // A header split across frames whose message is shorter than what arrives.
         let mut w = watched();
-        assert_eq!(w.bytes_to_take(&[0, 0, 0], 4096), 3);
-        assert_eq!(w.bytes_to_take(&[0; 10], 4096), 10);
+        assert_eq!(w.bytes_to_take(&[0, 0, 0], 4096), 0);
+        assert_eq!(w.bytes_to_take(&[0; 10], 4096), 13);
+    }
+
+    #[test]
+    fn a_header_split_across_frames_still_takes_the_whole_message_at_once() {
+        let mut w = watched();
+        let m = message(1000, 100);
+        assert_eq!(
+            w.bytes_to_take(&m[..2], 4096),
+            0,
+            "free until the header is whole"
+        );
+        assert_eq!(w.bytes_to_take(&m[2..4], 4096), 0);
+        // The fifth byte completes the header: the whole 1005 bytes at once.
+        assert_eq!(w.bytes_to_take(&m[4..], 4096), 1005);
+        assert_eq!(w.bytes_to_take(&[0; 900], 4096), 0, "already taken");
     }
 
     #[test]

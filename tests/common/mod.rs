@@ -6,7 +6,7 @@ use std::net::TcpStream;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::{Mutex, mpsc};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use reward_server::proto::reward_service_client::RewardServiceClient;
 use tonic::transport::Channel;
@@ -45,11 +45,17 @@ pub fn tiny_clip() -> PathBuf {
     repo().join("models/tiny-clip")
 }
 
-/// The `onnxruntime-openvino` wheel's library, for the OpenVINO tests: `REWARD_TEST_OPENVINO_LIB`
-/// (which `make test` sets after installing the wheel into `.venv-openvino`; a path there that
-/// does not exist fails the test), else `.venv-openvino`'s if it exists. `None` (the test is
-/// skipped, saying so) only where neither is, e.g. a bare `cargo test` on a fresh clone.
-pub fn openvino_lib() -> Option<PathBuf> {
+/// snake-clip, the shipped model with real weights.
+pub fn snake_clip() -> PathBuf {
+    repo().join("models/snake-clip")
+}
+
+/// The `onnxruntime-openvino` wheel's library, for the tests that need it. They are ignored by a
+/// bare `cargo test`; `make test` installs the wheel into `.venv-openvino` and runs them with
+/// `--ignored`, passing the library in `REWARD_TEST_OPENVINO_LIB` (a path there that does not
+/// exist fails the test). Without that variable, `.venv-openvino`'s; panics, saying how to install
+/// it, where there is none.
+pub fn openvino_lib() -> PathBuf {
     if let Some(path) = std::env::var_os("REWARD_TEST_OPENVINO_LIB").filter(|p| !p.is_empty()) {
         let path = PathBuf::from(path);
         assert!(
@@ -57,15 +63,32 @@ pub fn openvino_lib() -> Option<PathBuf> {
             "REWARD_TEST_OPENVINO_LIB={} does not exist: run `make openvino-venv`",
             path.display()
         );
-        return Some(path);
+        return path;
     }
-    let found = reward_server::runtime::in_virtualenv(&repo().join(".venv-openvino"));
-    if found.is_none() {
-        eprintln!(
-            "skipped: no onnxruntime-openvino library (run `make openvino-venv`, or set REWARD_TEST_OPENVINO_LIB)"
-        );
+    reward_server::runtime::in_virtualenv(&repo().join(".venv-openvino")).unwrap_or_else(|| {
+        panic!(
+            "no onnxruntime-openvino library: run `make openvino-venv`, or set REWARD_TEST_OPENVINO_LIB"
+        )
+    })
+}
+
+/// How often the waits below look again.
+const POLL: Duration = Duration::from_millis(20);
+
+/// Polls `condition` every 20 ms for up to `limit`; whether it came to hold. Async, so that the
+/// calls a test has spawned keep running meanwhile.
+#[must_use]
+pub async fn wait_until(limit: Duration, mut condition: impl FnMut() -> bool) -> bool {
+    let started = Instant::now();
+    loop {
+        if condition() {
+            return true;
+        }
+        if started.elapsed() >= limit {
+            return false;
+        }
+        tokio::time::sleep(POLL).await;
     }
-    found
 }
 
 /// A running server process, stopped with SIGTERM when dropped.
@@ -211,6 +234,48 @@ impl TestServer {
         self.stderr.lock().unwrap().try_iter().collect()
     }
 
+    /// Waits up to `limit` for the value of `series` (as [`TestServer::metric`] reads it) to
+    /// satisfy `holds`, and returns it; panics, naming the series and its last value, otherwise.
+    pub async fn wait_for_metric(
+        &self,
+        series: &str,
+        holds: impl Fn(f64) -> bool,
+        limit: Duration,
+    ) -> f64 {
+        let mut value = self.metric(series);
+        let held = wait_until(limit, || {
+            value = self.metric(series);
+            holds(value)
+        })
+        .await;
+        assert!(held, "{series} is {value}, not as awaited, after {limit:?}");
+        value
+    }
+
+    /// Waits up to `limit` for a stderr line that contains `needle`; returns the lines read up to
+    /// and including it, which [`TestServer::stderr`] does not hand out again. Panics, showing
+    /// them, without one.
+    pub async fn wait_for_log(&self, needle: &str, limit: Duration) -> Vec<String> {
+        let mut lines = Vec::new();
+        let found = wait_until(limit, || {
+            let stderr = self.stderr.lock().unwrap();
+            while let Ok(line) = stderr.try_recv() {
+                let found = line.contains(needle);
+                lines.push(line);
+                if found {
+                    return true;
+                }
+            }
+            false
+        })
+        .await;
+        assert!(
+            found,
+            "no stderr line with {needle:?} within {limit:?}; read: {lines:?}"
+        );
+        lines
+    }
+
     /// The start log's `execution provider` line (device, precision, I/O binding), taken from
     /// what [`TestServer::stderr`] has not handed out yet; panics, showing those lines, without it.
     pub fn execution_provider_line(&self) -> String {
@@ -254,16 +319,19 @@ impl TestServer {
     }
 
     /// Waits up to `limit` for the process to exit; `None` if it is still running.
+    /// Looks at least once, so `Duration::ZERO` asks whether it has exited already.
     pub fn wait_exit(&mut self, limit: Duration) -> Option<std::process::ExitStatus> {
-        let started = std::time::Instant::now();
-        while started.elapsed() < limit {
+        let started = Instant::now();
+        loop {
             if let Some(status) = self.child.as_mut().unwrap().try_wait().unwrap() {
                 self.child = None;
                 return Some(status);
             }
-            std::thread::sleep(Duration::from_millis(20));
+            if started.elapsed() >= limit {
+                return None;
+            }
+            std::thread::sleep(POLL);
         }
-        None
     }
 }
 
@@ -381,6 +449,76 @@ pub fn encoded(bytes: Vec<u8>) -> reward_server::proto::Image {
     }
 }
 
+/// A PNG file of `img`.
+pub fn png(img: image::DynamicImage) -> Vec<u8> {
+    let mut out = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
+        .unwrap();
+    out
+}
+
+/// Embeds `images` in one request; the image rows, or the error.
+pub async fn embed_images(
+    server: &TestServer,
+    images: Vec<reward_server::proto::Image>,
+) -> Result<Vec<Vec<f32>>, tonic::Status> {
+    let response = server
+        .client()
+        .await
+        .embed(reward_server::proto::EmbedRequest {
+            images,
+            texts: vec![],
+        })
+        .await?;
+    Ok(response
+        .into_inner()
+        .images
+        .into_iter()
+        .map(|e| e.values)
+        .collect())
+}
+
+/// Asserts that `result` is INVALID_ARGUMENT with each of `needles` in its message.
+pub fn assert_invalid(result: Result<impl std::fmt::Debug, tonic::Status>, needles: &[&str]) {
+    let status = result.expect_err("the request must fail");
+    assert_eq!(status.code(), tonic::Code::InvalidArgument, "{status:?}");
+    for needle in needles {
+        assert!(
+            status.message().contains(needle),
+            "{:?} lacks {needle:?}",
+            status.message()
+        );
+    }
+}
+
+/// A Similarity request of `images` against the goal `text`, everything else at its default.
+pub fn similarity(
+    images: Vec<reward_server::proto::Image>,
+    text: &str,
+) -> reward_server::proto::SimilarityRequest {
+    reward_server::proto::SimilarityRequest {
+        images,
+        text: text.into(),
+        ..Default::default()
+    }
+}
+
+/// A goal vector of `dim` values, not normalised (the server normalises).
+pub fn goal_vector(dim: usize, seed: f32) -> Vec<f32> {
+    (0..dim)
+        .map(|i| ((i as f32 + seed) * 0.7).sin() * 3.0)
+        .collect()
+}
+
+/// Writes a learned prompt file (4 context vectors of 8, 10 references) atomically to `path`.
+pub fn write_prompt(path: &Path, embedding: &[f32], goal: &str, fingerprint: &str) {
+    let context = vec![0.25f32; 4 * 8];
+    let bytes = reward_server::prompts::to_bytes(embedding, (&context, 4), goal, 10, fingerprint);
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).unwrap();
+    std::fs::rename(tmp, path).unwrap();
+}
+
 /// Largest absolute difference of two equally long vectors.
 pub fn max_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
@@ -406,7 +544,7 @@ pub fn cosine(a: &[f32], b: &[f32]) -> f32 {
 pub fn closed_within(s: &mut TcpStream, limit: Duration) -> bool {
     s.set_read_timeout(Some(Duration::from_millis(100)))
         .unwrap();
-    let started = std::time::Instant::now();
+    let started = Instant::now();
     let mut buf = [0u8; 1024];
     while started.elapsed() < limit {
         match s.read(&mut buf) {

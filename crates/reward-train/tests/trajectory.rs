@@ -1,7 +1,9 @@
 //! The RoboReward pipeline end to end against real servers on `models/snake-clip`: a small
 //! synthetic benchmark is embedded through `Embed`, a head is trained, and the served
-//! `ScoreTrajectory` must give exactly the trainer's own predictions; heads for another model are
-//! refused, changed head files are swapped in, and bad manifests and requests are named.
+//! `ScoreTrajectory` must give exactly the trainer's own predictions; changed head files are
+//! swapped in, and bad manifests and requests are named (a head for another model is refused at
+//! start: the server crate's `tests/startup.rs`). Videos need ffmpeg: that test is ignored by a
+//! bare `cargo test`, and `make test` runs it where ffmpeg is installed.
 
 #[path = "../../../tests/common/mod.rs"]
 mod common;
@@ -255,9 +257,15 @@ async fn served_trajectory_rewards_equal_the_trainers_and_heads_reload() {
         &pred_b,
     );
 
-    // A broken file keeps the head that works.
+    // A broken file keeps the head that works, once the server has tried it, and is logged.
     std::fs::write(&served, b"not a head").unwrap();
-    tokio::time::sleep(Duration::from_millis(600)).await;
+    server
+        .wait_for_metric(
+            "reward_head_reloads_total{head=\"synth\",result=\"error\"}",
+            |n| n >= 1.0,
+            Duration::from_secs(20),
+        )
+        .await;
     check(
         client
             .score_trajectory(request())
@@ -266,13 +274,9 @@ async fn served_trajectory_rewards_equal_the_trainers_and_heads_reload() {
             .into_inner(),
         &pred_b,
     );
-    assert!(
-        server
-            .stderr()
-            .iter()
-            .any(|l| l.contains("cannot be used; keeping the old")),
-        "the failed reload is logged"
-    );
+    server
+        .wait_for_log("cannot be used; keeping the old", Duration::from_secs(10))
+        .await;
 
     // Bad requests are named and the server stays up.
     let edited = |edit: &dyn Fn(&mut ScoreTrajectoryRequest)| {
@@ -358,35 +362,6 @@ async fn served_trajectory_rewards_equal_the_trainers_and_heads_reload() {
     let all = score(one(Some(0))).await;
     assert_eq!(all, score(one(Some(frames))).await);
     assert_ne!(all, score(one(None)).await);
-}
-
-#[test]
-fn a_head_for_another_model_is_refused_at_start() {
-    let dir = tempfile::tempdir().unwrap();
-    // A committed head is trained on snake-clip; tiny-clip must refuse it.
-    let head = repo().join("models/snake-clip/heads/synth/head.safetensors");
-    let copy = dir.path().join("h.safetensors");
-    std::fs::copy(&head, &copy).unwrap();
-    let out = Command::new(common::server_binary())
-        .args([
-            "--model",
-            "models/tiny-clip",
-            "--listen",
-            "127.0.0.1:0",
-            "--no-metrics",
-        ])
-        .args(["--threads", "1", "--head", &format!("synth={}", s(&copy))])
-        .current_dir(repo())
-        .env("RUST_LOG", "error")
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success());
-    let last = stderr.lines().last().unwrap_or_default();
-    assert!(
-        last.contains("cannot load head synth") && last.contains("does not match the loaded model"),
-        "{stderr}"
-    );
 }
 
 #[tokio::test]
@@ -486,11 +461,10 @@ fn have_ffmpeg() -> bool {
 }
 
 #[test]
-fn videos_are_sampled_with_ffmpeg_like_their_frames() {
+fn without_ffmpeg_a_video_manifest_gets_a_clear_error() {
     let dir = tempfile::tempdir().unwrap();
     let synth = dir.path().join("synth");
     ok(&["synth", "--out", s(&synth), "--count", "3", "--seed", "5"]);
-    let lines = manifest_lines(&synth.join("manifest.jsonl"));
 
     // Without ffmpeg on PATH, a video manifest gets a clear error.
     let video_manifest = synth.join("video.jsonl");
@@ -520,11 +494,22 @@ fn videos_are_sampled_with_ffmpeg_like_their_frames() {
         stderr.contains("line 1") && stderr.contains("`ffprobe` command-line tool"),
         "{stderr}"
     );
+}
 
-    if !have_ffmpeg() {
-        eprintln!("SKIPPED the video half: ffmpeg is not installed (apt-get install ffmpeg)");
-        return;
-    }
+#[test]
+#[ignore = "needs ffmpeg and ffprobe (apt-get install ffmpeg); make test runs it where they are installed"]
+fn videos_are_sampled_with_ffmpeg_like_their_frames() {
+    assert!(
+        have_ffmpeg(),
+        "ffmpeg and ffprobe are not installed (apt-get install ffmpeg)"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let synth = dir.path().join("synth");
+    ok(&["synth", "--out", s(&synth), "--count", "3", "--seed", "5"]);
+    let lines = manifest_lines(&synth.join("manifest.jsonl"));
+    let video_manifest = synth.join("video.jsonl");
+    let server = TestServer::start_with_model(&snake_clip(), &[]);
+    let url = format!("http://{}", server.addr);
     // Lossless videos of the same frames embed exactly as the frames do.
     let mut video_lines = String::new();
     for (i, line) in lines.iter().enumerate() {

@@ -1,104 +1,25 @@
-//! The transport's own defences against the real binary: API keys, HTTP/2 settings, connection
-//! deadlines (silent, slow-loris and idle connections) and the server-side request timeout.
+//! Connections against the real binary: the advertised stream limit; silent, slow-loris and idle
+//! connections closed by the handshake and idle timeouts while a normal caller keeps its latency
+//! (plain and TLS); HEADERS that never complete closed at `--header-timeout`; a busy connection
+//! never taken for idle; a peer that answers no keepalive ping; and running out of file
+//! descriptors.
 
+#[path = "common/certs.rs"]
+mod certs;
 mod common;
+#[path = "common/tls_files.rs"]
+mod tls_files;
 
 use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::time::{Duration, Instant};
 
-use common::{TestServer, closed_within, frame};
+use certs::Ca;
+use common::{TestServer, closed_within, embed_images, frame};
 use reward_server::proto::{EmbedRequest, InfoRequest};
-use tonic::Code;
-use tonic::metadata::MetadataValue;
+use tls_files::{Files, info_ok, tls_client};
 
 const PREFACE: &[u8] = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n";
-
-fn info_with_key(key: Option<&str>) -> tonic::Request<InfoRequest> {
-    let mut request = tonic::Request::new(InfoRequest {});
-    if let Some(key) = key {
-        let value: MetadataValue<_> = format!("Bearer {key}").parse().unwrap();
-        request.metadata_mut().insert("authorization", value);
-    }
-    request
-}
-
-#[tokio::test]
-async fn api_keys_guard_every_rpc_but_health_and_rotate_without_restart() {
-    let dir = tempfile::tempdir().unwrap();
-    let keys = dir.path().join("keys");
-    std::fs::write(&keys, "# the training cluster\nkey-one-7f3a\n").unwrap();
-    let server = TestServer::start(&["--api-key-file", keys.to_str().unwrap()]);
-    let mut client = server.client().await;
-
-    let missing = client.info(info_with_key(None)).await.unwrap_err();
-    assert_eq!(missing.code(), Code::Unauthenticated, "{missing:?}");
-    assert!(
-        missing.message().contains("authorization: Bearer"),
-        "{missing:?}"
-    );
-    let wrong = client
-        .info(info_with_key(Some("key-one-7f3b")))
-        .await
-        .unwrap_err();
-    assert_eq!(wrong.code(), Code::Unauthenticated);
-    assert!(
-        !wrong.message().contains("key-one"),
-        "the key is echoed: {wrong:?}"
-    );
-    assert!(
-        client
-            .info(info_with_key(Some("key-one-7f3a")))
-            .await
-            .is_ok()
-    );
-
-    // Health stays open for probes; reflection needs a key like the reward RPCs.
-    let mut health = tonic_health::pb::health_client::HealthClient::new(server.channel().await);
-    assert!(
-        health
-            .check(tonic_health::pb::HealthCheckRequest::default())
-            .await
-            .is_ok()
-    );
-    let embed = client
-        .embed(EmbedRequest {
-            images: vec![frame(8, 8, 0)],
-            texts: vec![],
-        })
-        .await
-        .unwrap_err();
-    assert_eq!(embed.code(), Code::Unauthenticated);
-
-    // Rotation: the new key works and the old one stops, with no restart.
-    std::fs::write(&keys, "key-two-longer-91c2\n").unwrap();
-    let started = Instant::now();
-    while client
-        .info(info_with_key(Some("key-two-longer-91c2")))
-        .await
-        .is_err()
-    {
-        assert!(
-            started.elapsed() < Duration::from_secs(5),
-            "the new key never took effect"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-    let old = client
-        .info(info_with_key(Some("key-one-7f3a")))
-        .await
-        .unwrap_err();
-    assert_eq!(old.code(), Code::Unauthenticated);
-
-    assert!(server.metric("reward_auth_refused_total{reason=\"missing\"}") >= 2.0);
-    assert!(server.metric("reward_auth_refused_total{reason=\"invalid\"}") >= 2.0);
-    assert!(server.metric("reward_requests_total{rpc=\"Info\",status=\"unauthenticated\"}") >= 3.0);
-    let stderr = server.stderr().join("\n");
-    assert!(
-        !stderr.contains("key-one") && !stderr.contains("key-two"),
-        "{stderr}"
-    );
-}
 
 /// Reads the server's first SETTINGS frame on a raw connection; returns its (id, value) pairs.
 fn server_settings(addr: &str) -> Vec<(u16, u32)> {
@@ -130,8 +51,6 @@ async fn streams_per_connection_are_advertised() {
     // SETTINGS_MAX_CONCURRENT_STREAMS is 0x3.
     assert!(settings.contains(&(3, 17)), "{settings:?}");
 }
-
-/// Whether the server has closed `s` (EOF or a reset), waiting up to `limit`.
 
 #[tokio::test]
 async fn silent_slow_and_idle_connections_are_closed_and_cost_callers_nothing() {
@@ -184,6 +103,89 @@ async fn silent_slow_and_idle_connections_are_closed_and_cost_callers_nothing() 
     assert!(client.info(InfoRequest {}).await.is_ok());
 }
 
+/// Hundreds of connections that open the TLS port and never finish a handshake (silent ones and
+/// ones that send half a ClientHello) are closed within --handshake-timeout, each in its own task,
+/// while a real TLS client keeps its latency.
+#[tokio::test]
+async fn a_tls_handshake_flood_is_closed_and_costs_callers_nothing() {
+    use std::io::Write;
+    let ca = Ca::new("test CA");
+    let files = Files::new(&ca.issue(false));
+    let server = files.serve(&["--handshake-timeout", "1s"]);
+    let mut hostile: Vec<std::net::TcpStream> = (0..300)
+        .map(|i| {
+            let mut s = std::net::TcpStream::connect(&server.addr).unwrap();
+            if i % 3 == 0 {
+                // A TLS record header announcing a 512-byte handshake message, then nothing.
+                s.write_all(&[0x16, 0x03, 0x01, 0x02, 0x00, 0x01, 0x00, 0x01, 0xfc])
+                    .unwrap();
+            }
+            s
+        })
+        .collect();
+    let mut client = tls_client(&server.addr, &ca, None).await.unwrap();
+    let mut worst = Duration::ZERO;
+    for _ in 0..20 {
+        let t = Instant::now();
+        assert!(info_ok(&mut client).await);
+        worst = worst.max(t.elapsed());
+    }
+    eprintln!("slowest TLS Info with 300 stalled handshakes open: {worst:?}");
+    assert!(worst < Duration::from_millis(500), "{worst:?}");
+    // New TLS clients still get through while the flood is open.
+    let mut fresh = tls_client(&server.addr, &ca, None).await.unwrap();
+    assert!(info_ok(&mut fresh).await);
+    for s in hostile.iter_mut() {
+        assert!(
+            common::closed_within(s, Duration::from_secs(5)),
+            "a stalled TLS handshake stayed open"
+        );
+    }
+    assert!(server.metric("reward_connections_closed_total{reason=\"handshake\"}") >= 300.0);
+}
+
+/// An HTTP/2 frame header and `payload` zero bytes.
+fn h2_frame(kind: u8, flags: u8, stream: u32, payload: usize) -> Vec<u8> {
+    let len = (payload as u32).to_be_bytes();
+    let mut f = vec![len[1], len[2], len[3], kind, flags];
+    f.extend(stream.to_be_bytes());
+    f.resize(9 + payload, 0);
+    f
+}
+
+#[tokio::test]
+async fn headers_that_never_complete_are_closed_at_the_header_deadline() {
+    let server = TestServer::start(&["--header-timeout", "1s", "--idle-timeout", "60s"]);
+    let mut s = TcpStream::connect(&server.addr).unwrap();
+    s.write_all(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n").unwrap();
+    s.write_all(&h2_frame(0x4, 0, 0, 0)).unwrap(); // SETTINGS
+    // HEADERS on stream 1 without END_HEADERS (0x4): the block stays open.
+    s.write_all(&h2_frame(0x1, 0, 1, 8)).unwrap();
+    let opened = Instant::now();
+    assert!(
+        closed_within(&mut s, Duration::from_secs(10)),
+        "the connection is closed"
+    );
+    let took = opened.elapsed();
+    assert!(
+        took >= Duration::from_millis(900) && took < Duration::from_secs(8),
+        "closed after {took:?}, at the 1 s header deadline, not the 60 s idle one"
+    );
+    server
+        .wait_for_metric(
+            r#"reward_connections_closed_total{reason="header"}"#,
+            |n| n >= 1.0,
+            Duration::from_secs(5),
+        )
+        .await;
+    // Others are served as before, and a complete request on a slow connection is untouched.
+    let mut client = server.client().await;
+    client.info(InfoRequest {}).await.expect("served");
+    // Past the 1 s header deadline: the span is what is under test, not a synchronisation.
+    tokio::time::sleep(Duration::from_millis(1300)).await;
+    client.info(InfoRequest {}).await.expect("still served");
+}
+
 #[tokio::test]
 async fn a_busy_connection_is_never_idle() {
     let idle = Duration::from_millis(300);
@@ -204,18 +206,6 @@ async fn a_busy_connection_is_never_idle() {
         took > 2 * idle,
         "the request ({took:?}) must outlast the idle timeout to test it"
     );
-}
-
-#[tokio::test]
-async fn the_server_side_request_timeout_applies_without_a_caller_deadline() {
-    let server = TestServer::start(&["--request-timeout", "200ms", "--max-batch", "1"]);
-    let request = EmbedRequest {
-        images: (0..64).map(|i| frame(320, 240, i)).collect(),
-        texts: vec![],
-    };
-    let status = server.client().await.embed(request).await.unwrap_err();
-    assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
-    assert!(status.message().contains("--request-timeout"), "{status:?}");
 }
 
 /// A peer that completes the HTTP/2 handshake and then never answers a PING (a half-dead NAT
@@ -249,6 +239,42 @@ async fn a_peer_that_never_answers_keepalive_pings_is_closed() {
     // A real client answers the pings and keeps its connection past several intervals.
     let mut client = server.client().await;
     client.info(InfoRequest {}).await.unwrap();
+    // Several keepalive intervals pass: the time span is what is under test.
     tokio::time::sleep(Duration::from_secs(4)).await;
     assert!(client.info(InfoRequest {}).await.is_ok());
+}
+
+/// Out of file descriptors, the accept loop used to spin at 90% CPU without a word.
+#[tokio::test]
+async fn running_out_of_file_descriptors_backs_off() {
+    let server = TestServer::start_with_fd_limit(64, &[]);
+    let connections: Vec<_> = (0..100)
+        .filter_map(|_| TcpStream::connect(&server.addr).ok())
+        .collect();
+    // Out of descriptors once the server says so (its metrics endpoint cannot accept either).
+    let mut logged = server
+        .wait_for_log("cannot accept connections", Duration::from_secs(10))
+        .await;
+    let (ticks, t) = (server.cpu_ticks(), Instant::now());
+    // The 2 s the server's CPU time is measured over: what is under test, not a synchronisation.
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let used = (server.cpu_ticks() - ticks) as f64 / 100.0 / t.elapsed().as_secs_f64();
+    assert!(
+        used < 0.25,
+        "the idle server used {:.0}% of a core",
+        used * 100.0
+    );
+    logged.extend(server.stderr());
+    let warnings = logged
+        .iter()
+        .filter(|l| l.contains("cannot accept connections"))
+        .count();
+    assert!(
+        (1..=6).contains(&warnings),
+        "{warnings} warnings in 2 s and the wait for the first"
+    );
+    drop(connections);
+    // No wait: the call's connection stays in the listen backlog until an accept succeeds (the
+    // server retries every 100 ms), once the dropped connections have given their descriptors back.
+    assert!(embed_images(&server, vec![frame(8, 8, 0)]).await.is_ok());
 }

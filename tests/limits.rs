@@ -1,0 +1,386 @@
+//! Resource bounds against the real binary. Each test names the resource and the flag that bounds
+//! it: decode memory, the queues, concurrent requests, request bytes in flight and message sizes,
+//! texts and templates per request, deadlines and the server-side request timeout. What could
+//! never fit a bound is INVALID_ARGUMENT (do not retry); what is only full now is
+//! RESOURCE_EXHAUSTED; and health answers meanwhile.
+
+mod common;
+#[path = "common/raw_grpc.rs"]
+mod raw_grpc;
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use common::{
+    TestServer, assert_invalid, concurrent_embeds, embed_images, encoded, frame, png, raw, repo,
+    wait_until,
+};
+use raw_grpc::{raw_grpc_call, send_raw_embed};
+use reward_server::proto::{EmbedRequest, SimilarityRequest, TemplateSet};
+use tonic::Code;
+use tonic::codec::CompressionEncoding;
+
+/// 8 black 4096 x 4096 PNGs are 0.5 MB on the wire and 800 MB to preprocess at once.
+#[tokio::test]
+async fn decoding_is_bounded_by_the_decode_budget() {
+    let budget: u64 = 128 << 20;
+    // No server-side deadline: a debug build on a busy machine takes a while over these.
+    let server = TestServer::start(&[
+        "--max-decode-bytes",
+        &budget.to_string(),
+        "--request-timeout",
+        "0s",
+    ]);
+    // Warm up the model's own memory first, so the growth below is the request's.
+    embed_images(&server, vec![frame(64, 64, 1)]).await.unwrap();
+    let before = server.peak_rss();
+    let black = png(image::DynamicImage::ImageRgb8(image::RgbImage::new(
+        4096, 4096,
+    )));
+    let images = (0..8).map(|_| encoded(black.clone())).collect();
+    let rows = embed_images(&server, images).await.unwrap();
+    assert_eq!(rows.len(), 8);
+    let grew = server.peak_rss().saturating_sub(before);
+    // One 4096 x 4096 RGB image takes about 100 MB to preprocess: the budget admits one at a
+    // time. Slack covers the request message, allocator and runtime.
+    let bound = budget + (96 << 20);
+    assert!(
+        grew < bound,
+        "peak RSS grew by {} MiB, bound {} MiB",
+        grew >> 20,
+        bound >> 20
+    );
+    // An image that could never fit the budget is refused, naming the flag.
+    let small = TestServer::start(&["--max-decode-bytes", &(32u64 << 20).to_string()]);
+    assert_invalid(
+        embed_images(&small, vec![encoded(black)]).await,
+        &["images[0]", "--max-decode-bytes"],
+    );
+}
+
+/// Requests that can never fit are INVALID_ARGUMENT (do not retry), not RESOURCE_EXHAUSTED.
+#[tokio::test]
+async fn requests_that_never_fit_are_invalid_argument() {
+    let server = TestServer::start(&["--queue-size", "16"]);
+    let mut client = server.client().await;
+    let texts: Vec<String> = (0..1500).map(|i| format!("instruction {i}")).collect();
+    assert_invalid(
+        client
+            .embed(EmbedRequest {
+                images: vec![],
+                texts,
+            })
+            .await,
+        &["texts", "--max-texts-per-request"],
+    );
+    let templates: Vec<String> = (0..1100).map(|i| format!("{{}} number {i}")).collect();
+    let similarity = |custom: Vec<String>| SimilarityRequest {
+        images: vec![frame(8, 8, 0)],
+        text: "a red snake".into(),
+        templates: TemplateSet::Custom as i32,
+        custom_templates: custom,
+        ..Default::default()
+    };
+    assert_invalid(
+        client.similarity(similarity(templates)).await,
+        &["custom_templates", "--max-templates"],
+    );
+    let huge = vec![format!("{{}} {}", "x".repeat(1 << 20))];
+    assert_invalid(
+        client.similarity(similarity(huge)).await,
+        &["custom_templates[0]", "--max-template-bytes"],
+    );
+    // 32 images within --max-images-per-request but beyond a 16-job queue.
+    let images = (0..32).map(|i| frame(8, 8, i)).collect();
+    assert_invalid(embed_images(&server, images).await, &["--queue-size"]);
+    // 40 distinct texts beyond the text queue.
+    let texts: Vec<String> = (0..40).map(|i| format!("text {i}")).collect();
+    assert_invalid(
+        client
+            .embed(EmbedRequest {
+                images: vec![],
+                texts,
+            })
+            .await,
+        &["--queue-size"],
+    );
+    // The server still serves.
+    assert!(embed_images(&server, vec![frame(8, 8, 0)]).await.is_ok());
+}
+
+/// One cheap request (50,000 texts) used to stall every RPC, health checks included, for 13 s.
+#[tokio::test]
+async fn health_answers_while_the_heaviest_text_request_runs() {
+    // The heavy request takes 10-50 s in a debug build on a busy 2-core machine: more than the
+    // default --request-timeout must not fail a test about health.
+    let server = TestServer::start(&["--request-timeout", "300s"]);
+    let heavy_texts: Vec<String> = (0..256)
+        .map(|i| format!("{i} {}", "pick up the red block and ".repeat(600)))
+        .collect();
+    assert!(heavy_texts.iter().all(|t| t.len() <= 16 * 1024));
+    let mut client = server.client().await;
+    let heavy = tokio::spawn(async move {
+        client
+            .embed(EmbedRequest {
+                images: vec![],
+                texts: heavy_texts,
+            })
+            .await
+    });
+    let mut health = tonic_health::pb::health_client::HealthClient::new(server.channel().await);
+    let mut worst = Duration::ZERO;
+    let mut probes = 0;
+    while !heavy.is_finished() {
+        let t = Instant::now();
+        health
+            .check(tonic_health::pb::HealthCheckRequest::default())
+            .await
+            .unwrap();
+        worst = worst.max(t.elapsed());
+        probes += 1;
+        // Paces the probes (not a wait for anything).
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let response = heavy.await.unwrap().unwrap().into_inner();
+    assert_eq!(response.texts.len(), 256);
+    eprintln!("{probes} health probes, slowest {worst:?}");
+    assert!(
+        probes >= 3,
+        "the heavy request finished too fast to test ({probes} probes)"
+    );
+    // The target is 100 ms; the bound leaves room for a debug build on a shared 2-core VM.
+    assert!(
+        worst < Duration::from_millis(500),
+        "a health check took {worst:?}"
+    );
+}
+
+#[tokio::test]
+async fn a_full_queue_answers_resource_exhausted_and_recovers() {
+    let server = Arc::new(TestServer::start(&[
+        "--queue-size",
+        "4",
+        "--max-batch",
+        "1",
+        "--max-delay",
+        "0ms",
+    ]));
+    let outcomes = common::concurrent_embeds(&server, 12, |i| {
+        (0..4).map(|k| frame(64, 64, i * 4 + k)).collect()
+    })
+    .await;
+    let (mut ok, mut exhausted) = (0, 0);
+    for outcome in outcomes {
+        match outcome {
+            Ok(r) => {
+                assert_eq!(r.images.len(), 4);
+                ok += 1;
+            }
+            Err(s) => {
+                assert_eq!(s.code(), Code::ResourceExhausted, "{s:?}");
+                assert!(
+                    s.message().contains("vision queue is full"),
+                    "{}",
+                    s.message()
+                );
+                exhausted += 1;
+            }
+        }
+    }
+    assert!(ok >= 1 && exhausted >= 1, "ok {ok}, exhausted {exhausted}");
+    assert!(server.metric("reward_queue_rejected_total{tower=\"vision\"}") >= 1.0);
+    // Overload is shed before the work: a refused request decoded none of its images.
+    let preprocessed = server.metric("reward_preprocess_duration_seconds_count");
+    assert_eq!(preprocessed, 4.0 * f64::from(ok), "{ok} requests served");
+    let after = server
+        .client()
+        .await
+        .embed(EmbedRequest {
+            images: vec![frame(8, 8, 0)],
+            texts: vec![],
+        })
+        .await;
+    assert!(after.is_ok());
+}
+
+/// Too many requests at once are refused before their messages are read.
+#[tokio::test]
+async fn concurrent_requests_are_capped() {
+    let server = TestServer::start(&["--max-concurrent-requests", "2", "--max-batch", "1"]);
+    let outcomes = concurrent_embeds(&server, 8, |i| {
+        (0..16).map(|k| frame(320, 240, i * 16 + k)).collect()
+    })
+    .await;
+    let mut refused = 0;
+    for outcome in outcomes {
+        if let Err(s) = outcome {
+            assert_eq!(s.code(), Code::ResourceExhausted, "{s:?}");
+            assert!(s.message().contains("--max-concurrent-requests"), "{s:?}");
+            refused += 1;
+        }
+    }
+    assert!(refused > 0);
+    // Health is not a reward RPC and is never refused.
+    let mut health = tonic_health::pb::health_client::HealthClient::new(server.channel().await);
+    assert!(
+        health
+            .check(tonic_health::pb::HealthCheckRequest::default())
+            .await
+            .is_ok()
+    );
+}
+
+/// Request messages share one byte budget: concurrent large messages beyond it are refused.
+#[tokio::test]
+async fn request_bytes_in_flight_are_bounded() {
+    let mib = 1u64 << 20;
+    let server = TestServer::start(&[
+        "--max-message-bytes",
+        &(4 * mib).to_string(),
+        "--max-inflight-request-bytes",
+        &(4 * mib).to_string(),
+        "--max-batch",
+        "1",
+    ]);
+    // Each message is 3 MB: two cannot be held at once.
+    let outcomes = concurrent_embeds(&server, 6, |i| {
+        (0..4).map(|k| frame(512, 512, i * 4 + k)).collect()
+    })
+    .await;
+    let (mut ok, mut refused) = (0, 0);
+    for outcome in outcomes {
+        match outcome {
+            Ok(_) => ok += 1,
+            Err(s) => {
+                assert_eq!(s.code(), Code::ResourceExhausted, "{s:?}");
+                assert!(
+                    s.message().contains("--max-inflight-request-bytes"),
+                    "{s:?}"
+                );
+                refused += 1;
+            }
+        }
+    }
+    assert!(ok >= 1 && refused >= 1, "ok {ok}, refused {refused}");
+    // Once they are done the budget is whole again.
+    assert!(
+        embed_images(&server, vec![frame(512, 512, 99)])
+            .await
+            .is_ok()
+    );
+    // A budget below the largest message could never serve it: refused at start.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_reward-server"))
+        .args(["--model", "models/tiny-clip"])
+        .args(["--listen", "127.0.0.1:0", "--no-metrics"])
+        .args(["--max-message-bytes", "2000000"])
+        .args(["--max-inflight-request-bytes", "1000000"])
+        .current_dir(repo())
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("--max-inflight-request-bytes"), "{stderr}");
+}
+
+#[tokio::test]
+async fn a_message_over_the_size_limit_is_invalid_argument() {
+    use prost::Message;
+    let server = TestServer::start(&["--max-message-bytes", "1000000"]);
+    let req = EmbedRequest {
+        images: vec![raw(700, 700, vec![7; 700 * 700 * 3])],
+        texts: vec![],
+    };
+    let status = send_raw_embed(&server, req.encode_to_vec(), false)
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    assert!(
+        status.message().contains("too large"),
+        "{}",
+        status.message()
+    );
+    let small = EmbedRequest {
+        images: vec![frame(100, 100, 0)],
+        texts: vec![],
+    };
+    assert!(server.client().await.embed(small).await.is_ok());
+}
+
+/// A gzip bomb over the limit is the caller's mistake, as the README says.
+#[tokio::test]
+async fn compressed_messages_over_the_limit_are_invalid_argument() {
+    let server = TestServer::start(&["--max-message-bytes", &(1u32 << 20).to_string()]);
+    let mut client = server
+        .client()
+        .await
+        .send_compressed(CompressionEncoding::Gzip);
+    // 4 MB of zeros compress to a few kB.
+    let request = EmbedRequest {
+        images: vec![raw(1024, 1365, vec![0; 1024 * 1365 * 3])],
+        texts: vec![],
+    };
+    let status = client.embed(request).await.unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+}
+
+/// Expired deadlines are DEADLINE_EXCEEDED, and every ending is counted.
+#[tokio::test]
+async fn deadlines_and_cancellations_are_answered_and_counted() {
+    let server = TestServer::start(&["--max-batch", "1", "--max-delay", "0ms"]);
+    let slow = || EmbedRequest {
+        images: (0..32).map(|i| frame(320, 240, i)).collect(),
+        texts: vec![],
+    };
+    // tonic's client enforces deadlines itself (and calls them CANCELLED), so the deadline
+    // goes out as a bare header from a plain HTTP/2 client, which waits for the server's answer.
+    let code = raw_grpc_call(
+        &server.addr,
+        "/reward.v1.RewardService/Embed",
+        prost::Message::encode_to_vec(&slow()),
+        &[("grpc-timeout", "150m")],
+    )
+    .await;
+    assert_eq!(code, Code::DeadlineExceeded);
+    // A caller that gives up is counted as cancelled. The first request's decodes may still
+    // be finishing after its answer, so "the server has it" is read from the in-flight gauge:
+    // wait for the first request to leave it, then for the second to enter it.
+    let in_flight = "reward_requests_in_flight";
+    server
+        .wait_for_metric(in_flight, |n| n == 0.0, Duration::from_secs(10))
+        .await;
+    let mut client = server.client().await;
+    let gone = tokio::spawn(async move { client.embed(slow()).await });
+    server
+        .wait_for_metric(in_flight, |n| n >= 1.0, Duration::from_secs(20))
+        .await;
+    gone.abort();
+    let counted = |status: &str| {
+        server.metric(&format!(
+            "reward_requests_total{{rpc=\"Embed\",status=\"{status}\"}}"
+        ))
+    };
+    // Both endings are counted soon after; the assertions below say which was not.
+    let _ = wait_until(Duration::from_secs(10), || {
+        counted("deadline_exceeded") >= 1.0 && counted("cancelled") >= 1.0
+    })
+    .await;
+    let text = server.metrics();
+    let lines: Vec<_> = text
+        .lines()
+        .filter(|l| l.starts_with("reward_requests_total"))
+        .collect();
+    assert_eq!(counted("deadline_exceeded"), 1.0, "{lines:?}");
+    assert_eq!(counted("cancelled"), 1.0, "{lines:?}");
+}
+
+#[tokio::test]
+async fn the_server_side_request_timeout_applies_without_a_caller_deadline() {
+    let server = TestServer::start(&["--request-timeout", "200ms", "--max-batch", "1"]);
+    let request = EmbedRequest {
+        images: (0..64).map(|i| frame(320, 240, i)).collect(),
+        texts: vec![],
+    };
+    let status = server.client().await.embed(request).await.unwrap_err();
+    assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
+    assert!(status.message().contains("--request-timeout"), "{status:?}");
+}
