@@ -126,7 +126,10 @@ def refused(server: LocalServer) -> float:
             ("--queue-size", "4", "--max-batch", "1", "--max-delay", "0ms"),
             "QUEUE_FULL",
             "--queue-size",
-            lambda e: e.metadata.get("tower") == "vision" and e.metadata.get("limit") == "4",
+            # Either tower's queue may be the full one: the calls' goal text is embedded too.
+            lambda e: (
+                e.metadata.get("tower") in ("vision", "text") and e.metadata.get("limit") == "4"
+            ),
         ),
     ],
     ids=["server-busy", "queue-full"],
