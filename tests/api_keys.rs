@@ -4,7 +4,7 @@
 
 mod common;
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use common::{TestServer, frame};
 use reward_server::proto::{EmbedRequest, InfoRequest};
@@ -69,18 +69,20 @@ async fn api_keys_guard_every_rpc_but_health_and_rotate_without_restart() {
 
     // Rotation: the new key works and the old one stops, with no restart.
     std::fs::write(&keys, "key-two-longer-91c2\n").unwrap();
-    let started = Instant::now();
-    while client
-        .info(info_with_key(Some("key-two-longer-91c2")))
-        .await
-        .is_err()
-    {
-        assert!(
-            started.elapsed() < Duration::from_secs(5),
-            "the new key never took effect"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    server
+        .wait_for_metric(
+            r#"reward_api_key_reloads_total{result="ok"}"#,
+            |n| n >= 1.0,
+            Duration::from_secs(5),
+        )
+        .await;
+    assert!(
+        client
+            .info(info_with_key(Some("key-two-longer-91c2")))
+            .await
+            .is_ok(),
+        "the new key works once the reload is counted"
+    );
     let old = client
         .info(info_with_key(Some("key-one-7f3a")))
         .await

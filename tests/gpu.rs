@@ -265,11 +265,11 @@ impl Server {
         let log = Arc::new(Mutex::new(Vec::new()));
         let stderr = child.stderr.take().unwrap();
         let sink = Arc::clone(&log);
-        std::thread::spawn(move || {
+        let mut stderr_reader = Some(std::thread::spawn(move || {
             for line in BufReader::new(stderr).lines().map_while(Result::ok) {
                 sink.lock().unwrap().push(line);
             }
-        });
+        }));
         let (tx, rx) = mpsc::channel();
         let stdout = child.stdout.take().unwrap();
         std::thread::spawn(move || {
@@ -287,7 +287,11 @@ impl Server {
                 Err(e) => {
                     let _ = child.kill();
                     let _ = child.wait();
-                    std::thread::sleep(Duration::from_millis(100));
+                    // The process is gone, so its stderr ends: every line is in once the
+                    // reader has finished.
+                    if let Some(reader) = stderr_reader.take() {
+                        let _ = reader.join();
+                    }
                     let log = log.lock().unwrap();
                     let why = match e {
                         mpsc::RecvTimeoutError::Timeout => {

@@ -645,6 +645,18 @@ pub fn serve_with(config: &BenchConfig, binary: &Path, extra: &[String]) -> anyh
     Ok(Served { child, addr })
 }
 
+/// One benchmark caller's request: a single raw 64 x 64 Snake frame against "a red snake".
+pub fn caller_request(seed: u32) -> SimilarityRequest {
+    let (width, height, rgb) = snake_frame(seed);
+    SimilarityRequest {
+        images: vec![Image {
+            data: Some(Data::Raw(RawImage { width, height, rgb })),
+        }],
+        text: "a red snake".into(),
+        ..Default::default()
+    }
+}
+
 async fn load(addr: &str, callers: usize, seconds: f64) -> anyhow::Result<Run> {
     let endpoint = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))?;
     // Each caller is a training worker with its own connection.
@@ -660,14 +672,7 @@ async fn load(addr: &str, callers: usize, seconds: f64) -> anyhow::Result<Run> {
         .enumerate()
         .map(|(i, mut client)| {
             tokio::spawn(async move {
-                let (width, height, rgb) = snake_frame(i as u32);
-                let request = SimilarityRequest {
-                    images: vec![Image {
-                        data: Some(Data::Raw(RawImage { width, height, rgb })),
-                    }],
-                    text: "a red snake".into(),
-                    ..Default::default()
-                };
+                let request = caller_request(i as u32);
                 let mut h = histogram();
                 // Items inside the window: a call that straddles an edge counts by its share.
                 let mut share = 0.0f64;

@@ -15,10 +15,9 @@ use std::time::{Duration, Instant};
 use hdrhistogram::Histogram;
 use indicatif::{ProgressBar, ProgressStyle};
 use reward_server::proto::reward_service_client::RewardServiceClient;
-use reward_server::proto::{Image, RawImage, SimilarityRequest, image::Data};
 use tonic_types::StatusExt;
 
-use crate::loadgen::{BenchConfig, histogram, median, serve_with, snake_frame};
+use crate::loadgen::{BenchConfig, caller_request, histogram, median, serve_with};
 
 /// One tenant of the benchmark.
 #[derive(Debug, Clone)]
@@ -136,14 +135,7 @@ async fn window(
             tasks.push((
                 index,
                 tokio::spawn(async move {
-                    let (width, height, rgb) = snake_frame((index * 1000 + caller) as u32);
-                    let request = SimilarityRequest {
-                        images: vec![Image {
-                            data: Some(Data::Raw(RawImage { width, height, rgb })),
-                        }],
-                        text: "a red snake".into(),
-                        ..Default::default()
-                    };
+                    let request = caller_request((index * 1000 + caller) as u32);
                     let mut h = histogram();
                     let (mut share, mut calls, mut refused) = (0.0f64, 0u64, 0u64);
                     let (mut too_short, mut missed) = (0u64, 0u64);
