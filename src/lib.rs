@@ -9,8 +9,9 @@
 //! - `server` wires it all and owns shutdown; `metrics` serves Prometheus; [`Limits`] holds
 //!   every bound and its default.
 //! - `transport/`: [`connection`] accepts sockets and puts deadlines on them; [`tls`] serves TLS
-//!   with reloadable certificates; `requests` accounts for every request (admission, deadlines,
-//!   status metrics) and `auth` checks API keys.
+//!   with reloadable certificates; `layers` are the request layers, one concern each
+//!   (accounting, deadline, authentication, admission, body budget), composed in `server`;
+//!   `auth` reads API keys.
 //! - `api/`: `service` turns proto messages into engine calls after `validate` has checked each
 //!   request once; `codec` explains undecodable messages; `error` (at the root) maps failures to gRPC codes.
 //! - `engine/`: `Engine` is the request pipeline; [`batcher`] batches jobs for one model

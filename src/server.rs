@@ -2,10 +2,11 @@
 //!
 //! Start-up is strict and loud: every problem is a [`StartupError`] that names its cause, and
 //! nothing listens until both towers have loaded and run once, at which point health reports
-//! SERVING. SIGTERM or Ctrl-C turn health to NOT_SERVING at once, keep serving for the drain delay
-//! (so balancers that poll health stop routing first), then stop accepting and let in-flight
-//! requests finish for at most the shutdown grace; then whatever is left (idle, silent or half-open connections, stuck requests) is
-//! closed and `run` returns `Ok`. A second signal exits the process at once.
+//! SERVING. [`run`] takes its stop request as a future (the binary's `main` turns SIGTERM and
+//! Ctrl-C into one, as tokio's mini-redis does): it turns health to NOT_SERVING at once, keeps
+//! serving for the drain delay (so balancers that poll health stop routing first), then stops
+//! accepting and lets in-flight requests finish for at most the shutdown grace; then whatever is
+//! left (idle, silent or half-open connections, stuck requests) is closed and `run` returns.
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -22,7 +23,13 @@ use crate::proto::reward_service_server::RewardServiceServer;
 use crate::tenancy::tenant::TenantBook;
 use crate::transport::auth::ApiKeys;
 use crate::transport::connection::ConnectionLimits;
-use crate::transport::requests::{InFlight, RequestLimits, RequestsLayer};
+use crate::transport::layers::CheckLayer;
+use crate::transport::layers::RecentLatency;
+use crate::transport::layers::accounting::{AccountingLayer, InFlight};
+use crate::transport::layers::admission::Admission;
+use crate::transport::layers::authentication::Authentication;
+use crate::transport::layers::body_budget::BodyBudget;
+use crate::transport::layers::deadline::DeadlineLayer;
 use crate::transport::tls::{Tls, TlsFiles};
 
 /// Everything `run` needs.
@@ -64,18 +71,82 @@ pub struct ServerConfig {
     pub engine: EngineConfig,
 }
 
-/// Loads the model and serves until SIGTERM or Ctrl-C.
-pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
-    if config.engine.limits.max_inflight_request_bytes
-        < config.engine.limits.max_message_bytes as u64
-    {
-        return Err(StartupError::Serve(format!(
-            "--max-inflight-request-bytes ({}) is below --max-message-bytes ({}): a request of the largest size could never be accepted",
-            config.engine.limits.max_inflight_request_bytes, config.engine.limits.max_message_bytes
-        )));
-    }
+/// Loads the model and serves until `shutdown` completes, then drains.
+///
+/// `shutdown` is the stop request (the binary's SIGTERM or Ctrl-C): health turns NOT_SERVING
+/// at once, the server serves on for the drain delay, then drains for at most the grace.
+pub async fn run(
+    config: ServerConfig,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), StartupError> {
+    check(&config)?;
     let metrics = crate::metrics::install()?;
     let upkeep_task = tokio::spawn(crate::metrics::upkeep(metrics.clone()));
+    let engine = load_engine(&config).await?;
+
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let stopped = move || {
+        let mut rx = stop_rx.clone();
+        async move {
+            let _ = rx.wait_for(|s| *s).await;
+        }
+    };
+    let mut tasks = Vec::new();
+    if let Some(every) = config.head_reload_interval
+        && (!engine.heads().is_empty() || !engine.prompts().is_empty())
+    {
+        tasks.push(tokio::spawn(watch_heads(engine.clone(), every, stopped())));
+    }
+    if let Some(addr) = config.metrics_listen {
+        let (listener, local) = crate::metrics::bind(addr).await?;
+        println!("metrics listening on http://{local}/metrics");
+        let served = crate::metrics::serve(listener, metrics, stopped());
+        tasks.push(tokio::spawn(async move {
+            if let Err(e) = served.await {
+                tracing::warn!(error = %e, "the metrics endpoint failed");
+            }
+        }));
+    }
+    let access = Access::load(&config)?;
+    if access.keys.is_some() || access.tls.is_some() {
+        tasks.push(tokio::spawn(watch_files(
+            access.keys.clone(),
+            access.tenants.clone(),
+            access.tls.clone(),
+            stopped(),
+        )));
+    }
+    let listener = tokio::net::TcpListener::bind(config.listen)
+        .await
+        .map_err(|e| StartupError::Serve(format!("cannot listen on {}: {e}", config.listen)))?;
+    let local = listener
+        .local_addr()
+        .map_err(|e| StartupError::Serve(e.to_string()))?;
+    let served = serve(&config, engine, &access, listener, local, shutdown).await;
+    let _ = stop_tx.send(true);
+    for task in tasks {
+        let _ = task.await;
+    }
+    upkeep_task.abort();
+    served?;
+    tracing::info!("stopped");
+    Ok(())
+}
+
+/// Refuses settings that cannot work together.
+fn check(config: &ServerConfig) -> Result<(), StartupError> {
+    let limits = &config.engine.limits;
+    if limits.max_inflight_request_bytes < limits.max_message_bytes as u64 {
+        return Err(StartupError::Serve(format!(
+            "--max-inflight-request-bytes ({}) is below --max-message-bytes ({}): a request of the largest size could never be accepted",
+            limits.max_inflight_request_bytes, limits.max_message_bytes
+        )));
+    }
+    Ok(())
+}
+
+/// Loads the model and its heads and prompts (on the blocking pool), and logs what loaded.
+async fn load_engine(config: &ServerConfig) -> Result<Arc<Engine>, StartupError> {
     let engine_config = config.engine.clone();
     let engine = tokio::task::spawn_blocking(move || Engine::load(&engine_config))
         .await
@@ -89,21 +160,11 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         precision = %info.model.precision,
         "model loaded"
     );
-
-    let (stop_tx, stop_rx) = watch::channel(false);
-    let stopped = move || {
-        let mut rx = stop_rx.clone();
-        async move {
-            let _ = rx.wait_for(|s| *s).await;
-        }
-    };
-
-    metrics::gauge!("reward_device_info", "provider" => engine.info().provider.to_string())
-        .set(1.0);
+    metrics::gauge!("reward_device_info", "provider" => info.provider.to_string()).set(1.0);
     metrics::gauge!(
         "reward_build_info",
         "version" => env!("CARGO_PKG_VERSION"),
-        "model_fingerprint" => engine.info().fingerprint.clone()
+        "model_fingerprint" => info.fingerprint.clone()
     )
     .set(1.0);
     for (name, path, loaded) in engine.heads().list() {
@@ -114,68 +175,60 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         tracing::info!(prompt = %name, path = %path.display(), goal = %prompt.goal,
             context_vectors = prompt.context_vectors, "learned prompt loaded");
     }
-    let reload_task = match config.head_reload_interval {
-        Some(every) if !engine.heads().is_empty() || !engine.prompts().is_empty() => {
-            Some(tokio::spawn(watch_heads(engine.clone(), every, stopped())))
-        }
-        _ => None,
-    };
+    Ok(engine)
+}
 
-    let metrics_task = match config.metrics_listen {
-        Some(addr) => {
-            let (listener, local) = crate::metrics::bind(addr).await?;
-            println!("metrics listening on http://{local}/metrics");
-            Some(tokio::spawn(crate::metrics::serve(
-                listener,
-                metrics,
-                stopped(),
-            )))
-        }
-        None => None,
-    };
+/// Who may call, and who they are: the tenants, the API keys and the TLS certificates.
+struct Access {
+    tenants: Arc<TenantBook>,
+    keys: Option<Arc<ApiKeys>>,
+    tls: Option<Arc<Tls>>,
+}
 
-    let tenants = Arc::new(TenantBook::new(
-        config.max_tenant_labels,
-        config.engine.limits.max_images_per_request,
-    ));
-    let api_keys = match &config.api_key_file {
-        Some(path) => {
-            let keys = Arc::new(ApiKeys::load(path)?);
-            let policies = keys.policies();
-            tenants.set_policies(&policies);
-            tracing::info!(file = %path.display(), keys = keys.len(), tenants = policies.len(), "API keys required");
-            Some(keys)
-        }
-        None => None,
-    };
-    let tls = match config.tls.clone() {
-        Some(files) => {
-            let tls = Arc::new(Tls::load(files)?);
-            tracing::info!(mutual = tls.mutual(), "serving TLS");
-            Some(tls)
-        }
-        None => None,
-    };
-    if config.tenant_from_client_cert && !tls.as_ref().is_some_and(|t| t.mutual()) {
-        return Err(StartupError::Serve(
-            "--tenant-from-client-cert needs mutual TLS: set --tls-cert, --tls-key and --tls-client-ca".into(),
+impl Access {
+    /// Reads the key file and the TLS files named in `config`.
+    fn load(config: &ServerConfig) -> Result<Self, StartupError> {
+        let tenants = Arc::new(TenantBook::new(
+            config.max_tenant_labels,
+            config.engine.limits.max_images_per_request,
         ));
+        let keys = match &config.api_key_file {
+            Some(path) => {
+                let keys = Arc::new(ApiKeys::load(path)?);
+                let policies = keys.policies();
+                tenants.set_policies(&policies);
+                tracing::info!(file = %path.display(), keys = keys.len(), tenants = policies.len(), "API keys required");
+                Some(keys)
+            }
+            None => None,
+        };
+        let tls = match config.tls.clone() {
+            Some(files) => {
+                let tls = Arc::new(Tls::load(files)?);
+                tracing::info!(mutual = tls.mutual(), "serving TLS");
+                Some(tls)
+            }
+            None => None,
+        };
+        if config.tenant_from_client_cert && !tls.as_ref().is_some_and(|t| t.mutual()) {
+            return Err(StartupError::Serve(
+                "--tenant-from-client-cert needs mutual TLS: set --tls-cert, --tls-key and --tls-client-ca".into(),
+            ));
+        }
+        Ok(Self { tenants, keys, tls })
     }
-    let key_task = (api_keys.is_some() || tls.is_some()).then(|| {
-        tokio::spawn(watch_files(
-            api_keys.clone(),
-            tenants.clone(),
-            tls.clone(),
-            stopped(),
-        ))
-    });
-    let listener = tokio::net::TcpListener::bind(config.listen)
-        .await
-        .map_err(|e| StartupError::Serve(format!("cannot listen on {}: {e}", config.listen)))?;
-    let local = listener
-        .local_addr()
-        .map_err(|e| StartupError::Serve(e.to_string()))?;
+}
 
+/// Serves the gRPC services on `listener` until `shutdown`, then drains.
+async fn serve(
+    config: &ServerConfig,
+    engine: Arc<Engine>,
+    access: &Access,
+    listener: tokio::net::TcpListener,
+    local: SocketAddr,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), StartupError> {
+    let limits = &config.engine.limits;
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<RewardServiceServer<RewardApi>>().await;
     // The empty service name stands for the whole server.
@@ -194,17 +247,18 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
     };
     let reflection_v1 = reflection().build_v1().map_err(reflection_error)?;
     let reflection_v1alpha = reflection().build_v1alpha().map_err(reflection_error)?;
-    let reward = RewardServiceServer::new(RewardApi::new(engine.clone()))
-        .max_decoding_message_size(config.engine.limits.max_message_bytes)
+    let reward = RewardServiceServer::new(RewardApi::new(engine))
+        .max_decoding_message_size(limits.max_message_bytes)
         .accept_compressed(CompressionEncoding::Gzip)
         .accept_compressed(CompressionEncoding::Deflate)
         .send_compressed(CompressionEncoding::Gzip)
         .send_compressed(CompressionEncoding::Deflate);
 
-    let scheme = if tls.is_some() { "https" } else { "http" };
-    // The SIGTERM handler is installed before the address is announced: a supervisor that
-    // stops the server the moment it listens must get a drain, not the default kill.
-    let stop = StopSignal::install();
+    let scheme = if access.tls.is_some() {
+        "https"
+    } else {
+        "http"
+    };
     println!("reward-server listening on {local}");
     tracing::info!(%local, scheme, "serving");
 
@@ -212,7 +266,7 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
     let (draining_tx, mut draining_rx) = watch::channel(false);
     let drain_delay = config.drain_delay;
     let shutdown = async move {
-        stop.wait().await;
+        shutdown.await;
         // Health says NOT_SERVING at once, so balancers that poll it stop routing here; the
         // listener and every connection keep serving for --drain-delay (calls already routed
         // here still arrive), and only then does the drain (GOAWAY) begin.
@@ -222,12 +276,6 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         health
             .set_service_status("", tonic_health::ServingStatus::NotServing)
             .await;
-        // A second SIGTERM or Ctrl-C means "now".
-        tokio::spawn(async {
-            shutdown_signal().await;
-            eprintln!("reward-server: second stop signal; exiting at once");
-            std::process::exit(130);
-        });
         tracing::info!(
             drain_delay_ms = drain_delay.as_millis() as u64,
             "shutdown requested; health is NOT_SERVING, serving on for --drain-delay"
@@ -244,24 +292,40 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         .max_concurrent_streams(Some(config.max_concurrent_streams.max(1)))
         .http2_keepalive_interval(config.http2_keepalive_interval)
         .http2_keepalive_timeout(Some(config.http2_keepalive_timeout));
-    let limits = RequestLimits {
-        max_concurrent: config.engine.limits.max_concurrent_requests.max(1),
-        max_request_bytes: config.engine.limits.max_inflight_request_bytes,
-        request_timeout: config.request_timeout,
-        api_keys: api_keys.clone(),
-        max_message_bytes: config.engine.limits.max_message_bytes,
-        fair_reserve: config.engine.limits.fair_reserve,
-        tenant_from_client_cert: config.tenant_from_client_cert,
-        tenants: tenants.clone(),
-    };
+    // The request layers, outermost first (their order is explained in transport::layers).
+    let recent = Arc::new(RecentLatency::default());
+    let layers = tower::ServiceBuilder::new()
+        .layer(AccountingLayer::new(
+            in_flight.clone(),
+            recent.clone(),
+            limits.max_message_bytes,
+        ))
+        .layer(DeadlineLayer::new(config.request_timeout))
+        .layer(CheckLayer(Authentication::new(access.keys.clone())))
+        .layer(CheckLayer(Admission::new(
+            limits.max_concurrent_requests,
+            limits.fair_reserve,
+            access.tenants.clone(),
+            config.tenant_from_client_cert,
+            recent.clone(),
+        )))
+        .layer(CheckLayer(BodyBudget::new(
+            limits.max_inflight_request_bytes,
+            limits.fair_reserve,
+            recent,
+        )));
     let served = builder
-        .layer(RequestsLayer::new(limits, in_flight.clone()))
+        .layer(layers)
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(reward)
         .serve_with_incoming_shutdown(
-            crate::transport::connection::incoming(listener, config.connections, tls.clone()),
+            crate::transport::connection::incoming(
+                listener,
+                config.connections,
+                access.tls.clone(),
+            ),
             shutdown,
         );
     tokio::pin!(served);
@@ -284,27 +348,13 @@ pub async fn run(config: ServerConfig) -> Result<(), StartupError> {
         let linger = grace.saturating_sub(started.elapsed()).min(LINGER);
         tokio::time::sleep(linger).await;
     };
-    let served = tokio::select! {
-        result = &mut served => result,
+    tokio::select! {
+        result = &mut served => result.map_err(|e| StartupError::Serve(format!("gRPC server failed: {e}"))),
         () = drain => {
             tracing::info!("closing the connections still open");
             Ok(())
         }
-    };
-    let _ = stop_tx.send(true);
-    if let Some(task) = reload_task {
-        let _ = task.await;
     }
-    if let Some(task) = key_task {
-        let _ = task.await;
-    }
-    if let Some(task) = metrics_task {
-        let _ = task.await;
-    }
-    upkeep_task.abort();
-    served.map_err(|e| StartupError::Serve(format!("gRPC server failed: {e}")))?;
-    tracing::info!("stopped");
-    Ok(())
 }
 
 /// How long shutdown waits, after the last answer is sent, for connections to close by themselves.
@@ -357,64 +407,4 @@ async fn watch_heads(engine: Arc<Engine>, every: Duration, stop: impl Future<Out
         engine.prompts().reload_changed();
     })
     .await
-}
-
-/// SIGTERM, listened for from the moment it is installed (tokio keeps the process's handler
-/// from then on, so later waits, like the second-signal one, have no default-kill window).
-struct StopSignal {
-    #[cfg(unix)]
-    term: Option<tokio::signal::unix::Signal>,
-}
-
-impl StopSignal {
-    fn install() -> Self {
-        Self {
-            #[cfg(unix)]
-            term: tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok(),
-        }
-    }
-
-    /// Completes on Ctrl-C or SIGTERM.
-    async fn wait(mut self) {
-        let ctrl_c = async {
-            let _ = tokio::signal::ctrl_c().await;
-        };
-        #[cfg(unix)]
-        let term = async {
-            match self.term.as_mut() {
-                Some(term) => {
-                    term.recv().await;
-                }
-                None => std::future::pending().await,
-            }
-        };
-        #[cfg(not(unix))]
-        let term = std::future::pending::<()>();
-        tokio::select! {
-            _ = ctrl_c => {},
-            _ = term => {},
-        }
-    }
-}
-
-/// Completes on Ctrl-C or SIGTERM.
-async fn shutdown_signal() {
-    let ctrl_c = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
-    #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending().await,
-        }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        _ = ctrl_c => {},
-        _ = term => {},
-    }
 }

@@ -2,7 +2,7 @@
 //!
 //! It knows nothing of ONNX. Each RPC checks its request once ([`crate::api::validate`]), calls the
 //! [`Engine`] with the checked value, maps [`ServiceError`] to a status, and logs each request
-//! inside a tracing span (counts and latencies are recorded by [`crate::transport::requests`]).
+//! inside a tracing span (counts and latencies are recorded by [`crate::transport::layers`]).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -49,7 +49,7 @@ fn embedding(values: impl Into<Vec<f32>>) -> Embedding {
 }
 
 /// Runs one RPC body inside a span and logs its outcome (counts and latencies are recorded by
-/// [`crate::transport::requests`], which also sees requests that never return from here).
+/// [`crate::transport::layers`], which also sees requests that never return from here).
 async fn observe<T>(
     rpc: &'static str,
     span: tracing::Span,

@@ -217,6 +217,11 @@ impl PoolPermit {
         }
     }
 
+    /// Whether `other` was taken from the same pool by the same tenant (so it can be merged).
+    pub(crate) fn same_pool(&self, other: &PoolPermit) -> bool {
+        Arc::ptr_eq(&self.pool.usage, &other.pool.usage) && self.tenant == other.tenant
+    }
+
     /// Adds another permit of the same pool and tenant to this one.
     pub(crate) fn merge(&mut self, mut other: PoolPermit) {
         debug_assert!(Arc::ptr_eq(&self.pool.usage, &other.pool.usage));

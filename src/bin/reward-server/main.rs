@@ -1,6 +1,7 @@
 //! `reward-server`: serve a CLIP model over gRPC as image-text rewards.
 mod args;
 mod health;
+mod signals;
 
 use std::io::IsTerminal;
 use std::process::ExitCode;
@@ -37,7 +38,11 @@ fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
-    let result = runtime.block_on(reward_server::run(config));
+    let result = runtime.block_on(async {
+        // Installed before the server listens: a stop at any moment after start drains.
+        let stop = signals::StopSignal::install();
+        reward_server::run(config, stop.stop_requested()).await
+    });
     // Preprocessing still running for abandoned requests must not hold the exit up.
     runtime.shutdown_timeout(Duration::from_secs(1));
     match result {
