@@ -278,37 +278,96 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
     };
     // The device's session first, so a provider that cannot start ends the run with its one-line
     // start-up error before anything is measured.
-    let mut device_vision = if config.device == Device::default() {
-        None
-    } else {
-        eprintln!("vision session on --device {} ...", config.device);
-        let device_options = SessionOptions {
-            device: config.device.clone(),
-            provider_options: config.provider_options.clone(),
-            ..options.clone()
-        };
-        let tower = VisionTower::load(
-            &env,
-            &model.vision_onnx,
-            &device_options,
-            model.image.crop_size,
-        )?;
-        if *tower.provider() == Provider::Cpu {
-            // A fallback list that ended on the CPU: its runs would repeat the CPU provider's.
-            eprintln!(
-                "--device {} fell back to the CPU provider: raw vision runs there only",
-                config.device
-            );
-            None
-        } else {
-            eprintln!(
-                "raw vision runs on {} beside the CPU provider",
-                tower.provider()
-            );
-            Some(tower)
-        }
-    };
+    let device = device_session(config, &env, &model, &options)?;
+    let (preprocess_raw64_ms, preprocess_jpeg640_ms) = preprocessing(&pre);
+    let text = raw_text(config, &env, &model, &options)?;
+    let cpu = VisionTower::load(&env, &model.vision_onnx, &options, model.image.crop_size)?;
+    let bound = bound_session(config, &env, &model, &options, device.as_ref())?;
+    let (w, h, rgb) = snake_frame(0);
+    let tensor = pre.preprocess(&ImageData::Raw {
+        width: w,
+        height: h,
+        rgb,
+    })?;
+    let mut sessions = RawSessions { cpu, device, bound };
+    let rounds = Rounds::measure(config, &model, &mut sessions, &tensor)?;
+    Ok(rounds.report(config, text, preprocess_raw64_ms, preprocess_jpeg640_ms))
+}
 
+/// The raw vision session on `--device`, when it is not the CPU provider.
+fn device_session(
+    config: &BenchConfig,
+    env: &ort::environment::Environment,
+    model: &ModelDir,
+    options: &SessionOptions,
+) -> anyhow::Result<Option<VisionTower>> {
+    if config.device == Device::default() {
+        return Ok(None);
+    }
+    eprintln!("vision session on --device {} ...", config.device);
+    let device_options = SessionOptions {
+        device: config.device.clone(),
+        provider_options: config.provider_options.clone(),
+        ..options.clone()
+    };
+    let tower = VisionTower::load(
+        env,
+        &model.vision_onnx,
+        &device_options,
+        model.image.crop_size,
+    )?;
+    if *tower.provider() == Provider::Cpu {
+        // A fallback list that ended on the CPU: its runs would repeat the CPU provider's.
+        eprintln!(
+            "--device {} fell back to the CPU provider: raw vision runs there only",
+            config.device
+        );
+        return Ok(None);
+    }
+    eprintln!(
+        "raw vision runs on {} beside the CPU provider",
+        tower.provider()
+    );
+    Ok(Some(tower))
+}
+
+/// The bound twin (`--compare-io-binding`) of the device's raw session (the CPU provider's when
+/// there is none), with the memory it binds.
+fn bound_session(
+    config: &BenchConfig,
+    env: &ort::environment::Environment,
+    model: &ModelDir,
+    options: &SessionOptions,
+    device: Option<&VisionTower>,
+) -> anyhow::Result<Option<(VisionTower, String)>> {
+    if !config.compare_io_binding {
+        return Ok(None);
+    }
+    let provider = device.map_or(&Provider::Cpu, |t| t.provider());
+    let bound_options = SessionOptions {
+        device: Device {
+            chain: vec![provider.clone()],
+        },
+        provider_options: config.provider_options.clone(),
+        io_binding: IoBindingMode::On,
+        ..options.clone()
+    };
+    let tower = VisionTower::load(
+        env,
+        &model.vision_onnx,
+        &bound_options,
+        model.image.crop_size,
+    )?;
+    let memory = tower
+        .io_binding()
+        .expect("--io-binding on binds")
+        .to_string();
+    eprintln!("raw vision also runs bound ({memory} memory) on {provider}");
+    Ok(Some((tower, memory)))
+}
+
+/// Median preprocessing times of a 64x64 raw frame and a 640x480 JPEG, in milliseconds.
+fn preprocessing(pre: &Preprocessor) -> (f64, f64) {
     eprintln!("preprocessing ...");
     let (w, h, rgb) = snake_frame(0);
     let raw64 = ImageData::Raw {
@@ -316,229 +375,244 @@ pub fn run(config: &BenchConfig) -> anyhow::Result<Report> {
         height: h,
         rgb,
     };
-    let preprocess_raw64_ms = median_ms(200, || {
+    let raw_ms = median_ms(200, || {
         pre.preprocess(&raw64).expect("raw frame");
     });
     let jpeg = ImageData::Encoded(crate::fixtures::synthetic_jpeg_640x480());
-    let preprocess_jpeg640_ms = median_ms(50, || {
+    let jpeg_ms = median_ms(50, || {
         pre.preprocess(&jpeg).expect("jpeg frame");
     });
+    (raw_ms, jpeg_ms)
+}
 
-    let mut raw = Vec::new();
-    {
-        let tokenizer = ClipTokenizer::from_file(&model.tokenizer, model.context_length)?;
-        let prompts = [
-            "a red snake",
-            "a green snake shaped as the letter L",
-            "a blue circle",
-            "a rainbow",
-            "a photo of a robot arm",
-            "a vertical line",
-            "a red W",
-            "turn the snake red",
-        ];
-        let ids: Vec<Vec<i64>> = (0..16)
-            .map(|i| {
-                tokenizer
-                    .encode(prompts[i % prompts.len()])
-                    .expect("tokenize")
-            })
-            .collect();
-        for pad_full in [false, true] {
-            let name = if pad_full {
-                "raw text batch 16, padded to context"
-            } else {
-                "raw text batch 16, padded to longest"
-            };
-            eprintln!("{name} ...");
-            let mut text = TextTower::load(
-                &env,
-                &model.text_onnx,
-                &options,
-                model.context_length,
-                pad_full,
-            )?;
-            raw.push(measure(name, ids.len(), config.seconds, || {
-                text.run(&ids).map(drop)
-            })?);
-        }
-    }
-
-    let mut vision = VisionTower::load(&env, &model.vision_onnx, &options, model.image.crop_size)?;
-    // The bound twin of the device's raw session (the CPU provider's when there is none).
-    let mut bound_vision = if config.compare_io_binding {
-        let provider = device_vision
-            .as_ref()
-            .map_or(&Provider::Cpu, |t| t.provider());
-        let bound_options = SessionOptions {
-            device: Device {
-                chain: vec![provider.clone()],
-            },
-            provider_options: config.provider_options.clone(),
-            io_binding: IoBindingMode::On,
-            ..options.clone()
-        };
-        let tower = VisionTower::load(
-            &env,
-            &model.vision_onnx,
-            &bound_options,
-            model.image.crop_size,
-        )?;
-        let memory = tower.io_binding().expect("--io-binding on binds");
-        eprintln!("raw vision also runs bound ({memory} memory) on {provider}");
-        Some((tower, memory))
-    } else {
-        None
-    };
-    let tensor = pre.preprocess(&raw64)?;
-    let server = serve(config)?;
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()?;
-    let rounds = config.rounds.max(1);
-    let mut python_ok = config.python.is_some();
-    let device_provider = device_vision.as_ref().map(|t| t.provider().to_string());
-    let bound_provider = bound_vision
-        .as_ref()
-        .map(|(t, memory)| (t.provider().to_string(), memory.to_string()));
-    let (mut raw_rounds, mut device_rounds, mut python_rounds, mut server_rounds) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    let mut bound_rounds = Vec::new();
-    for round in 1..=rounds {
-        let label = format!("round {round}/{rounds}");
-        let this_raw = raw_vision(&mut vision, &tensor, config.seconds, &label, "")?;
-        let this_device = match (device_vision.as_mut(), &device_provider) {
-            (Some(tower), Some(provider)) => raw_vision(
-                tower,
-                &tensor,
-                config.seconds,
-                &label,
-                &format!(" on {provider}"),
-            )?,
-            _ => Vec::new(),
-        };
-        let this_bound = match (bound_vision.as_mut(), &bound_provider) {
-            (Some((tower, _)), Some((provider, memory))) => raw_vision(
-                tower,
-                &tensor,
-                config.seconds,
-                &label,
-                &format!(" on {provider}, bound ({memory})"),
-            )?,
-            _ => Vec::new(),
-        };
-        let python = match (&config.python, python_ok) {
-            (Some(python), true) => {
-                eprintln!("round {round}/{rounds}: Python onnxruntime batch 32 ...");
-                match python_reference(python, &model.vision_onnx, config) {
-                    Ok(run) => Some(run),
-                    Err(e) => {
-                        eprintln!("no Python reference: {e:#}");
-                        python_ok = false;
-                        None
-                    }
-                }
-            }
-            _ => None,
-        };
-        let mut this_server = Vec::new();
-        for &callers in &config.callers {
-            eprintln!("round {round}/{rounds}: server, {callers} concurrent callers ...");
-            this_server.push(runtime.block_on(load(&server.addr, callers, config.seconds))?);
-        }
-        raw_rounds.push(this_raw);
-        device_rounds.push(this_device);
-        bound_rounds.push(this_bound);
-        python_rounds.push(python);
-        server_rounds.push(this_server);
-    }
-    drop(server);
-    let column = |rows: &[Vec<Run>], i: usize| -> Run {
-        median_run(&rows.iter().map(|r| r[i].clone()).collect::<Vec<_>>())
-    };
-    let device_runs = if device_provider.is_some() { 2 } else { 0 };
-    let bound_runs = if bound_provider.is_some() { 2 } else { 0 };
-    raw.splice(
-        0..0,
-        (0..2)
-            .map(|i| column(&raw_rounds, i))
-            .chain((0..device_runs).map(|i| column(&device_rounds, i)))
-            .chain((0..bound_runs).map(|i| column(&bound_rounds, i))),
-    );
-    // Median over rounds of `f(round)`.
-    let over_rounds = |f: &dyn Fn(usize) -> f64| median((0..rounds).map(f).collect());
-    let ips = |rows: &[Vec<Run>], r: usize, i: usize| rows[r][i].items_per_second;
-    let device_vs_cpu = device_provider.as_ref().map(|provider| DeviceRatio {
-        provider: provider.clone(),
-        raw_batch1: over_rounds(&|r| ips(&device_rounds, r, 0) / ips(&raw_rounds, r, 0)),
-        raw_batch32: over_rounds(&|r| ips(&device_rounds, r, 1) / ips(&raw_rounds, r, 1)),
-    });
-    // The plain session the bound one is compared with: the device's, or the CPU provider's.
-    let plain_rounds = if device_provider.is_some() {
-        &device_rounds
-    } else {
-        &raw_rounds
-    };
-    let io_binding_vs_plain = bound_provider
-        .as_ref()
-        .map(|(provider, memory)| BindingRatio {
-            provider: provider.clone(),
-            memory: memory.clone(),
-            raw_batch1: over_rounds(&|r| ips(&bound_rounds, r, 0) / ips(plain_rounds, r, 0)),
-            raw_batch32: over_rounds(&|r| ips(&bound_rounds, r, 1) / ips(plain_rounds, r, 1)),
-        });
-    let python_batch32 = python_rounds
-        .iter()
-        .cloned()
-        .collect::<Option<Vec<Run>>>()
-        .map(|runs| median_run(&runs));
-    let ratios = (0..config.callers.len())
-        .map(|i| Ratio {
-            name: server_rounds[0][i].name.clone(),
-            of_raw_batch32: median(
-                (0..rounds)
-                    .map(|r| {
-                        server_rounds[r][i].items_per_second / raw_rounds[r][1].items_per_second
-                    })
-                    .collect(),
-            ),
-            of_device_raw_batch32: device_provider
-                .as_ref()
-                .map(|_| over_rounds(&|r| ips(&server_rounds, r, i) / ips(&device_rounds, r, 1))),
-            of_python_batch32: python_batch32.as_ref().map(|_| {
-                median(
-                    (0..rounds)
-                        .map(|r| {
-                            server_rounds[r][i].items_per_second
-                                / python_rounds[r]
-                                    .as_ref()
-                                    .expect("measured")
-                                    .items_per_second
-                        })
-                        .collect(),
-                )
-            }),
+/// The raw text tower at batch 16, padded to the longest row and to the context.
+fn raw_text(
+    config: &BenchConfig,
+    env: &ort::environment::Environment,
+    model: &ModelDir,
+    options: &SessionOptions,
+) -> anyhow::Result<Vec<Run>> {
+    let tokenizer = ClipTokenizer::from_file(&model.tokenizer, model.context_length)?;
+    let prompts = [
+        "a red snake",
+        "a green snake shaped as the letter L",
+        "a blue circle",
+        "a rainbow",
+        "a photo of a robot arm",
+        "a vertical line",
+        "a red W",
+        "turn the snake red",
+    ];
+    let ids: Vec<Vec<i64>> = (0..16)
+        .map(|i| {
+            tokenizer
+                .encode(prompts[i % prompts.len()])
+                .expect("tokenize")
         })
         .collect();
-    Ok(Report {
-        model: config.model.display().to_string(),
-        precision: config.precision.to_string(),
-        device: config.device.to_string(),
-        threads: config.threads,
-        spinning: config.spinning,
-        rounds,
-        raw,
-        device_vs_cpu,
-        io_binding_vs_plain,
-        python_batch32,
-        server: (0..config.callers.len())
-            .map(|i| column(&server_rounds, i))
-            .collect(),
-        ratios,
-        preprocess_raw64_ms,
-        preprocess_jpeg640_ms,
-    })
+    let mut runs = Vec::new();
+    for pad_full in [false, true] {
+        let name = if pad_full {
+            "raw text batch 16, padded to context"
+        } else {
+            "raw text batch 16, padded to longest"
+        };
+        eprintln!("{name} ...");
+        let mut text = TextTower::load(
+            env,
+            &model.text_onnx,
+            options,
+            model.context_length,
+            pad_full,
+        )?;
+        runs.push(measure(name, ids.len(), config.seconds, || {
+            text.run(&ids).map(drop)
+        })?);
+    }
+    Ok(runs)
+}
+
+/// The raw vision sessions measured in every round.
+struct RawSessions {
+    /// The CPU provider's.
+    cpu: VisionTower,
+    /// `--device`'s, when it is not the CPU provider.
+    device: Option<VisionTower>,
+    /// The bound twin, with the memory it binds.
+    bound: Option<(VisionTower, String)>,
+}
+
+/// Every round's windows: `[round][window]`.
+struct Rounds {
+    count: usize,
+    /// CPU raw batch 1, batch 32.
+    raw: Vec<Vec<Run>>,
+    /// The device's raw batch 1, batch 32 (empty rows without a device).
+    device: Vec<Vec<Run>>,
+    /// The bound session's raw batch 1, batch 32 (empty rows without one).
+    bound: Vec<Vec<Run>>,
+    /// The Python reference at batch 32, while it works.
+    python: Vec<Option<Run>>,
+    /// The server, one window per caller count.
+    server: Vec<Vec<Run>>,
+    device_provider: Option<String>,
+    bound_provider: Option<(String, String)>,
+}
+
+impl Rounds {
+    /// Measures `--rounds` interleaved rounds: raw sessions, Python, then the server.
+    fn measure(
+        config: &BenchConfig,
+        model: &ModelDir,
+        sessions: &mut RawSessions,
+        tensor: &[f32],
+    ) -> anyhow::Result<Self> {
+        let server = serve(config)?;
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()?;
+        let count = config.rounds.max(1);
+        let mut python_ok = config.python.is_some();
+        let mut rounds = Rounds {
+            count,
+            raw: Vec::new(),
+            device: Vec::new(),
+            bound: Vec::new(),
+            python: Vec::new(),
+            server: Vec::new(),
+            device_provider: sessions.device.as_ref().map(|t| t.provider().to_string()),
+            bound_provider: sessions
+                .bound
+                .as_ref()
+                .map(|(t, memory)| (t.provider().to_string(), memory.clone())),
+        };
+        for round in 1..=count {
+            let label = format!("round {round}/{count}");
+            let seconds = config.seconds;
+            rounds
+                .raw
+                .push(raw_vision(&mut sessions.cpu, tensor, seconds, &label, "")?);
+            rounds.device.push(match sessions.device.as_mut() {
+                Some(tower) => {
+                    let on = format!(" on {}", tower.provider());
+                    raw_vision(tower, tensor, seconds, &label, &on)?
+                }
+                None => Vec::new(),
+            });
+            rounds.bound.push(match sessions.bound.as_mut() {
+                Some((tower, memory)) => {
+                    let on = format!(" on {}, bound ({memory})", tower.provider());
+                    raw_vision(tower, tensor, seconds, &label, &on)?
+                }
+                None => Vec::new(),
+            });
+            let python = match (&config.python, python_ok) {
+                (Some(python), true) => {
+                    eprintln!("{label}: Python onnxruntime batch 32 ...");
+                    match python_reference(python, &model.vision_onnx, config) {
+                        Ok(run) => Some(run),
+                        Err(e) => {
+                            eprintln!("no Python reference: {e:#}");
+                            python_ok = false;
+                            None
+                        }
+                    }
+                }
+                _ => None,
+            };
+            rounds.python.push(python);
+            let mut this_server = Vec::new();
+            for &callers in &config.callers {
+                eprintln!("{label}: server, {callers} concurrent callers ...");
+                this_server.push(runtime.block_on(load(&server.addr, callers, seconds))?);
+            }
+            rounds.server.push(this_server);
+        }
+        Ok(rounds)
+    }
+
+    /// The median over rounds of window `i` of `rows`.
+    fn column(rows: &[Vec<Run>], i: usize) -> Run {
+        median_run(&rows.iter().map(|r| r[i].clone()).collect::<Vec<_>>())
+    }
+
+    /// The median over rounds of `f(round)`.
+    fn over(&self, f: impl Fn(usize) -> f64) -> f64 {
+        median((0..self.count).map(f).collect())
+    }
+
+    /// The report: medians of every window, and each ratio taken within its round.
+    fn report(
+        &self,
+        config: &BenchConfig,
+        mut raw: Vec<Run>,
+        preprocess_raw64_ms: f64,
+        preprocess_jpeg640_ms: f64,
+    ) -> Report {
+        let device_runs = if self.device_provider.is_some() { 2 } else { 0 };
+        let bound_runs = if self.bound_provider.is_some() { 2 } else { 0 };
+        raw.splice(
+            0..0,
+            (0..2)
+                .map(|i| Self::column(&self.raw, i))
+                .chain((0..device_runs).map(|i| Self::column(&self.device, i)))
+                .chain((0..bound_runs).map(|i| Self::column(&self.bound, i))),
+        );
+        let ips = |rows: &[Vec<Run>], r: usize, i: usize| rows[r][i].items_per_second;
+        let device_vs_cpu = self.device_provider.as_ref().map(|provider| DeviceRatio {
+            provider: provider.clone(),
+            raw_batch1: self.over(|r| ips(&self.device, r, 0) / ips(&self.raw, r, 0)),
+            raw_batch32: self.over(|r| ips(&self.device, r, 1) / ips(&self.raw, r, 1)),
+        });
+        // The plain session the bound one is compared with: the device's, or the CPU provider's.
+        let plain = if self.device_provider.is_some() {
+            &self.device
+        } else {
+            &self.raw
+        };
+        let io_binding_vs_plain =
+            self.bound_provider
+                .as_ref()
+                .map(|(provider, memory)| BindingRatio {
+                    provider: provider.clone(),
+                    memory: memory.clone(),
+                    raw_batch1: self.over(|r| ips(&self.bound, r, 0) / ips(plain, r, 0)),
+                    raw_batch32: self.over(|r| ips(&self.bound, r, 1) / ips(plain, r, 1)),
+                });
+        let python: Option<Vec<Run>> = self.python.iter().cloned().collect();
+        let ratios = (0..config.callers.len())
+            .map(|i| Ratio {
+                name: self.server[0][i].name.clone(),
+                of_raw_batch32: self.over(|r| ips(&self.server, r, i) / ips(&self.raw, r, 1)),
+                of_device_raw_batch32: self
+                    .device_provider
+                    .as_ref()
+                    .map(|_| self.over(|r| ips(&self.server, r, i) / ips(&self.device, r, 1))),
+                of_python_batch32: python
+                    .as_ref()
+                    .map(|runs| self.over(|r| ips(&self.server, r, i) / runs[r].items_per_second)),
+            })
+            .collect();
+        Report {
+            model: config.model.display().to_string(),
+            precision: config.precision.to_string(),
+            device: config.device.to_string(),
+            threads: config.threads,
+            spinning: config.spinning,
+            rounds: self.count,
+            raw,
+            device_vs_cpu,
+            io_binding_vs_plain,
+            python_batch32: python.as_deref().map(median_run),
+            server: (0..config.callers.len())
+                .map(|i| Self::column(&self.server, i))
+                .collect(),
+            ratios,
+            preprocess_raw64_ms,
+            preprocess_jpeg640_ms,
+        }
+    }
 }
 
 /// One window of the plain Python onnxruntime session (`ort_reference.py`) at batch 32.
