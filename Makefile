@@ -65,8 +65,15 @@ python-venv: $(PY_STAMP)
 build: venv
 	$(CARGO) build --release --workspace --bins
 
-## serve: build (the server crate only) and serve $(MODEL) and its reward head on 127.0.0.1:50051
-serve: venv
+# What --device auto (the default) looks for on this platform: the onnxruntime-openvino library
+# on x86-64 (the plain library's CPU provider elsewhere).
+AUTO_VENVS := $(if $(filter x86_64,$(shell uname -m)),openvino-venv)
+# The servers the Python and deployment tests start run the reference path (exact figures, fast
+# starts); --device auto has its own tests (tests/startup.rs, tests/openvino.rs).
+TEST_DEVICE := cpu
+
+## serve: build (the server crate only) and serve $(MODEL) and its reward head on 127.0.0.1:50051, on the fastest verified path (--device auto)
+serve: venv $(AUTO_VENVS)
 	$(CARGO) build --release -p reward-server --bin reward-server
 	./target/release/reward-server --model $(MODEL) $(HEADS) $(ARGS)
 
@@ -96,13 +103,13 @@ server-debug:
 
 ## test-python: the Python client and gym wrappers against a real server (pytest)
 test-python: $(PY_STAMP) server-debug
-	REWARD_SERVER_BIN=$(TEST_SERVER) $(PYTEST) $(PY_CLIENT)/tests
+	REWARD_SERVER_BIN=$(TEST_SERVER) REWARD_DEVICE=$(TEST_DEVICE) $(PYTEST) $(PY_CLIENT)/tests
 
 ## test-deploy: Dockerfile, Kubernetes manifests, dashboard and alerts against a real Prometheus
 test-deploy: $(PY_STAMP) server-debug
 	@command -v prometheus >/dev/null && command -v promtool >/dev/null || \
 		echo "WARNING: Debian's prometheus package is not installed: the dashboard and alert tests will be SKIPPED (apt-get install prometheus)"
-	REWARD_SERVER_BIN=$(TEST_SERVER) $(PYTEST) deploy/tests
+	REWARD_SERVER_BIN=$(TEST_SERVER) REWARD_DEVICE=$(TEST_DEVICE) $(PYTEST) deploy/tests
 
 # The Python client's checks, configured in its pyproject.toml (ruff: lint and format; mypy
 # --strict), with the pinned tools of requirements-lint.txt in .venv beside the client and its

@@ -70,7 +70,7 @@ pub mod connection {
 /// Execution providers.
 pub mod device {
     pub use crate::onnx::device::{
-        Device, OpenVinoPrecision, Provider, ProviderOptions, cpu_has_amx_bf16,
+        CpuBf16, Device, DeviceRequest, OpenVinoPrecision, Provider, ProviderOptions, cpu_bf16,
     };
 }
 /// f32 tensors in safetensors files.
@@ -141,6 +141,6 @@ pub mod proto {
     pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("reward_descriptor");
 }
 
-pub use engine::EngineConfig;
+pub use engine::{DEFAULT_MIN_FIDELITY, EngineConfig};
 pub use limits::{DEFAULT_MAX_BATCH, Limits};
 pub use server::{ServerConfig, run};

@@ -113,6 +113,10 @@ fn describe() {
         "reward_device_info",
         "1, labelled with the execution provider the towers run on (cpu, cuda:0, ...)"
     );
+    describe_gauge!(
+        "reward_fidelity",
+        "lowest cosine between the served path's embeddings of the start-up probes and the fp32 CPU provider's, by tower (1 on the CPU provider)"
+    );
     describe_counter!(
         "reward_connections_closed_total",
         "connections the server closed by reason (handshake: no HTTP/2 preface or TLS handshake in time; idle: no request within --idle-timeout)"
@@ -255,6 +259,12 @@ pub(crate) fn tenant_items(label: &str, images: usize, texts: usize) {
         metrics::counter!("reward_tenant_texts_total", "tenant" => label.to_string())
             .increment(texts as u64);
     }
+}
+
+/// Records the served path's fidelity ([`crate::onnx::fidelity`]), per tower.
+pub(crate) fn fidelity(fidelity: &crate::onnx::fidelity::Fidelity) {
+    metrics::gauge!("reward_fidelity", "tower" => "vision").set(f64::from(fidelity.vision));
+    metrics::gauge!("reward_fidelity", "tower" => "text").set(f64::from(fidelity.text));
 }
 
 /// Records a tenant's current fair share.

@@ -342,3 +342,110 @@ async fn a_warm_openvino_cache_serves_the_same_embeddings() {
         "the warning about the missing IR frontend is {warned}, yet the blobs were rewritten: {rewritten}"
     );
 }
+
+/// Info's device, reason and fidelity.
+async fn placement(server: &TestServer) -> (String, String, f32) {
+    let mut client = server.client().await;
+    let info = client.info(InfoRequest {}).await.unwrap().into_inner();
+    (info.device, info.device_reason, info.fidelity)
+}
+
+#[tokio::test]
+#[ignore = "needs the onnxruntime-openvino wheel (make openvino-venv); make test runs it"]
+async fn auto_picks_openvino_from_its_library_and_reports_why_and_how_faithfully() {
+    let lib = openvino_lib();
+    let server = TestServer::start_with_model(
+        &snake_clip(),
+        &["--device", "auto", "--ort-lib", lib.to_str().unwrap()],
+    );
+    let (device, reason, fidelity) = placement(&server).await;
+    assert_eq!(device, "openvino:CPU");
+    assert!(
+        reason.starts_with("auto: ") && reason.contains("OpenVINO"),
+        "{reason}"
+    );
+    // bf16 only where the CPU has it in hardware, and the reason says which.
+    let bf16 = reward_server::device::cpu_bf16()
+        .is_some_and(|b| b != reward_server::device::CpuBf16::None);
+    let precision = if bf16 { "in bf16" } else { "in fp32" };
+    assert!(reason.ends_with(precision), "{reason}");
+    assert!(
+        (0.999..=1.0).contains(&fidelity),
+        "fidelity {fidelity} is reported and passed the default bar"
+    );
+    for tower in ["vision", "text"] {
+        let measured = server.metric(&format!("reward_fidelity{{tower=\"{tower}\"}}"));
+        assert!((0.999..=1.0).contains(&measured), "{tower}: {measured}");
+    }
+    // What it serves is CLIP's answer: the zero-shot picks of the CPU provider.
+    let cpu = TestServer::start_with_model(&snake_clip(), &["--device", "cpu"]);
+    let (served, texts, _) = embed(&server).await;
+    let (reference, reference_texts, _) = embed(&cpu).await;
+    assert_eq!(picks(&served, &texts), picks(&reference, &reference_texts));
+}
+
+#[tokio::test]
+#[ignore = "needs the onnxruntime-openvino wheel (make openvino-venv); make test runs it"]
+async fn auto_falls_back_to_the_cpu_provider_when_the_fast_path_is_not_faithful() {
+    let lib = openvino_lib();
+    // bf16 is never exact: a bar of 1 fails it.
+    let server = TestServer::start_with_model(
+        &snake_clip(),
+        &[
+            "--device",
+            "auto",
+            "--ort-lib",
+            lib.to_str().unwrap(),
+            "--openvino-precision",
+            "bf16",
+            "--min-fidelity",
+            "1",
+        ],
+    );
+    let (device, reason, fidelity) = placement(&server).await;
+    assert_eq!(device, "cpu");
+    assert!(
+        reason.contains("fell back to cpu") && reason.contains("below --min-fidelity 1"),
+        "{reason}"
+    );
+    assert_eq!(fidelity, 1.0, "the CPU provider is the reference");
+    assert!(
+        server
+            .stderr()
+            .iter()
+            .any(|l| l.contains("WARN") && l.contains("falling back to the CPU provider")),
+        "the fallback is a warning in the log"
+    );
+}
+
+#[test]
+#[ignore = "needs the onnxruntime-openvino wheel (make openvino-venv); make test runs it"]
+fn an_explicit_device_below_min_fidelity_refuses_to_start_naming_both_figures() {
+    let lib = openvino_lib();
+    let model = snake_clip();
+    let (ok, code, stderr) = run(
+        &[
+            "--model",
+            model.to_str().unwrap(),
+            "--device",
+            "openvino",
+            "--openvino-precision",
+            "bf16",
+            "--min-fidelity",
+            "1",
+            "--ort-lib",
+            lib.to_str().unwrap(),
+        ],
+        &[],
+    );
+    assert!(!ok);
+    assert_eq!(code, Some(1), "{stderr}");
+    let line = last_line(&stderr);
+    for part in [
+        "--device openvino:CPU",
+        "fidelity vision 0.9",
+        "below --min-fidelity 1",
+    ] {
+        assert!(line.contains(part), "{part:?} missing from {line:?}");
+    }
+}

@@ -234,6 +234,35 @@ async fn a_listed_fallback_is_used_and_reported() {
     );
 }
 
+#[tokio::test]
+async fn auto_on_the_plain_library_serves_on_the_cpu_provider_and_says_why() {
+    let lib = reward_server::runtime::in_virtualenv(&repo().join(".venv"))
+        .expect("the plain onnxruntime wheel in .venv (make venv)");
+    let server = TestServer::start(&["--device", "auto", "--ort-lib", lib.to_str().unwrap()]);
+    let mut client = server.client().await;
+    let info = client
+        .info(reward_server::proto::InfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.device, "cpu");
+    assert_eq!(
+        info.device_reason,
+        "auto: the ONNX Runtime library has only the CPU provider: cpu"
+    );
+    assert_eq!(info.fidelity, 1.0);
+    assert_eq!(server.metric("reward_fidelity{tower=\"vision\"}"), 1.0);
+}
+
+#[test]
+fn a_min_fidelity_outside_zero_to_one_is_refused_naming_the_flag() {
+    for bad in ["1.5", "-0.1", "high"] {
+        let (ok, err) = run(&[&format!("--min-fidelity={bad}")], &[]);
+        assert!(!ok, "{bad} was accepted");
+        assert!(err.contains("--min-fidelity"), "{err}");
+    }
+}
+
 #[test]
 fn counts_of_zero_are_refused_with_the_flags_name_not_raised_silently() {
     for flag in [

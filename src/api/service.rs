@@ -134,6 +134,8 @@ impl proto::reward_service_server::RewardService for RewardApi {
                 max_pixels_per_image: info.limits.max_pixels_per_image,
                 model_fingerprint: info.fingerprint.clone(),
                 device: info.provider.to_string(),
+                device_reason: info.device_reason.clone(),
+                fidelity: info.fidelity.lowest(),
                 random_weights: info.model.random_weights,
                 heads: self
                     .engine

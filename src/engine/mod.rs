@@ -10,4 +10,4 @@ mod pipeline;
 pub(crate) mod text_cache;
 
 pub(crate) use pipeline::Engine;
-pub use pipeline::EngineConfig;
+pub use pipeline::{DEFAULT_MIN_FIDELITY, EngineConfig};

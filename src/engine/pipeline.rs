@@ -19,7 +19,9 @@ use crate::input::templates::Templates;
 use crate::input::tokenize::ClipTokenizer;
 use crate::limits::{DEFAULT_MAX_BATCH, Limits};
 use crate::onnx::clip_model::{SessionOptions, TextTower, VisionTower};
-use crate::onnx::device::Provider;
+use crate::onnx::device::{Device, DeviceRequest, Machine, Provider};
+use crate::onnx::fidelity::{self, Fidelity, Probes};
+use crate::onnx::io_binding::IoBindingMode;
 use crate::onnx::model_dir::{ModelDir, Precision};
 use crate::recipe::head_registry::{Heads, LoadedHead};
 use crate::recipe::prompts::Prompts;
@@ -54,6 +56,13 @@ pub struct EngineConfig {
     pub prompts: Vec<(String, PathBuf)>,
     /// Most items in one run when the towers turn out to run on a GPU (`None`: as on the CPU).
     pub gpu_max_batch: Option<usize>,
+    /// Where the towers run: `auto` picks the device (and OpenVINO's precision, unless
+    /// `session.provider_options` names one) at load; a chain is copied into `session.device`.
+    pub device: DeviceRequest,
+    /// The lowest fidelity (cosine with the fp32 CPU provider's embeddings of the probes) a path
+    /// other than the CPU provider may serve at: below it `auto` falls back to the CPU provider
+    /// and an explicit device refuses to start ([`crate::onnx::fidelity`]).
+    pub min_fidelity: f32,
 }
 
 impl EngineConfig {
@@ -73,6 +82,34 @@ impl EngineConfig {
             heads: Vec::new(),
             prompts: Vec::new(),
             gpu_max_batch: None,
+            device: DeviceRequest::Chain(Device::default()),
+            min_fidelity: DEFAULT_MIN_FIDELITY,
+        }
+    }
+}
+
+/// The default of `--min-fidelity`.
+pub const DEFAULT_MIN_FIDELITY: f32 = 0.999;
+
+/// Where the towers run, why, and how faithfully.
+#[derive(Debug, Clone)]
+pub(crate) struct Placement {
+    /// The execution provider in use.
+    pub provider: Provider,
+    /// Why ([`EngineInfo::device_reason`]).
+    pub reason: String,
+    /// Against the fp32 CPU provider.
+    pub fidelity: Fidelity,
+}
+
+impl Placement {
+    /// The CPU provider, the reference itself.
+    #[cfg(test)]
+    pub(crate) fn cpu() -> Self {
+        Self {
+            provider: Provider::Cpu,
+            reason: "--device cpu".into(),
+            fidelity: Fidelity::EXACT,
         }
     }
 }
@@ -88,6 +125,10 @@ pub(crate) struct EngineInfo {
     pub fingerprint: String,
     /// The execution provider the towers run on.
     pub provider: Provider,
+    /// Why the towers run there (auto's rule, or the explicit `--device`, and any fallback).
+    pub device_reason: String,
+    /// How closely the served path follows the fp32 CPU provider on the probes.
+    pub fidelity: Fidelity,
     /// The vision batcher's limits.
     pub vision: BatcherConfig,
     /// The text batcher's limits.
@@ -131,7 +172,30 @@ impl Engine {
     /// Loads the model directory, starts both towers and checks that they run.
     pub(crate) fn load(config: &EngineConfig) -> Result<Self, StartupError> {
         let model = ModelDir::open(&config.model_dir, config.precision)?;
-        let env = crate::onnx::runtime::environment(config.ort_lib.as_deref())?;
+        let mut config = config.clone();
+        let env = match &config.device {
+            DeviceRequest::Auto => crate::onnx::runtime::environment_in(
+                config.ort_lib.as_deref(),
+                &crate::onnx::device::library_venvs(),
+            )?,
+            DeviceRequest::Chain(_) => {
+                crate::onnx::runtime::environment(config.ort_lib.as_deref())?
+            }
+        };
+        let mut device_reason = match &config.device {
+            DeviceRequest::Auto => {
+                let choice = crate::onnx::device::choose(&Machine::probe());
+                config.session.device = choice.device;
+                let options = &mut config.session.provider_options;
+                options.openvino_precision =
+                    options.openvino_precision.or(choice.openvino_precision);
+                choice.reason
+            }
+            DeviceRequest::Chain(device) => {
+                config.session.device = device.clone();
+                format!("--device {device}")
+            }
+        };
         let tokenizer = Arc::new(ClipTokenizer::from_file(
             &model.tokenizer,
             model.context_length,
@@ -194,13 +258,62 @@ impl Engine {
         if *text.provider() != provider {
             tracing::warn!(vision = %provider, text = %text.provider(), "the towers run on different providers");
         }
-        let mut config = config.clone();
         if let Some(batch) = config.gpu_max_batch.filter(|_| provider.is_gpu()) {
             config.max_batch = batch;
         }
         if provider != Provider::Cpu {
             warm_up(&mut vision, config.max_batch, &model.vision_onnx)?;
         }
+        let mut provider = provider;
+        let mut fidelity = Fidelity::EXACT;
+        if provider != Provider::Cpu {
+            // The served path against the fp32 CPU provider on the same graph files.
+            let reference = SessionOptions {
+                device: Device::default(),
+                provider_options: Default::default(),
+                io_binding: IoBindingMode::Off,
+                ..config.session.clone()
+            };
+            let mut reference_vision =
+                VisionTower::load(&env, &model.vision_onnx, &reference, model.image.crop_size)?;
+            let mut reference_text = TextTower::load(
+                &env,
+                &model.text_onnx,
+                &reference,
+                model.context_length,
+                config.pad_text_to_context,
+            )?;
+            let probes = Probes::new(&model.image, &tokenizer)
+                .map_err(|e| StartupError::malformed(&model.vision_onnx, e))?;
+            fidelity = fidelity::measure(
+                &probes,
+                (&mut vision, &mut text),
+                (&mut reference_vision, &mut reference_text),
+            )
+            .map_err(|e| {
+                StartupError::malformed(&model.vision_onnx, format!("fidelity probe failed: {e}"))
+            })?;
+            tracing::info!(device = %provider, %fidelity, min_fidelity = %config.min_fidelity, "fidelity against the fp32 CPU provider");
+            if fidelity.lowest() < config.min_fidelity {
+                if config.device != DeviceRequest::Auto {
+                    return Err(StartupError::Runtime(format!(
+                        "--device {provider} is not faithful to the fp32 CPU provider on this model: fidelity {fidelity} is below --min-fidelity {} (lower --min-fidelity, pick another --device or --openvino-precision, or use --device auto, which falls back)",
+                        config.min_fidelity
+                    )));
+                }
+                tracing::warn!(device = %provider, %fidelity, min_fidelity = %config.min_fidelity,
+                    "the chosen path is not faithful enough; falling back to the CPU provider in fp32");
+                device_reason = format!(
+                    "{device_reason}; fell back to cpu: fidelity {fidelity} below --min-fidelity {}",
+                    config.min_fidelity
+                );
+                vision = reference_vision;
+                text = reference_text;
+                provider = Provider::Cpu;
+                fidelity = Fidelity::EXACT;
+            }
+        }
+        crate::metrics::fidelity(&fidelity);
         // "off", or where the bound buffers live ("page-locked" on CUDA and TensorRT).
         let io_binding = vision
             .io_binding()
@@ -215,6 +328,7 @@ impl Engine {
             precision = %model.precision,
             inference = inference.map(tracing::field::display),
             %io_binding,
+            reason = %device_reason,
             "execution provider"
         );
         if model.random_weights {
@@ -229,7 +343,14 @@ impl Engine {
         Self::assemble(
             &config,
             model,
-            (fingerprint, provider),
+            (
+                fingerprint,
+                Placement {
+                    provider,
+                    reason: device_reason,
+                    fidelity,
+                },
+            ),
             image_dim,
             tokenizer,
             (vision, text),
@@ -242,7 +363,7 @@ impl Engine {
     pub(crate) fn assemble<V, T>(
         config: &EngineConfig,
         model: ModelDir,
-        (fingerprint, provider): (String, Provider),
+        (fingerprint, placement): (String, Placement),
         embedding_dim: usize,
         tokenizer: Arc<ClipTokenizer>,
         (vision, text): (V, T),
@@ -261,7 +382,9 @@ impl Engine {
             model,
             embedding_dim,
             fingerprint,
-            provider,
+            provider: placement.provider,
+            device_reason: placement.reason,
+            fidelity: placement.fidelity,
             vision: batcher,
             text: batcher,
             limits: config.limits,
@@ -691,7 +814,7 @@ mod tests {
         let engine = Engine::assemble(
             &config,
             model,
-            (fingerprint, Provider::Cpu),
+            (fingerprint, Placement::cpu()),
             DIM,
             Arc::new(tokenizer),
             (MeanVision, HashText(batches.clone())),

@@ -3,6 +3,7 @@
 
 pub(crate) mod clip_model;
 pub(crate) mod device;
+pub(crate) mod fidelity;
 pub(crate) mod io_binding;
 pub(crate) mod model_dir;
 pub(crate) mod runtime;

@@ -3,8 +3,9 @@
 //! `ort` is built with `load-dynamic`: its default build downloads binaries at build time, which
 //! fails on offline machines. The library comes instead from the PyPI wheel `onnxruntime`, found
 //! in this order: an explicit path (`--ort-lib`), `ORT_DYLIB_PATH`, the project's own virtualenv
-//! (`.venv` in the working directory or above the executable), then the `onnxruntime` package of
-//! the `python3` on PATH. Nothing found is an error that says how to install it, never a panic.
+//! (`.venv` in the working directory or above the executable; with `--device auto` first
+//! `.venv-gpu` where an NVIDIA GPU is present and `.venv-openvino` on x86-64), then the
+//! `onnxruntime` package of the `python3` on PATH. Nothing found is an error that says how to install it, never a panic.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -15,15 +16,16 @@ use crate::error::StartupError;
 const INSTALL_HINT: &str = "install it with `make venv` (or `python3 -m venv .venv && .venv/bin/pip install onnxruntime`), \
      or point --ort-lib / ORT_DYLIB_PATH at libonnxruntime.so";
 
-/// Finds the ONNX Runtime library, trying `explicit` first.
-pub(crate) fn locate(explicit: Option<&Path>) -> Result<PathBuf, StartupError> {
+/// Finds the ONNX Runtime library, trying `explicit`, `ORT_DYLIB_PATH`, then the virtualenvs
+/// named `venvs` (each in the working directory and above the executable), in order.
+fn locate_in(explicit: Option<&Path>, venvs: &[&str]) -> Result<PathBuf, StartupError> {
     if let Some(path) = explicit {
         return existing(path, "--ort-lib");
     }
     if let Some(path) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
         return existing(Path::new(&path), "ORT_DYLIB_PATH");
     }
-    for venv in venv_candidates() {
+    for venv in venv_candidates(venvs) {
         if let Some(lib) = in_virtualenv(&venv) {
             return Ok(lib);
         }
@@ -47,11 +49,16 @@ fn existing(path: &Path, source: &str) -> Result<PathBuf, StartupError> {
     }
 }
 
-/// `.venv` in the working directory and in each ancestor of the executable, then `$VIRTUAL_ENV`.
-fn venv_candidates() -> Vec<PathBuf> {
-    let mut out = vec![PathBuf::from(".venv")];
-    if let Ok(exe) = std::env::current_exe() {
-        out.extend(exe.ancestors().skip(1).map(|d| d.join(".venv")));
+/// Each of `names` in the working directory and in each ancestor of the executable, then
+/// `$VIRTUAL_ENV`.
+fn venv_candidates(names: &[&str]) -> Vec<PathBuf> {
+    let exe = std::env::current_exe().ok();
+    let mut out = Vec::new();
+    for name in names {
+        out.push(PathBuf::from(name));
+        if let Some(exe) = &exe {
+            out.extend(exe.ancestors().skip(1).map(|d| d.join(name)));
+        }
     }
     if let Some(v) = std::env::var_os("VIRTUAL_ENV") {
         out.push(PathBuf::from(v));
@@ -106,9 +113,18 @@ static ENVIRONMENT: OnceLock<Result<ort::environment::Environment, String>> = On
 ///
 /// Later calls return the first environment whatever path they pass: a process holds one runtime.
 pub fn environment(explicit: Option<&Path>) -> Result<ort::environment::Environment, StartupError> {
+    environment_in(explicit, &[".venv"])
+}
+
+/// [`environment`], looking for the library in the virtualenvs `venvs` in order (for `--device
+/// auto`: [`crate::onnx::device::library_venvs`]).
+pub(crate) fn environment_in(
+    explicit: Option<&Path>,
+    venvs: &[&str],
+) -> Result<ort::environment::Environment, StartupError> {
     ENVIRONMENT
         .get_or_init(|| {
-            let path = locate(explicit).map_err(|e| e.to_string())?;
+            let path = locate_in(explicit, venvs).map_err(|e| e.to_string())?;
             let builder = ort::init_from(&path)
                 .map_err(|e| format!("cannot load ONNX Runtime from {}: {e}", path.display()))?;
             let env = builder
@@ -128,7 +144,7 @@ mod tests {
 
     #[test]
     fn explicit_missing_path_is_a_clear_error() {
-        let err = locate(Some(Path::new("no/such/libonnxruntime.so"))).unwrap_err();
+        let err = locate_in(Some(Path::new("no/such/libonnxruntime.so")), &[".venv"]).unwrap_err();
         let msg = err.to_string();
         assert!(
             msg.contains("no/such/libonnxruntime.so") && msg.contains("--ort-lib"),

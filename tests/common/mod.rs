@@ -137,6 +137,8 @@ impl TestServer {
             ])
             .args(extra)
             .current_dir(repo())
+            // The reference path unless a test names another: exact figures, fast starts.
+            .env("REWARD_DEVICE", "cpu")
             .env("RUST_LOG", "info,ort=warn")
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
@@ -379,6 +381,7 @@ pub fn run_to_exit(args: &[&str], env: &[(&str, &str)]) -> (bool, Option<i32>, S
         .current_dir(repo())
         .env_remove("REWARD_PRECISION")
         .env_remove("REWARD_QUANTIZED")
+        .env("REWARD_DEVICE", "cpu")
         .envs(env.iter().copied())
         .env("RUST_LOG", "error")
         .output()

@@ -43,6 +43,8 @@ def test_info_describes_the_served_model(client: RewardClient) -> None:
     assert info.max_images_per_request >= 1
     assert info.device == "cpu" and info.server_version
     assert info.precision == "fp32" and not info.quantized
+    # The tests run the reference path (REWARD_DEVICE=cpu in the Makefile): exact by definition.
+    assert info.device_reason == "--device cpu" and info.fidelity == 1.0
     for tower, onnx in ((info.vision, "vision_model"), (info.text, "text_model")):
         assert isinstance(tower, TowerInfo)
         assert tower.max_batch >= 1 and tower.queue_size >= 1 and onnx in tower.onnx_file

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use clap::{Parser, Subcommand};
-use reward_server::device::{Device, OpenVinoPrecision, Provider};
+use reward_server::device::{CpuBf16, Device, DeviceRequest, OpenVinoPrecision, Provider};
 use reward_server::io_binding::IoBindingMode;
 use reward_server::model_dir::Precision;
 use reward_server::{DEFAULT_MAX_BATCH, EngineConfig, Limits, ServerConfig};
@@ -44,11 +44,18 @@ pub struct Args {
     /// Runtime's arena grows to the largest batch.
     #[arg(long, env = "REWARD_MAX_BATCH", value_parser = positive)]
     max_batch: Option<usize>,
-    /// Where the towers run: cpu, cuda[:ID], tensorrt[:ID], openvino[:CPU|GPU|NPU], or a fallback
-    /// list such as cuda,cpu. A provider the ONNX Runtime library or the machine lacks stops
-    /// start-up unless a later one in the list runs.
-    #[arg(long, env = "REWARD_DEVICE", default_value = "cpu")]
-    device: Device,
+    /// Where the towers run: auto (the fastest path the ONNX Runtime library and the machine
+    /// have: CUDA, else OpenVINO on x86-64, in bf16 where the CPU has it, else the CPU provider;
+    /// checked against the CPU provider at start), or cpu, cuda[:ID], tensorrt[:ID],
+    /// openvino[:CPU|GPU|NPU], or a fallback list such as cuda,cpu. An explicit provider the
+    /// library or the machine lacks stops start-up unless a later one in the list runs.
+    #[arg(long, env = "REWARD_DEVICE", default_value = "auto")]
+    device: DeviceRequest,
+    /// Lowest fidelity (cosine with the fp32 CPU provider's embeddings of fixed probe images and
+    /// texts, checked at start) a path other than the CPU provider may serve at: below it auto
+    /// falls back to the CPU provider, an explicit --device refuses to start.
+    #[arg(long, env = "REWARD_MIN_FIDELITY", default_value_t = reward_server::DEFAULT_MIN_FIDELITY, value_parser = fidelity)]
+    min_fidelity: f32,
     /// TensorRT: keep built engines and the timing cache in this folder, so restarts skip the build.
     #[arg(long, env = "REWARD_TRT_ENGINE_CACHE")]
     trt_engine_cache: Option<PathBuf>,
@@ -224,7 +231,7 @@ fn warn_unused_provider_flags(device: &Device, trt: bool, openvino: &[&str]) {
     }
 }
 
-/// bf16 on a CPU without AMX is slower than fp32, much slower where AVX-512 emulates it: said at
+/// bf16 on a CPU without hardware bf16 is far slower than fp32 (OpenVINO emulates it): said at
 /// start-up, with what to use instead.
 fn warn_slow_bf16(device: &Device, precision: Option<OpenVinoPrecision>) {
     let on_cpu = device
@@ -233,11 +240,21 @@ fn warn_slow_bf16(device: &Device, precision: Option<OpenVinoPrecision>) {
         .any(|p| matches!(p, Provider::OpenVino { device_type } if device_type == "CPU"));
     if on_cpu
         && precision == Some(OpenVinoPrecision::Bf16)
-        && reward_server::device::cpu_has_amx_bf16() == Some(false)
+        && reward_server::device::cpu_bf16() == Some(CpuBf16::None)
     {
         tracing::warn!(
-            "--openvino-precision bf16 on a CPU without AMX (no amx_bf16 in /proc/cpuinfo): OpenVINO runs bf16 slower than fp32 there (about 1/30 of it where AVX-512 emulates bf16); use --openvino-precision fp32"
+            "--openvino-precision bf16 on a CPU without hardware bf16 (neither amx_bf16 nor avx512_bf16 in /proc/cpuinfo): OpenVINO emulates bf16 there, far slower than fp32 (about 1/30 of it); use --openvino-precision fp32"
         );
+    }
+}
+
+/// A fidelity: a cosine from 0 to 1.
+fn fidelity(s: &str) -> Result<f32, String> {
+    let v: f32 = s.parse().map_err(|_| format!("{s:?} is not a number"))?;
+    if (0.0..=1.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("{v} is not a cosine from 0 to 1"))
     }
 }
 
@@ -280,19 +297,22 @@ impl Args {
             engine.session.threads = t;
         }
         engine.session.spinning = self.ort_spinning;
-        warn_unused_provider_flags(
-            &self.device,
-            self.trt_engine_cache.is_some() || self.trt_fp16,
-            &[
-                ("--openvino-precision", self.openvino_precision.is_some()),
-                ("--openvino-cache-dir", self.openvino_cache_dir.is_some()),
-            ]
-            .iter()
-            .filter_map(|(flag, given)| given.then_some(*flag))
-            .collect::<Vec<_>>(),
-        );
-        warn_slow_bf16(&self.device, self.openvino_precision);
-        engine.session.device = self.device;
+        if let DeviceRequest::Chain(device) = &self.device {
+            warn_unused_provider_flags(
+                device,
+                self.trt_engine_cache.is_some() || self.trt_fp16,
+                &[
+                    ("--openvino-precision", self.openvino_precision.is_some()),
+                    ("--openvino-cache-dir", self.openvino_cache_dir.is_some()),
+                ]
+                .iter()
+                .filter_map(|(flag, given)| given.then_some(*flag))
+                .collect::<Vec<_>>(),
+            );
+            warn_slow_bf16(device, self.openvino_precision);
+        }
+        engine.device = self.device;
+        engine.min_fidelity = self.min_fidelity;
         engine.session.io_binding = self.io_binding;
         // Without --max-batch, a GPU gets bigger batches once it is known to be the one in use.
         engine.gpu_max_batch = self.max_batch.is_none().then_some(128);

@@ -5,7 +5,8 @@
 //! `libonnxruntime.so` has CUDA and TensorRT, `onnxruntime-openvino`'s has OpenVINO, the plain
 //! wheel only the CPU. A provider the library or the machine cannot run stops start-up with one
 //! line that says which, what is missing and how to get it; the server never drops to the CPU
-//! silently. A fallback is asked for by listing it: `--device cuda,cpu`.
+//! silently. A fallback is asked for by listing it: `--device cuda,cpu`. `--device auto` (the
+//! default, [`DeviceRequest`]) picks the fastest path the library and the machine have.
 
 use std::fmt;
 use std::path::PathBuf;
@@ -16,9 +17,12 @@ use ort::session::builder::SessionBuilder;
 
 use crate::error::StartupError;
 
+mod auto;
 mod openvino;
 
-pub use openvino::{OpenVinoPrecision, cpu_has_amx_bf16};
+pub use auto::DeviceRequest;
+pub(crate) use auto::{Machine, choose, library_venvs};
+pub use openvino::{CpuBf16, OpenVinoPrecision, cpu_bf16};
 use openvino::{prepare_cache_dir, warn_if_cache_is_write_only};
 
 /// One execution provider and its device.

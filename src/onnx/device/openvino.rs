@@ -1,6 +1,6 @@
 //! Everything OpenVINO-specific: the precision it runs in, its compiled-model cache folder and
-//! whether its libraries can read that cache back, and whether the CPU has AMX (where its bf16
-//! pays). Provider choice itself is the parent module's.
+//! whether its libraries can read that cache back, and which hardware bf16 the CPU has (where
+//! its bf16 pays). Provider choice itself is the parent module's.
 
 use std::fmt;
 use std::path::{Path, PathBuf};
@@ -160,12 +160,42 @@ impl FromStr for OpenVinoPrecision {
     }
 }
 
-/// Whether this CPU has AMX bf16 (`amx_bf16` in `/proc/cpuinfo`'s flags), where OpenVINO's bf16
-/// doubles throughput; `None` where that cannot be read (not Linux). Without it bf16 costs: with
-/// plain AVX-512 OpenVINO emulates it (about 1/30 of fp32 where simulated).
-pub fn cpu_has_amx_bf16() -> Option<bool> {
+/// The bf16 arithmetic a CPU has in hardware, read from `/proc/cpuinfo`'s flags.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CpuBf16 {
+    /// AMX tiles (`amx_bf16`: Sapphire Rapids and later Xeons), where OpenVINO's bf16 pays most.
+    Amx,
+    /// AVX-512 BF16 instructions (`avx512_bf16`: Cooper Lake, AMD Zen 4 and later).
+    Avx512,
+    /// Neither: OpenVINO emulates bf16, far slower than fp32.
+    None,
+}
+
+impl fmt::Display for CpuBf16 {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Self::Amx => "AMX bf16",
+            Self::Avx512 => "AVX-512 BF16",
+            Self::None => "no hardware bf16",
+        })
+    }
+}
+
+/// This CPU's hardware bf16; `None` where `/proc/cpuinfo` cannot be read (not Linux).
+pub fn cpu_bf16() -> Option<CpuBf16> {
     let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").ok()?;
-    Some(flags_have(&cpuinfo, "amx_bf16"))
+    Some(bf16_of(&cpuinfo))
+}
+
+/// The hardware bf16 a `/proc/cpuinfo` text's flags list.
+fn bf16_of(cpuinfo: &str) -> CpuBf16 {
+    if flags_have(cpuinfo, "amx_bf16") {
+        CpuBf16::Amx
+    } else if flags_have(cpuinfo, "avx512_bf16") {
+        CpuBf16::Avx512
+    } else {
+        CpuBf16::None
+    }
 }
 
 /// Whether the first `flags` line of a `/proc/cpuinfo` text lists `flag`.
@@ -191,6 +221,12 @@ mod tests {
         assert!(!flags_have(ice_lake, "amx_bf16"));
         assert!(!flags_have(ice_lake, "avx512_bf16"));
         assert!(!flags_have("", "amx_bf16"));
+        assert_eq!(bf16_of(sapphire), CpuBf16::Amx);
+        assert_eq!(
+            bf16_of("flags\t: fpu avx512f avx512_bf16\n"),
+            CpuBf16::Avx512
+        );
+        assert_eq!(bf16_of(ice_lake), CpuBf16::None);
     }
 
     #[test]

@@ -167,6 +167,12 @@ class ServerInfo:
     precision: str = ""
     """Which twin of the graphs the server runs (`--precision`): "fp32", "fp16" or "int8" (the
     same as `quantized`). "" from servers older than the field."""
+    device_reason: str = ""
+    """Why the towers run on `device`: `--device auto`'s rule, or the explicit `--device`, and any
+    fallback. "" from servers older than the field."""
+    fidelity: float = 0.0
+    """The lowest cosine between the served path's embeddings of the start-up probes and the fp32
+    CPU provider's (1.0 on the CPU provider). 0.0 from servers older than the field."""
 
     @classmethod
     def from_proto(cls, response: Any) -> ServerInfo:

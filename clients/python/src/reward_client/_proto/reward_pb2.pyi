@@ -109,7 +109,7 @@ class TowerInfo(_message.Message):
     def __init__(self, max_batch: _Optional[int] = ..., max_delay_us: _Optional[int] = ..., queue_size: _Optional[int] = ..., onnx_file: _Optional[str] = ...) -> None: ...
 
 class InfoResponse(_message.Message):
-    __slots__ = ("model_path", "embedding_dim", "image_size", "context_length", "vision", "text", "server_version", "quantized", "max_images_per_request", "max_pixels_per_image", "model_fingerprint", "heads", "prompts", "device", "random_weights", "precision")
+    __slots__ = ("model_path", "embedding_dim", "image_size", "context_length", "vision", "text", "server_version", "quantized", "max_images_per_request", "max_pixels_per_image", "model_fingerprint", "heads", "prompts", "device", "random_weights", "precision", "device_reason", "fidelity")
     MODEL_PATH_FIELD_NUMBER: _ClassVar[int]
     EMBEDDING_DIM_FIELD_NUMBER: _ClassVar[int]
     IMAGE_SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -126,6 +126,8 @@ class InfoResponse(_message.Message):
     DEVICE_FIELD_NUMBER: _ClassVar[int]
     RANDOM_WEIGHTS_FIELD_NUMBER: _ClassVar[int]
     PRECISION_FIELD_NUMBER: _ClassVar[int]
+    DEVICE_REASON_FIELD_NUMBER: _ClassVar[int]
+    FIDELITY_FIELD_NUMBER: _ClassVar[int]
     model_path: str
     embedding_dim: int
     image_size: int
@@ -142,7 +144,9 @@ class InfoResponse(_message.Message):
     device: str
     random_weights: bool
     precision: str
-    def __init__(self, model_path: _Optional[str] = ..., embedding_dim: _Optional[int] = ..., image_size: _Optional[int] = ..., context_length: _Optional[int] = ..., vision: _Optional[_Union[TowerInfo, _Mapping]] = ..., text: _Optional[_Union[TowerInfo, _Mapping]] = ..., server_version: _Optional[str] = ..., quantized: _Optional[bool] = ..., max_images_per_request: _Optional[int] = ..., max_pixels_per_image: _Optional[int] = ..., model_fingerprint: _Optional[str] = ..., heads: _Optional[_Iterable[_Union[HeadInfo, _Mapping]]] = ..., prompts: _Optional[_Iterable[_Union[PromptInfo, _Mapping]]] = ..., device: _Optional[str] = ..., random_weights: _Optional[bool] = ..., precision: _Optional[str] = ...) -> None: ...
+    device_reason: str
+    fidelity: float
+    def __init__(self, model_path: _Optional[str] = ..., embedding_dim: _Optional[int] = ..., image_size: _Optional[int] = ..., context_length: _Optional[int] = ..., vision: _Optional[_Union[TowerInfo, _Mapping]] = ..., text: _Optional[_Union[TowerInfo, _Mapping]] = ..., server_version: _Optional[str] = ..., quantized: _Optional[bool] = ..., max_images_per_request: _Optional[int] = ..., max_pixels_per_image: _Optional[int] = ..., model_fingerprint: _Optional[str] = ..., heads: _Optional[_Iterable[_Union[HeadInfo, _Mapping]]] = ..., prompts: _Optional[_Iterable[_Union[PromptInfo, _Mapping]]] = ..., device: _Optional[str] = ..., random_weights: _Optional[bool] = ..., precision: _Optional[str] = ..., device_reason: _Optional[str] = ..., fidelity: _Optional[float] = ...) -> None: ...
 
 class PromptInfo(_message.Message):
     __slots__ = ("name", "path", "goal", "context_vectors", "references", "sha256")
