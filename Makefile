@@ -31,7 +31,7 @@ PIP := $(VENV)/bin/pip --quiet --disable-pip-version-check
 PYTEST := $(VENV)/bin/python -m pytest -q -rs -p no:cacheprovider --timeout=300
 TEST_SERVER := target/debug/reward-server
 
-.PHONY: all venv openvino-venv python-venv build serve serve-openvino test test-python test-deploy server-debug lint fmt bench bench-model reward-bench clean
+.PHONY: all venv openvino-venv python-venv build serve serve-openvino test test-python test-deploy server-debug lint fmt bench bench-model reward-bench clean storm chaos
 
 all: build
 
@@ -110,6 +110,22 @@ test-deploy: $(PY_STAMP) server-debug
 	@command -v prometheus >/dev/null && command -v promtool >/dev/null || \
 		echo "WARNING: Debian's prometheus package is not installed: the dashboard and alert tests will be SKIPPED (apt-get install prometheus)"
 	REWARD_SERVER_BIN=$(TEST_SERVER) REWARD_DEVICE=$(TEST_DEVICE) $(PYTEST) deploy/tests
+
+# Not part of `make test` (minutes of two cores at full load): the release server under storms.
+STORM_SECONDS ?= 60
+STORM_MIN_CALLS ?= 100000
+
+## storm: 64 grpcio callers for $(STORM_SECONDS) s of cancellations and 1-20 ms deadlines against the release server; fails on any unreadable answer or INTERNAL, or under $(STORM_MIN_CALLS) calls (docs/api.md#compression)
+storm: $(PY_STAMP)
+	$(CARGO) build --release -p reward-server --bin reward-server
+	$(VENV)/bin/python tools/grpc_storm.py --server target/release/reward-server --model $(MODEL) \
+		--seconds $(STORM_SECONDS) --min-calls $(STORM_MIN_CALLS)
+
+## chaos: `make storm`, then three release replicas under 64 callers through kill -9, SIGTERM and a rolling restart, balanced by the client and by HAProxy (docs/deployment.md#storms-and-failover)
+chaos: storm
+	@command -v haproxy >/dev/null || { echo "haproxy is not installed (apt-get install haproxy): make chaos needs it"; exit 1; }
+	$(VENV)/bin/python tools/chaos.py --via client --server target/release/reward-server --model $(MODEL)
+	$(VENV)/bin/python tools/chaos.py --via haproxy --server target/release/reward-server --model $(MODEL)
 
 # The Python client's checks, configured in its pyproject.toml (ruff: lint and format; mypy
 # --strict), with the pinned tools of requirements-lint.txt in .venv beside the client and its

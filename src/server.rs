@@ -250,9 +250,11 @@ async fn serve(
     let reward = RewardServiceServer::new(RewardApi::new(engine))
         .max_decoding_message_size(limits.max_message_bytes)
         .accept_compressed(CompressionEncoding::Gzip)
-        .accept_compressed(CompressionEncoding::Deflate)
-        .send_compressed(CompressionEncoding::Gzip)
-        .send_compressed(CompressionEncoding::Deflate);
+        .accept_compressed(CompressionEncoding::Deflate);
+    // Answers are never compressed. They are a few hundred bytes to a few hundred kB of floats
+    // that deflate shrinks by 8% at most (Info by 22%, small answers grow), and grpcio (1.85)
+    // sometimes hands a caller whose deadline is about to pass a compressed answer as if it were
+    // not: INTERNAL "Exception deserializing response!" (docs/api.md#compression).
 
     let scheme = if access.tls.is_some() {
         "https"

@@ -455,8 +455,10 @@ async fn metrics_endpoint_exposes_histograms_for_every_stage() {
     }
 }
 
+/// Compressed requests are read; answers are never compressed, even for a caller that accepts
+/// gzip (grpcio sometimes hands a compressed answer over undecompressed: docs/api.md#compression).
 #[tokio::test]
-async fn gzip_compressed_requests_and_replies_give_the_same_results() {
+async fn gzip_compressed_requests_give_the_same_results_and_replies_are_not_compressed() {
     use tonic::codec::CompressionEncoding::Gzip;
     let server = TestServer::start(&[]);
     let request = || similarity(vec![frame(64, 64, 5), frame(30, 40, 6)], "a blue circle");
@@ -473,13 +475,7 @@ async fn gzip_compressed_requests_and_replies_give_the_same_results() {
         .send_compressed(Gzip)
         .accept_compressed(Gzip);
     let zipped = gz.similarity(request()).await.unwrap();
-    assert_eq!(
-        zipped
-            .metadata()
-            .get("grpc-encoding")
-            .map(|v| v.to_str().unwrap()),
-        Some("gzip")
-    );
+    assert_eq!(zipped.metadata().get("grpc-encoding"), None);
     assert_eq!(zipped.into_inner().similarities, plain.similarities);
 }
 
