@@ -31,7 +31,7 @@ PIP := $(VENV)/bin/pip --quiet --disable-pip-version-check
 PYTEST := $(VENV)/bin/python -m pytest -q -rs -p no:cacheprovider --timeout=300
 TEST_SERVER := target/debug/reward-server
 
-.PHONY: all venv openvino-venv python-venv build serve serve-openvino test test-python test-deploy server-debug lint fmt bench bench-model reward-bench clean storm chaos
+.PHONY: all venv openvino-venv python-venv build serve serve-openvino test test-python test-deploy server-debug lint fmt bench bench-model reward-bench clean storm chaos fuzz
 
 all: build
 
@@ -110,6 +110,14 @@ test-deploy: $(PY_STAMP) server-debug
 	@command -v prometheus >/dev/null && command -v promtool >/dev/null || \
 		echo "WARNING: Debian's prometheus package is not installed: the dashboard and alert tests will be SKIPPED (apt-get install prometheus)"
 	REWARD_SERVER_BIN=$(TEST_SERVER) REWARD_DEVICE=$(TEST_DEVICE) $(PYTEST) deploy/tests
+
+# The property tests of every reader of outside bytes (src/fuzz.rs) with many more cases than
+# the 256 of `make test`. What they find becomes a named regression test.
+FUZZ_CASES ?= 20000
+
+## fuzz: the property tests of images, requests, head and prompt files and model configs, $(FUZZ_CASES) cases each (src/fuzz.rs)
+fuzz:
+	PROPTEST_CASES=$(FUZZ_CASES) $(CARGO) test -p reward-server --lib fuzz::
 
 # Not part of `make test` (minutes of two cores at full load): the release server under storms.
 STORM_SECONDS ?= 60

@@ -48,6 +48,9 @@ mod server;
 mod tenancy;
 mod transport;
 
+#[cfg(test)]
+mod fuzz;
+
 // The public API: what the `reward-train` crate, the benches and the tests use. Everything else
 // is private to its layer.
 
