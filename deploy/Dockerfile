@@ -12,13 +12,18 @@
 #
 # The OpenVINO flavour is the same Dockerfile with the onnxruntime-openvino wheel's library and
 # OpenVINO beside it (215 MB of libraries, the CPU wheel's 29 MB; x86-64 only; OpenVINO's CPU
-# device: its GPU plugin needs an OpenCL ICD the image lacks). bf16 pays off with AMX (README).
+# device: its GPU plugin needs an OpenCL ICD the image lacks).
 # The wheel's newest release is 1.24.1 (the Makefile's OPENVINO_VERSION; a test checks), so both
 # build args change together:
 #   docker build -f deploy/Dockerfile --build-arg ORT_PACKAGE=onnxruntime-openvino --build-arg ORT_VERSION=1.24.1 -t reward-server:0.1.0-openvino .
-# The device is picked at run time, not baked in (deploy/components/openvino sets it in Kubernetes):
-#   docker run --rm -p 50051:50051 -p 9464:9464 -e REWARD_DEVICE=openvino -e REWARD_OPENVINO_PRECISION=bf16 reward-server:0.1.0-openvino
-# Without REWARD_DEVICE it serves on ONNX Runtime's CPU provider, from the same library.
+# The device is picked at run time, not baked in: the server's default, --device auto, looks at the
+# library and the CPU. This image's library has OpenVINO, so it serves on OpenVINO's CPU device, in
+# bf16 where the CPU has it in hardware (AMX or AVX-512 BF16), else in fp32, after checking its
+# output against the CPU provider at start (below --min-fidelity it serves on the CPU provider, with
+# a warning). The default image's library has only the CPU provider, so auto serves there:
+#   docker run --rm -p 50051:50051 -p 9464:9464 reward-server:0.1.0-openvino
+# An explicit REWARD_DEVICE (e.g. -e REWARD_DEVICE=openvino -e REWARD_OPENVINO_PRECISION=bf16, which
+# stops start-up rather than fall back) or REWARD_OPENVINO_PRECISION always wins over auto.
 
 ARG RUST_VERSION=1.92
 ARG PYTHON_VERSION=3.11

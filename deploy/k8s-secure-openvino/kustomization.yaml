@@ -1,7 +1,7 @@
 # The base on OpenVINO with TLS and API keys on: `kubectl apply -k deploy/k8s-secure-openvino`.
 #
-# The base plus both components: deploy/components/openvino (the OpenVINO image, REWARD_DEVICE and
-# bf16, 4 Gi of memory, a preference for AMX nodes) and deploy/components/secure (the
+# The base plus both components: deploy/components/openvino (the OpenVINO image,
+# REWARD_DEVICE=auto, 4 Gi of memory, a preference for AMX nodes) and deploy/components/secure (the
 # reward-server-tls and reward-server-api-keys Secrets mounted, TLS and key flags, exec probes
 # running `reward-server health` over TLS). They own different fields, so the order below does
 # not change the render. The cluster needs the two Secrets.

@@ -1,7 +1,9 @@
 # The server pods. CPU requests equal limits in whole cores (Guaranteed QoS, so a static CPU
 # manager can pin them), and REWARD_THREADS is read from limits.cpu: ONNX Runtime's intra-op
 # threads always match the cores the pod may use. Probes use Kubernetes' built-in gRPC probe
-# against grpc.health.v1, which reports SERVING once both towers have loaded.
+# against grpc.health.v1, which reports SERVING once both towers have loaded. No REWARD_DEVICE:
+# the server's default, auto, serves this image's library (the CPU provider only) on the CPU
+# provider; the openvino component sets auto explicitly, the gpu component pins cuda.
 apiVersion: apps/v1
 kind: Deployment
 metadata:

@@ -285,14 +285,45 @@ def test_the_header_documents_the_openvino_build_and_run() -> None:
         (REPO / "deploy" / "components" / "openvino" / "kustomization.yaml").read_text())
     assert [f"reward-server:{i['newTag']}" for i in component["images"]] == [tag]
     assert run[:2] == ["docker", "run"] and run[-1] == tag
-    assert run_env(run) == {"REWARD_DEVICE": "openvino", "REWARD_OPENVINO_PRECISION": "bf16"}
+    # No device or precision: the server's default, auto, finds OpenVINO in the image's library
+    # and picks the precision from the CPU.
+    assert run_env(run) == {}
 
 
-def test_the_device_is_chosen_at_run_time_not_baked_in() -> None:
-    # The same image serves on the CPU provider or OpenVINO: REWARD_DEVICE comes from
-    # `docker run -e` or the Kubernetes component, never from the Dockerfile.
+def test_the_device_is_chosen_at_run_time_not_baked_in(binary: Path) -> None:
+    # The same Dockerfile serves on the CPU provider or OpenVINO: the server's default, auto,
+    # picks from the library each flavour copies in (an explicit REWARD_DEVICE from `docker run
+    # -e` or a Kubernetes component wins), never a device from the Dockerfile.
     settings = " ".join(a for op, a in instructions() if op in ("ENV", "ARG"))
     assert "REWARD_DEVICE" not in settings and "REWARD_OPENVINO_PRECISION" not in settings
+    assert server_default(binary, "device") == "auto"
+
+
+def server_default(binary: Path, flag: str) -> str:
+    """The `[default: ...]` that `reward-server --help` shows for --flag."""
+    help_text = subprocess.run([binary, "--help"], capture_output=True, text=True, check=True).stdout
+    section = help_text.split(f"--{flag} <", 1)[1].split("\n      --", 1)[0]
+    match = re.search(r"\[default: ([^\]]+)\]", section)
+    assert match, section
+    return match.group(1)
+
+
+def provider_reason(log: str) -> str:
+    """The reason on the server's `execution provider` start-log line (what Info.device_reason
+    reports): `auto: ...` when auto chose."""
+    lines = [line for line in log.splitlines() if "execution provider" in line and "reason=" in line]
+    assert lines, log[-4000:]
+    return lines[-1].split("reason=", 1)[1].strip()
+
+
+def cpu_has_bf16() -> bool:
+    """Whether this CPU has bf16 in hardware (AMX or AVX-512 BF16), as auto reads it."""
+    try:
+        cpuinfo = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    flags = {f for line in cpuinfo.splitlines() if line.startswith("flags") for f in line.split()}
+    return bool({"amx_bf16", "avx512_bf16"} & flags)
 
 
 def image_libraries(capi: Path, out: Path) -> list[Path]:
@@ -382,6 +413,9 @@ def test_each_flavours_library_layout_serves_with_only_the_images_environment(
         with RewardClient(values["REWARD_LISTEN"]) as client:
             info = client.info()
         assert info.device == ("openvino:CPU" if flavour == "openvino" else "cpu"), info.device
+        # auto chose it, and its start log says why.
+        reason = provider_reason(log.read_text())
+        assert reason.startswith("auto: "), reason
         # Every ONNX Runtime, OpenVINO and TBB library the process mapped is from the image's
         # folder: they found each other there, not anywhere on this machine.
         maps = Path(f"/proc/{process.pid}/maps").read_text().split()
@@ -391,7 +425,10 @@ def test_each_flavours_library_layout_serves_with_only_the_images_environment(
         assert {p.parent for p in mapped} == {lib_dir}, sorted(mapped)
         if flavour == "openvino":
             assert lib_dir / "libopenvino_intel_cpu_plugin.so" in mapped
-            assert "inference=bf16" in log.read_text()
+            # bf16 where this CPU has it in hardware, else fp32 (OpenVINO's CPU default).
+            precision = "in bf16" if cpu_has_bf16() else "in fp32"
+            assert reason.endswith(precision), reason
+            assert ("inference=bf16" in log.read_text()) == cpu_has_bf16()
         print(f"{flavour}: SERVING after {ready:.2f}s, {len(copied)} libraries")
     finally:
         process.terminate()
@@ -430,14 +467,15 @@ def test_the_openvino_provider_needs_more_than_libonnxruntime(
     binary: Path, tmp_path: Path
 ) -> None:
     # Why the whole folder is copied: with libonnxruntime.so alone (what the CPU image once
-    # took), `--device openvino` stops start-up naming the provider.
+    # took), an explicit `--device openvino` stops start-up naming the provider.
     library = flavour_library("openvino")
     lib_dir = tmp_path / "only-libonnxruntime"
     lib_dir.mkdir()
     shutil.copy2(library, lib_dir / library.name)
     build, run = documented("openvino")
     process, _ = start_image_like(binary, lib_dir, build_args(build)["ORT_VERSION"],
-                                  {**run_env(run), "RUST_LOG": "error"}, tmp_path)
+                                  {**run_env(run), "REWARD_DEVICE": "openvino",
+                                   "RUST_LOG": "error"}, tmp_path)
     try:
         assert process.wait(60) != 0
     finally:

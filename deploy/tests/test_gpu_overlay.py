@@ -4,7 +4,7 @@ deploy/components/gpu) and scripts/gpu-check.sh.
 No GPU, Docker engine or cluster is here, so what is checked is what can be without one: the
 Dockerfile statically (hadolint, its build stage is the CPU image's, pinned bases, the CUDA
 major the onnxruntime-gpu wheel needs, non-root, the health subcommand, the CPU image's ports
-and settings); the overlay as kustomize renders it (stack.kustomize_build applies the component's
+and settings, the server's default device, auto); the overlay (which pins `cuda`) as kustomize renders it (stack.kustomize_build applies the component's
 patches, the render is validated strictly and compared with `kubectl kustomize` where installed;
 test_overlay_renders.py holds it to its render from before it was a component); and the settings it
 passes against the real server binary, which must accept every one of them and, asked for
@@ -212,18 +212,22 @@ def test_the_gpu_runtime_is_non_root_with_the_health_subcommand(binary: Path) ->
     assert [a for op, a in gpu if op == "ENTRYPOINT"] == ['["reward-server"]']
 
 
-def test_the_gpu_image_has_the_cpu_images_ports_and_settings_plus_cuda(binary: Path) -> None:
+def test_the_gpu_image_has_the_cpu_images_ports_and_settings_and_auto(binary: Path) -> None:
     gpu, cpu = stages(GPU_DOCKERFILE)[-1], stages(DOCKERFILE)[-1]
     exposed = [a for op, a in gpu if op == "EXPOSE"]
     assert exposed == [a for op, a in cpu if op == "EXPOSE"]
     gpu_env, cpu_env = env_instructions(gpu), env_instructions(cpu)
     reward = {k: v for k, v in gpu_env.items() if k.startswith("REWARD_")}
-    assert reward == {**{k: v for k, v in cpu_env.items() if k.startswith("REWARD_")},
-                      "REWARD_DEVICE": "cuda"}
+    # No device baked in, as in the CPU image: the server's default, auto, finds CUDA in the
+    # onnxruntime-gpu library where a GPU is present (and the CPU provider where not).
+    assert reward == {k: v for k, v in cpu_env.items() if k.startswith("REWARD_")}
+    assert "REWARD_DEVICE" not in reward
     help_text = subprocess.run([binary, "--help"], capture_output=True, text=True, check=True).stdout
     assert set(reward) <= set(re.findall(r"\[env: (\w+)=", help_text))
-    # The image and the overlay agree on the device.
-    assert env(gpu_deployment())["REWARD_DEVICE"] == reward["REWARD_DEVICE"]
+    section = help_text.split("--device <", 1)[1].split("\n      --", 1)[0]
+    assert "[default: auto]" in section, section
+    # The overlay does not take the image's fallback: it pins cuda (see gpu-env.yaml).
+    assert env(gpu_deployment())["REWARD_DEVICE"] == "cuda"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -333,8 +337,14 @@ def test_each_pod_gets_one_gpu_on_a_gpu_node() -> None:
 
 
 def test_the_device_is_cuda_with_no_cpu_fallback_and_gpu_sized_batches() -> None:
+    # Explicitly cuda, not the image's auto, which would serve on the CPU provider (with a
+    # warning) when the GPU is missing or CUDA fails its start-up check: a GPU pod fails loudly
+    # rather than hold a GPU and serve on its CPU behind a ready probe.
     values = env(gpu_deployment())
     assert values["REWARD_DEVICE"] == "cuda", "a GPU pod fails loudly rather than serving on CPU"
+    assert values["REWARD_DEVICE"] != "auto"
+    comment = (GPU_COMPONENT / "gpu-env.yaml").read_text()
+    assert "auto" in comment and "falls back to the CPU provider" in comment, "say why not auto"
     assert "cpu" not in str(values["REWARD_DEVICE"]).split(",")
     assert int(str(values["REWARD_MAX_BATCH"])) == 128  # the server's GPU default
     assert int(str(values["REWARD_QUEUE_SIZE"])) >= 2 * int(str(values["REWARD_MAX_BATCH"]))

@@ -2,12 +2,13 @@
 deploy/k8s-secure-openvino (the base plus it and deploy/components/secure).
 
 No cluster is here, so the overlay is checked as kustomize renders it (stack.kustomize_build,
-compared with `kubectl kustomize` where installed) and validated strictly; its settings are the
-server's flags and the image's documented `docker run -e` ones; its pods prefer, and do not require,
-AMX nodes; its memory fits OpenVINO's measured footprint; it stacks with the secure component in
-either order. Then its settings start the real server on OpenVINO (the onnxruntime-openvino wheel's
-library from .venv-openvino, skipped without it: `make test` installs it), alone and with the
-secure component's TLS, whose probe commands must find it SERVING.
+compared with `kubectl kustomize` where installed) and validated strictly; its device is `auto`
+(the server's default, what the image's documented `docker run` gets), with no precision pinned;
+its pods prefer, and do not require, AMX nodes; its memory fits OpenVINO's measured footprint; it
+stacks with the secure component in either order. Then its settings start the real server, which
+auto puts on OpenVINO (the onnxruntime-openvino wheel's library from .venv-openvino, skipped
+without it: `make test` installs it) in bf16 where this CPU has it, alone and with the secure
+component's TLS, whose probe commands must find it SERVING.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from stack import (
     wheel_library,
 )
 from stack import container_env as env
-from test_dockerfile import documented, run_env
+from test_dockerfile import cpu_has_bf16, documented, provider_reason, run_env, server_default
 from test_manifests import VERSIONS
 from test_secure_overlay import MOUNT_ROOT, assert_probes_serve, probes, secure_deployment, write_secrets
 
@@ -146,14 +147,15 @@ def test_kubectl_kustomize_renders_the_same_and_the_rest_is_the_bases() -> None:
     assert others == [d for d in kustomize_build(BASE) if d["kind"] != "Deployment"]
 
 
-def test_the_device_is_appended_to_env_keeping_the_bases_order() -> None:
+def test_the_device_is_auto_appended_to_env_keeping_the_bases_order() -> None:
     # A strategic merge would move the base's variables and so change the pod template of a
-    # running Deployment: the JSON patch only appends.
+    # running Deployment: the JSON patch only appends. auto picks OpenVINO and its precision
+    # itself, so no precision is pinned (a CPU without hardware bf16 gets fp32).
     deployment, base = openvino_deployment(), base_deployment()
     assert container(deployment)["env"] == container(base)["env"] + [
-        {"name": "REWARD_DEVICE", "value": "openvino"},
-        {"name": "REWARD_OPENVINO_PRECISION", "value": "bf16"},
+        {"name": "REWARD_DEVICE", "value": "auto"},
     ]
+    assert "REWARD_OPENVINO_PRECISION" not in env(deployment)
     for patch in patches().values():
         if isinstance(patch, list):
             assert all(op["op"] == "add" and op["path"].endswith("/env/-") for op in patch), patch
@@ -166,51 +168,30 @@ def test_every_env_variable_is_a_server_flag(binary: Path) -> None:
     help_text = subprocess.run([binary, "--help"], capture_output=True, text=True, check=True).stdout
     known = set(re.findall(r"\[env: (\w+)=", help_text))
     used = set(env(openvino_deployment()))
-    assert {"REWARD_DEVICE", "REWARD_OPENVINO_PRECISION"} <= used
+    assert "REWARD_DEVICE" in used
     assert used <= known, f"not server flags: {sorted(used - known)}"
 
 
-def test_the_settings_are_the_images_documented_docker_run() -> None:
-    # The Dockerfile bakes no device in: the component sets what its header's `docker run -e`
-    # does, for the tag it builds.
+def test_the_settings_are_the_images_documented_docker_run(binary: Path) -> None:
+    # The Dockerfile bakes no device in: the component sets what its header's `docker run` gets,
+    # for the tag it builds (no `-e`, so the server's default, auto), and says so explicitly.
     build, run = documented("openvino")
     values = env(openvino_deployment())
     assert {k: values[k] for k in run_env(run)} == run_env(run)
+    assert values["REWARD_DEVICE"] == run_env(run).get("REWARD_DEVICE", server_default(binary, "device"))
     assert container(openvino_deployment())["image"] == build[build.index("-t") + 1]
 
 
-def test_the_pods_need_amx_or_no_avx512_and_prefer_amx() -> None:
-    # bf16 is emulated (about 1/30 of f32) on AVX-512 without AMX: such nodes are excluded; AMX
-    # nodes, and nodes without AVX-512 (the hint is ignored there), and so every node of a
-    # cluster without Node Feature Discovery's labels, take the pods.
+def test_the_pods_run_on_any_node_and_prefer_amx() -> None:
+    # auto gives each node the precision its CPU has in hardware (fp32 on AVX-512 without AMX,
+    # where pinned bf16 would be emulated at about 1/30 of f32), so no node is excluded; AMX
+    # nodes, where bf16 pays most, are preferred.
     pod = openvino_deployment()["spec"]["template"]["spec"]
     base_pod = base_deployment()["spec"]["template"]["spec"]
     affinity = pod["affinity"]
     assert set(affinity) == {"nodeAffinity"}
     node = affinity["nodeAffinity"]
-    assert set(node) == {"preferredDuringSchedulingIgnoredDuringExecution",
-                         "requiredDuringSchedulingIgnoredDuringExecution"}
-    terms = node["requiredDuringSchedulingIgnoredDuringExecution"]["nodeSelectorTerms"]
-    assert terms == [
-        {"matchExpressions": [{"key": AMX_LABEL, "operator": "In", "values": ["true"]}]},
-        {"matchExpressions": [{"key": "feature.node.kubernetes.io/cpu-cpuid.AVX512F",
-                               "operator": "DoesNotExist"}]},
-    ]
-
-    def schedulable(labels: dict[str, str]) -> bool:
-        """Kubernetes' rule: terms are ORed, a term's expressions ANDed."""
-        def holds(e: dict) -> bool:
-            if e["operator"] == "In":
-                return labels.get(e["key"]) in e["values"]
-            assert e["operator"] == "DoesNotExist", e
-            return e["key"] not in labels
-        return any(all(holds(e) for e in t["matchExpressions"]) for t in terms)
-
-    avx512 = "feature.node.kubernetes.io/cpu-cpuid.AVX512F"
-    assert schedulable({})  # no NFD labels at all
-    assert schedulable({AMX_LABEL: "true", avx512: "true"})  # Sapphire Rapids
-    assert schedulable({"feature.node.kubernetes.io/cpu-cpuid.AVX2": "true"})  # AVX2 only
-    assert not schedulable({avx512: "true"})  # Skylake-SP to Ice Lake: emulated bf16
+    assert set(node) == {"preferredDuringSchedulingIgnoredDuringExecution"}, "nothing required"
     (term,) = node["preferredDuringSchedulingIgnoredDuringExecution"]
     assert 1 <= term["weight"] <= 100
     assert term["preference"] == {
@@ -322,21 +303,31 @@ def test_it_stacks_with_the_secure_component_in_either_order(tmp_path: Path) -> 
 # Against the real server
 
 
-def test_the_overlays_settings_serve_on_openvino_with_bf16(
+def test_the_overlays_settings_serve_on_openvino_in_the_cpus_precision(
     binary: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    # auto, with the OpenVINO wheel's library: OpenVINO, in bf16 where this CPU has it in
+    # hardware, else fp32, and checked against the CPU provider at start.
     library = openvino_library()
     for name, value in local_env(openvino_deployment(), library).items():
         monkeypatch.setenv(name, value)
     monkeypatch.delenv("REWARD_ORT_LIB", raising=False)
+    monkeypatch.delenv("REWARD_OPENVINO_PRECISION", raising=False)
+    monkeypatch.delenv("REWARD_MIN_FIDELITY", raising=False)
     monkeypatch.setenv("RUST_LOG", "info")
     with LocalServer(binary, MODEL, cwd=REPO) as server:
         with RewardClient(server.address) as client:
             info = client.info()
-        assert info.device == "openvino:CPU"
+        reason = provider_reason(server.stderr())
+        assert info.device == "openvino:CPU", reason
+        precision = "in bf16" if cpu_has_bf16() else "in fp32"
+        assert reason.startswith("auto: ") and reason.endswith(precision), reason
+        for tower in ("vision", "text"):
+            fidelity = server.metric("reward_fidelity", tower=tower)
+            assert 0.999 <= fidelity <= 1.0, (tower, fidelity)
         assert info.vision.max_batch == int(env(openvino_deployment())["REWARD_MAX_BATCH"])
         assert server.metric("reward_device_info", provider="openvino:CPU") == 1.0
-        assert "inference=bf16" in server.stderr()
+        assert ("inference=bf16" in server.stderr()) == cpu_has_bf16()
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")

@@ -27,10 +27,15 @@
 - op: replace
   path: /spec/template/spec/containers/0/env/11/value
   value: "false"
-# CUDA on the pod's GPU (the device plugin makes it GPU 0 inside the container), with no CPU
-# fallback: a GPU pod that cannot use its GPU stops at start-up with one line saying why, and
-# crash-loops visibly, instead of serving at CPU speed behind a ready probe. Set "tensorrt" for
-# TensorRT in an image that has TensorRT 10 (deploy/Dockerfile.gpu's has not).
+# CUDA on the pod's GPU (the device plugin makes it GPU 0 inside the container), explicitly: not
+# the image's default, auto, which falls back to the CPU provider with a warning when the GPU, its
+# driver or CUDA's start is missing, or when CUDA's output fails the start-up check against the CPU
+# provider (--min-fidelity). A pod that asked for a GPU and silently runs on its 4 cores is worse
+# than one that fails: it holds a whole GPU idle, serves batches of 128 at a tenth of the speed
+# behind a passing readiness probe, and its busy cores make the HPA add more such pods (and take
+# more GPUs). With an explicit `cuda` and no CPU after it, such a pod stops at start-up with one
+# line saying why and crash-loops visibly. Set "tensorrt" for TensorRT in an image that has
+# TensorRT 10 (deploy/Dockerfile.gpu's has not).
 - op: add
   path: /spec/template/spec/containers/0/env/-
   value:

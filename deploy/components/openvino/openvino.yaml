@@ -1,6 +1,7 @@
-# Strategic-merge patch of the base Deployment: memory for OpenVINO and nodes where bf16 pays (AMX) or is ignored (no AVX-512)
-# (the settings in env are openvino-env.yaml's). Maps merge key by key: resources keeps the base's
-# CPU request and limit (REWARD_THREADS follows limits.cpu) and only memory changes.
+# Strategic-merge patch of the base Deployment: memory for OpenVINO and a preference for nodes
+# where bf16 pays most (AMX) (the setting in env is openvino-env.yaml's). Maps merge key by key:
+# resources keeps the base's CPU request and limit (REWARD_THREADS follows limits.cpu) and only
+# memory changes.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -8,28 +9,15 @@ metadata:
 spec:
   template:
     spec:
-      # bf16 is not free without AMX. Not measured on such hardware; simulated on a Sapphire
-      # Rapids with oneDNN capped (ONEDNN_MAX_CPU_ISA), snake-clip served at bf16 0.6-0.7x its
-      # f32 throughput with AVX-512 BF16 (Cooper Lake, Zen 4), and about 1/30 of it with plain
-      # AVX-512 (Skylake-SP to Ice Lake, where OpenVINO accepts the hint and emulates bf16),
-      # where ViT-B/32 took 524 s to start, past the startup probe's 120 s. With AVX2 only,
-      # OpenVINO ignores the hint (f32 speed). So the pods *require* a node that Node Feature
-      # Discovery labels as having AMX bf16, or one without AVX-512 at all (where the hint is
-      # ignored; this term also matches every node of a cluster without NFD, so such a cluster
-      # still runs the pods, and the server warns at start-up when the CPU has no amx_bf16), and
-      # *prefer* AMX nodes. Without NFD or AMX nodes, drop REWARD_OPENVINO_PRECISION instead
-      # (OpenVINO f32: 1.1-1.2x the CPU provider here).
+      # auto picks the precision on each node (openvino-env.yaml): bf16 where the CPU has it in
+      # hardware, fp32 elsewhere, so any x86-64 node takes the pods and none requires a label.
+      # (When bf16 was pinned, the pods had to avoid AVX-512 nodes without AMX, Skylake-SP to Ice
+      # Lake, where OpenVINO emulates bf16 at about 1/30 of f32's speed; auto gives those fp32.)
+      # The pods *prefer* nodes that Node Feature Discovery labels as having AMX bf16 (Sapphire
+      # Rapids and later Xeons), where OpenVINO bf16 measured 3.6x the CPU provider's served
+      # throughput on ViT-B/32; without NFD, or without such nodes, they schedule as the base's.
       affinity:
         nodeAffinity:
-          requiredDuringSchedulingIgnoredDuringExecution:
-            nodeSelectorTerms:
-              - matchExpressions:
-                  - key: feature.node.kubernetes.io/cpu-cpuid.AMXBF16
-                    operator: In
-                    values: ["true"]
-              - matchExpressions:
-                  - key: feature.node.kubernetes.io/cpu-cpuid.AVX512F
-                    operator: DoesNotExist
           preferredDuringSchedulingIgnoredDuringExecution:
             - weight: 100
               preference:
