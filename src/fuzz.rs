@@ -227,14 +227,13 @@ fn json_value() -> impl Strategy<Value = serde_json::Value> {
         any::<f64>().prop_map(serde_json::Value::from),
         ".{0,6}".prop_map(serde_json::Value::from),
     ];
-    let value = leaf.prop_recursive(3, 24, 4, |inner| {
+    leaf.prop_recursive(3, 24, 4, |inner| {
         prop_oneof![
             proptest::collection::vec(inner.clone(), 0..4).prop_map(serde_json::Value::from),
             proptest::collection::btree_map(key(), inner, 0..5)
                 .prop_map(|m| serde_json::Value::Object(m.into_iter().collect())),
         ]
-    });
-    value
+    })
 }
 
 /// The keys the config parsers look for, and some they do not.

@@ -113,6 +113,10 @@ fn describe() {
         "reward_device_info",
         "1, labelled with the execution provider the towers run on (cpu, cuda:0, ...)"
     );
+    describe_counter!(
+        "reward_stalled_requests_total",
+        "reward RPCs failed because their request body stopped arriving for --header-timeout before it ended"
+    );
     describe_gauge!(
         "reward_fidelity",
         "lowest cosine between the served path's embeddings of the start-up probes and the fp32 CPU provider's, by tower (1 on the CPU provider)"
@@ -168,6 +172,7 @@ fn describe() {
     metrics::gauge!("reward_text_cache_bytes").set(0.0);
     metrics::gauge!("reward_requests_in_flight").set(0.0);
     metrics::counter!("reward_accept_errors_total").increment(0);
+    metrics::counter!("reward_stalled_requests_total").increment(0);
     for reason in ["handshake", "idle", "header"] {
         metrics::counter!("reward_connections_closed_total", "reason" => reason).increment(0);
     }

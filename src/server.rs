@@ -315,6 +315,7 @@ async fn serve(
             limits.max_inflight_request_bytes,
             limits.fair_reserve,
             recent,
+            config.connections.header_timeout,
         )));
     let served = builder
         .layer(layers)

@@ -15,7 +15,7 @@ use std::net::TcpStream;
 use std::time::{Duration, Instant};
 
 use certs::Ca;
-use common::{TestServer, closed_within, embed_images, frame};
+use common::{TestServer, closed_within, embed_images, frame, stuck_stream};
 use reward_server::proto::{EmbedRequest, InfoRequest};
 use tls_files::{Files, info_ok, tls_client};
 
@@ -184,6 +184,56 @@ async fn headers_that_never_complete_are_closed_at_the_header_deadline() {
     // Past the 1 s header deadline: the span is what is under test, not a synchronisation.
     tokio::time::sleep(Duration::from_millis(1300)).await;
     client.info(InfoRequest {}).await.expect("still served");
+}
+
+/// A reward RPC whose message was announced and never finished gives back its request slot at
+/// the header deadline, not at the 60 s request timeout.
+#[tokio::test]
+async fn a_request_body_that_stops_arriving_fails_at_the_header_deadline_and_frees_its_slot() {
+    let server = TestServer::start(&[
+        "--header-timeout",
+        "1s",
+        "--max-concurrent-requests",
+        "1",
+        "--idle-timeout",
+        "60s",
+    ]);
+    let mut client = server.client().await;
+    let _stuck = stuck_stream(&server.addr);
+    let opened = Instant::now();
+    // The stuck Embed holds the only request slot until the deadline.
+    server
+        .wait_for_metric(
+            "reward_requests_in_flight",
+            |n| n >= 1.0,
+            Duration::from_secs(5),
+        )
+        .await;
+    let busy = client.info(InfoRequest {}).await.unwrap_err();
+    assert_eq!(busy.code(), tonic::Code::ResourceExhausted, "{busy:?}");
+    server
+        .wait_for_metric(
+            "reward_stalled_requests_total",
+            |n| n >= 1.0,
+            Duration::from_secs(10),
+        )
+        .await;
+    let took = opened.elapsed();
+    assert!(
+        took >= Duration::from_millis(900) && took < Duration::from_secs(8),
+        "failed after {took:?}, at the 1 s header deadline"
+    );
+    server
+        .wait_for_metric(
+            r#"reward_requests_total{rpc="Embed",status="deadline_exceeded"}"#,
+            |n| n >= 1.0,
+            Duration::from_secs(5),
+        )
+        .await;
+    client
+        .info(InfoRequest {})
+        .await
+        .expect("the slot is free again");
 }
 
 #[tokio::test]

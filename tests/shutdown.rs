@@ -5,11 +5,10 @@
 
 mod common;
 
-use std::io::Write;
 use std::net::TcpStream;
 use std::time::{Duration, Instant};
 
-use common::{TestServer, frame};
+use common::{TestServer, frame, stuck_stream};
 use reward_server::proto::{EmbedRequest, InfoRequest};
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
@@ -20,51 +19,6 @@ const IN_FLIGHT_WAIT: Duration = Duration::from_secs(20);
 /// Opens a TCP connection that never says anything.
 fn silent_connection(addr: &str) -> TcpStream {
     TcpStream::connect(addr).unwrap()
-}
-
-/// Opens an HTTP/2 connection with one Embed stream whose body never finishes.
-fn stuck_stream(addr: &str) -> TcpStream {
-    let mut s = TcpStream::connect(addr).unwrap();
-    s.write_all(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n").unwrap();
-    // An empty SETTINGS frame.
-    s.write_all(&[0, 0, 0, 4, 0, 0, 0, 0, 0]).unwrap();
-    // HEADERS (END_HEADERS, not END_STREAM), every field a literal without indexing.
-    let mut block = Vec::new();
-    for (name, value) in [
-        (":method", "POST"),
-        (":scheme", "http"),
-        (":path", "/reward.v1.RewardService/Embed"),
-        (":authority", "localhost"),
-        ("content-type", "application/grpc"),
-        ("te", "trailers"),
-    ] {
-        block.push(0);
-        block.push(name.len() as u8);
-        block.extend_from_slice(name.as_bytes());
-        block.push(value.len() as u8);
-        block.extend_from_slice(value.as_bytes());
-    }
-    let len = block.len() as u32;
-    s.write_all(&[
-        (len >> 16) as u8,
-        (len >> 8) as u8,
-        len as u8,
-        1,
-        4,
-        0,
-        0,
-        0,
-        1,
-    ])
-    .unwrap();
-    s.write_all(&block).unwrap();
-    // DATA: a gRPC frame header announcing 1000 bytes, then only 3 of them.
-    let data = [0u8, 0, 0, 3, 0xe8, 1, 2, 3];
-    s.write_all(&[0, 0, data.len() as u8, 0, 0, 0, 0, 0, 1])
-        .unwrap();
-    s.write_all(&data).unwrap();
-    s.flush().unwrap();
-    s
 }
 
 #[tokio::test]

@@ -563,3 +563,48 @@ pub fn closed_within(s: &mut TcpStream, limit: Duration) -> bool {
     }
     false
 }
+
+/// Opens an HTTP/2 connection with one Embed stream whose body never finishes.
+pub fn stuck_stream(addr: &str) -> TcpStream {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.write_all(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n").unwrap();
+    // An empty SETTINGS frame.
+    s.write_all(&[0, 0, 0, 4, 0, 0, 0, 0, 0]).unwrap();
+    // HEADERS (END_HEADERS, not END_STREAM), every field a literal without indexing.
+    let mut block = Vec::new();
+    for (name, value) in [
+        (":method", "POST"),
+        (":scheme", "http"),
+        (":path", "/reward.v1.RewardService/Embed"),
+        (":authority", "localhost"),
+        ("content-type", "application/grpc"),
+        ("te", "trailers"),
+    ] {
+        block.push(0);
+        block.push(name.len() as u8);
+        block.extend_from_slice(name.as_bytes());
+        block.push(value.len() as u8);
+        block.extend_from_slice(value.as_bytes());
+    }
+    let len = block.len() as u32;
+    s.write_all(&[
+        (len >> 16) as u8,
+        (len >> 8) as u8,
+        len as u8,
+        1,
+        4,
+        0,
+        0,
+        0,
+        1,
+    ])
+    .unwrap();
+    s.write_all(&block).unwrap();
+    // DATA: a gRPC frame header announcing 1000 bytes, then only 3 of them.
+    let data = [0u8, 0, 0, 3, 0xe8, 1, 2, 3];
+    s.write_all(&[0, 0, data.len() as u8, 0, 0, 0, 0, 0, 1])
+        .unwrap();
+    s.write_all(&data).unwrap();
+    s.flush().unwrap();
+    s
+}

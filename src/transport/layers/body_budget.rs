@@ -8,19 +8,27 @@
 //! over its fair share of the bytes is refused before one within it. With the request slots of
 //! [`super::admission`], this bounds the memory that request messages can take. A body that
 //! fails (the caller reset the stream mid-message) is noted on the request's ticket.
+//!
+//! A reward RPC's body must also keep coming: a gap of more than `--header-timeout` between its
+//! frames before it ends (a message announced and never finished, or never ended) fails the
+//! request with DEADLINE_EXCEEDED (`MESSAGE_STALLED`), counted in
+//! `reward_stalled_requests_total`, so it gives back its request slot and bytes then instead of
+//! at `--request-timeout`.
 
 use std::pin::Pin;
 use std::sync::Arc;
 use std::task::{Context, Poll};
+use std::time::Duration;
 
 use http::Request;
 use http_body::Frame;
-use tonic::Status;
+use tokio::time::Sleep;
 use tonic::body::Body;
+use tonic::{Code, Status};
 
 use super::admission::pool_refusal;
 use super::{Check, RecentLatency, Ticket, ticket_of};
-use crate::error::Pool;
+use crate::error::{Pool, status_for};
 use crate::tenancy::fair_pool::FairPool;
 use crate::tenancy::{Caller, Tenant};
 
@@ -29,15 +37,23 @@ use crate::tenancy::{Caller, Tenant};
 pub(crate) struct BodyBudget {
     bytes: FairPool,
     recent: Arc<RecentLatency>,
+    /// Longest gap between a reward RPC's body frames (`--header-timeout`).
+    stall_after: Duration,
 }
 
 impl BodyBudget {
     /// At most `max_bytes` of request bodies held at once, the last `fair_reserve` of them for
-    /// tenants within their share.
-    pub(crate) fn new(max_bytes: u64, fair_reserve: f64, recent: Arc<RecentLatency>) -> Self {
+    /// tenants within their share; a reward RPC's body may pause at most `stall_after`.
+    pub(crate) fn new(
+        max_bytes: u64,
+        fair_reserve: f64,
+        recent: Arc<RecentLatency>,
+        stall_after: Duration,
+    ) -> Self {
         Self {
             bytes: FairPool::new(max_bytes, fair_reserve),
             recent,
+            stall_after,
         }
     }
 }
@@ -61,6 +77,8 @@ impl Check for BodyBudget {
             header_seen: false,
             header: Vec::with_capacity(5),
             charged: 0,
+            stall_after: self.stall_after,
+            stall: None,
         });
         Ok(())
     }
@@ -82,9 +100,26 @@ struct Watched {
     header: Vec<u8>,
     /// Bytes that arrived before the header was whole (not yet taken).
     charged: u64,
+    /// Longest gap between frames of a reward RPC's body.
+    stall_after: Duration,
+    /// The gap's timer, armed while the body waits for its next frame.
+    stall: Option<Pin<Box<Sleep>>>,
 }
 
 impl Watched {
+    /// Whether the body has waited longer than `stall_after` for its next frame (reward RPCs
+    /// only: their bodies are one message, sent at once).
+    fn stalled(&mut self, cx: &mut Context<'_>) -> bool {
+        if self.budget.is_none() {
+            return false;
+        }
+        let after = self.stall_after;
+        let timer = self
+            .stall
+            .get_or_insert_with(|| Box::pin(tokio::time::sleep(after)));
+        timer.as_mut().poll(cx).is_ready()
+    }
+
     /// Bytes to take from the budget for a data frame of `n` bytes starting with `data`.
     ///
     /// The 5-byte message header may be split across frames (several streams share a
@@ -130,6 +165,23 @@ impl http_body::Body for Watched {
         cx: &mut Context<'_>,
     ) -> Poll<Option<Result<Frame<Self::Data>, Self::Error>>> {
         let polled = Pin::new(&mut self.inner).poll_frame(cx);
+        if polled.is_pending() {
+            if self.stalled(cx) {
+                self.stall = None;
+                metrics::counter!("reward_stalled_requests_total").increment(1);
+                return Poll::Ready(Some(Err(status_for(
+                    Code::DeadlineExceeded,
+                    "MESSAGE_STALLED",
+                    format!(
+                        "the request body stopped arriving for {} ms before it ended (--header-timeout)",
+                        self.stall_after.as_millis()
+                    ),
+                    &[("flag", "--header-timeout".into())],
+                ))));
+            }
+            return polled;
+        }
+        self.stall = None;
         match &polled {
             Poll::Ready(Some(Err(_))) => self.ticket.mark_body_broken(),
             Poll::Ready(Some(Ok(frame))) => {
@@ -180,6 +232,8 @@ mod tests {
             header_seen: false,
             header: Vec::new(),
             charged: 0,
+            stall_after: Duration::from_secs(10),
+            stall: None,
         }
     }
 
