@@ -89,10 +89,10 @@ test: venv openvino-venv
 	$(CARGO) test --workspace --all-targets
 	REWARD_TEST_OPENVINO_LIB=$(abspath $(OPENVINO_LIB)) $(CARGO) test --workspace --test openvino --test bench_device --test io_binding -- --ignored
 	@if command -v ffmpeg >/dev/null && command -v ffprobe >/dev/null; then \
-		echo "$(CARGO) test --workspace --test trajectory -- --ignored"; \
-		$(CARGO) test --workspace --test trajectory -- --ignored; \
+		echo "$(CARGO) test --workspace --test trajectory --test lerobot -- --ignored"; \
+		$(CARGO) test --workspace --test trajectory --test lerobot -- --ignored; \
 	else \
-		echo "WARNING: ffmpeg is not installed: the video test is SKIPPED (apt-get install ffmpeg)"; \
+		echo "WARNING: ffmpeg is not installed: the video tests are SKIPPED (apt-get install ffmpeg)"; \
 	fi
 	$(MAKE) test-python test-deploy
 

@@ -82,7 +82,13 @@ pub mod f32_tensors {
 }
 /// RoboReward's reward head.
 pub mod head {
-    pub use crate::recipe::head::{HeadMeta, RewardHead, hex_sha256};
+    pub use crate::recipe::head::{HeadMeta, Pooling, RewardHead, hex_sha256};
+}
+/// Order-aware attention pooling of a trajectory's frames, shared by the server and the trainer.
+pub mod attention {
+    pub use crate::recipe::attention::{
+        AttentionPool, AttentionShape, LAYER_PARAMS, LN_EPS, input, param_specs,
+    };
 }
 /// The served heads.
 pub mod head_registry {

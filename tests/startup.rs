@@ -73,8 +73,12 @@ async fn without_model_the_shipped_snake_clip_and_its_head_serve_from_any_folder
         info.model_path
     );
     assert!(!info.random_weights);
-    let heads: Vec<_> = info.heads.iter().map(|h| h.name.as_str()).collect();
-    assert_eq!(heads, ["synth"]);
+    let heads: Vec<_> = info
+        .heads
+        .iter()
+        .map(|h| (h.name.as_str(), h.pooling.as_str()))
+        .collect();
+    assert_eq!(heads, [("order", "attention"), ("synth", "mean")]);
 }
 
 #[tokio::test]

@@ -148,7 +148,7 @@ impl proto::reward_service_server::RewardService for RewardApi {
                             name,
                             path: path.display().to_string(),
                             num_frames: m.num_frames as u32,
-                            pooling: m.pooling.clone(),
+                            pooling: loaded.head.pooling.name().to_string(),
                             reward_mean: m.reward_mean,
                             reward_std: m.reward_std,
                             hidden: loaded.head.hidden as u32,

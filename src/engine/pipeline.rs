@@ -23,12 +23,13 @@ use crate::onnx::device::{Device, DeviceRequest, Machine, Provider};
 use crate::onnx::fidelity::{self, Fidelity, Probes};
 use crate::onnx::io_binding::IoBindingMode;
 use crate::onnx::model_dir::{ModelDir, Precision};
+use crate::recipe::head::Pooling;
 use crate::recipe::head_registry::{Heads, LoadedHead};
 use crate::recipe::prompts::Prompts;
 use crate::recipe::similarity::{GoalBaseline, dot, ensemble, scaled_reward};
+use crate::recipe::trajectory::FramePlan;
 #[cfg(doc)]
 use crate::recipe::trajectory::sample_indices;
-use crate::recipe::trajectory::{FramePlan, features};
 use crate::tenancy::Caller;
 
 /// Everything needed to load an engine.
@@ -665,8 +666,8 @@ impl Engine {
     ///
     /// Each trajectory's frames are sampled with [`sample_indices`] (the [`FramePlan`]); only
     /// the sampled frames are decoded, and those of every trajectory go to the vision batcher
-    /// together. Instructions are embedded verbatim (cached). [`features`] builds the head's
-    /// input, as in training.
+    /// together. Instructions are embedded verbatim (cached). The head's own `score` pools the
+    /// frames as it was trained to (mean or attention) and runs its MLP, as in training.
     pub(crate) async fn score_trajectories(
         &self,
         caller: &Caller,
@@ -702,6 +703,14 @@ impl Engine {
             self.embed_prompts(caller, &instructions)
         )?;
         crate::metrics::tenant_items(caller.tenant.label(), rows.len(), texts.len());
+        if matches!(loaded.head.pooling, Pooling::Attention(_)) {
+            // A transformer pass per trajectory (up to a millisecond each, times the request's
+            // trajectories): on the blocking pool, never on the async runtime's threads.
+            let picks = plan.picks;
+            return tokio::task::spawn_blocking(move || score_with(&loaded, &rows, &picks, &texts))
+                .await
+                .map_err(|e| ServiceError::Unavailable(format!("scoring stopped: {e}")));
+        }
         Ok(score_with(&loaded, &rows, &plan.picks, &texts))
     }
 }
@@ -740,9 +749,10 @@ fn score_with(
         .iter()
         .zip(instructions)
         .map(|(pick, text)| {
-            let z = features(pick.iter().map(|&i| &rows[i][..]), text)
-                .expect("every trajectory has a frame");
-            head.head.forward(&z)
+            let frames: Vec<&[f32]> = pick.iter().map(|&i| &rows[i][..]).collect();
+            head.head
+                .score(&frames, text)
+                .expect("every trajectory has a frame")
         })
         .collect();
     TrajectoryScores {
@@ -763,6 +773,7 @@ mod tests {
     use super::*;
     use crate::api::validate;
     use crate::proto::{self, EmbedRequest, ScoreTrajectoryRequest, SimilarityRequest};
+    use crate::recipe::trajectory::features;
 
     const DIM: usize = 32;
 

@@ -47,19 +47,19 @@ pub fn parse_spec(spec: &str) -> Result<(String, PathBuf), String> {
 mod tests {
     use super::*;
     use crate::error::ServiceError;
-    use crate::recipe::head::HeadMeta;
+    use crate::recipe::head::{HeadMeta, Pooling};
 
     fn head(b2: f32, fingerprint: &str) -> RewardHead {
         RewardHead {
             meta: HeadMeta {
                 num_frames: 8,
-                pooling: "mean".into(),
                 reward_mean: 0.0,
                 reward_std: 1.0,
                 embedding_dim: 1,
                 clip_fingerprint: fingerprint.into(),
                 extra: Default::default(),
             },
+            pooling: Pooling::Mean,
             hidden: 1,
             w1: vec![1.0, 1.0],
             b1: vec![0.0],

@@ -3,6 +3,7 @@
 //! the named files a server serves (heads, learned prompts) and the helpers that write them.
 
 pub(crate) mod atomic_file;
+pub(crate) mod attention;
 pub(crate) mod f32_tensors;
 pub(crate) mod head;
 pub(crate) mod head_registry;

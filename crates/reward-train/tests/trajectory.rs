@@ -5,57 +5,20 @@
 //! start: the server crate's `tests/startup.rs`). Videos need ffmpeg: that test is ignored by a
 //! bare `cargo test`, and `make test` runs it where ffmpeg is installed.
 
+mod cli;
 #[path = "../../../tests/common/mod.rs"]
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use common::{TestServer, encoded, repo};
+use cli::{jsonl, ok, reward_head, s};
+use common::{TestServer, encoded, repo, snake_clip};
 use reward_server::proto::{
     InfoRequest, ScoreTrajectoryRequest, ScoreTrajectoryResponse, Trajectory,
 };
 use serde_json::Value;
-
-fn snake_clip() -> PathBuf {
-    repo().join("models/snake-clip")
-}
-
-/// Runs `reward-head` with `args`; returns success, stdout and stderr.
-fn reward_head(args: &[&str], path_env: Option<&str>) -> (bool, String, String) {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_reward-head"));
-    cmd.args(args).current_dir(repo());
-    if let Some(p) = path_env {
-        cmd.env("PATH", p);
-    }
-    let out = cmd.output().expect("run reward-head");
-    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(!stderr.contains("panicked"), "panic: {stderr}");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).to_string(),
-        stderr,
-    )
-}
-
-fn ok(args: &[&str]) -> String {
-    let (success, stdout, stderr) = reward_head(args, None);
-    assert!(success, "reward-head {args:?} failed: {stderr}");
-    stdout
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
-
-fn manifest_lines(path: &Path) -> Vec<Value> {
-    std::fs::read_to_string(path)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}
 
 /// The trajectory of a manifest line as a request message (every frame, PNG bytes).
 fn trajectory(root: &Path, line: &Value) -> Trajectory {
@@ -99,7 +62,7 @@ fn predictions(cache: &Path, head: &Path, out: &Path) -> Vec<Value> {
         "--predictions",
         s(out),
     ]);
-    manifest_lines(out)
+    jsonl(out)
 }
 
 #[tokio::test]
@@ -108,7 +71,7 @@ async fn served_trajectory_rewards_equal_the_trainers_and_heads_reload() {
     let synth = dir.path().join("synth");
     ok(&["synth", "--out", s(&synth), "--count", "120", "--seed", "3"]);
     let manifest = synth.join("manifest.jsonl");
-    let lines = manifest_lines(&manifest);
+    let lines = jsonl(&manifest);
     assert_eq!(lines.len(), 120);
 
     let embedder = TestServer::start_with_model(&snake_clip(), &[]);
@@ -383,7 +346,7 @@ async fn the_shipped_head_serves_out_of_the_box_and_a_server_without_heads_says_
         "--seed",
         "11",
     ]);
-    let lines = manifest_lines(&dir.path().join("manifest.jsonl"));
+    let lines = jsonl(&dir.path().join("manifest.jsonl"));
     let resp = client
         .score_trajectory(ScoreTrajectoryRequest {
             trajectories: lines.iter().map(|l| trajectory(dir.path(), l)).collect(),
@@ -506,7 +469,7 @@ fn videos_are_sampled_with_ffmpeg_like_their_frames() {
     let dir = tempfile::tempdir().unwrap();
     let synth = dir.path().join("synth");
     ok(&["synth", "--out", s(&synth), "--count", "3", "--seed", "5"]);
-    let lines = manifest_lines(&synth.join("manifest.jsonl"));
+    let lines = jsonl(&synth.join("manifest.jsonl"));
     let video_manifest = synth.join("video.jsonl");
     let server = TestServer::start_with_model(&snake_clip(), &[]);
     let url = format!("http://{}", server.addr);

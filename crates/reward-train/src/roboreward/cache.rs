@@ -155,10 +155,18 @@ pub struct CachedTrajectory {
 }
 
 impl CachedTrajectory {
-    /// The head input for `n` sampled frames (0 = all), built by [`features`] as the server does.
+    /// The mean-pooled head input for `n` sampled frames (0 = all), built by [`features`] as
+    /// the server does.
     pub fn features(&self, n: usize) -> Result<Vec<f32>, CacheError> {
+        let rows = self.sampled(n)?;
+        Ok(features(rows, &self.instruction).expect("a trajectory has frames"))
+    }
+
+    /// The embeddings of the `n` frames the server samples (0 = all), in time order, repeats
+    /// included: what any pooling reads.
+    pub fn sampled(&self, n: usize) -> Result<Vec<&[f32]>, CacheError> {
         let wanted = sample_indices(self.record.total_frames, n);
-        let rows = wanted
+        wanted
             .iter()
             .map(|f| {
                 self.record
@@ -175,8 +183,7 @@ impl CachedTrajectory {
                         ))
                     })
             })
-            .collect::<Result<Vec<_>, _>>()?;
-        Ok(features(rows, &self.instruction).expect("a trajectory has frames"))
+            .collect::<Result<Vec<_>, _>>()
     }
 }
 

@@ -8,7 +8,7 @@ use super::cache::{CacheError, CachedTrajectory};
 use super::stats::{auroc, mse, pearson, rmse};
 use crate::split::Split;
 use reward_server::head::RewardHead;
-use reward_server::trajectory::zero_shot;
+use reward_server::trajectory::{features, zero_shot};
 
 /// Share of trajectories held out when the manifest fixes no split.
 const TEST_FRACTION: f64 = 0.2;
@@ -71,8 +71,12 @@ fn predict(
     items
         .iter()
         .map(|t| {
-            let z = t.features(n)?;
-            let normalized = head.forward(&z);
+            // The served forward pass, whatever the head's pooling.
+            let frames = t.sampled(n)?;
+            let normalized = head
+                .score(&frames, &t.instruction)
+                .expect("a trajectory has frames");
+            let z = features(frames, &t.instruction).expect("a trajectory has frames");
             Ok(Prediction {
                 line: t.record.line,
                 reward: t.record.reward,
@@ -199,13 +203,13 @@ mod tests {
         let head = RewardHead {
             meta: reward_server::head::HeadMeta {
                 num_frames: 0,
-                pooling: "mean".into(),
                 reward_mean: 0.0,
                 reward_std: 1.0,
                 embedding_dim: 2,
                 clip_fingerprint: String::new(),
                 extra: Default::default(),
             },
+            pooling: reward_server::head::Pooling::Mean,
             hidden: 1,
             w1: vec![0.0, 0.0, 0.0, 1.0],
             b1: vec![1.0],

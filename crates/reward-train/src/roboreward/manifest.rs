@@ -1,7 +1,8 @@
 //! Trajectory datasets as JSONL manifests, one trajectory a line.
 //!
 //! A line is `{"instruction": str, "reward": float, "success": bool?, "frames": [paths]}` or the
-//! same with `"video": path` instead of frames; `"dataset"` (for per-dataset figures) and
+//! same with `"video": path` instead of frames (with `"video_from"` and `"video_to"` in seconds when
+//! the trajectory is a stretch of a longer video, as in LeRobot's v3.0 files); `"dataset"` (for per-dataset figures) and
 //! `"split"` ("train" or "test") are optional and other fields are kept out of the way. This is
 //! also the shape of common robot reward datasets (videos plus a metadata JSONL with instruction
 //! and score); a score on another scale is mapped with a [`RewardMap`]. Paths are relative to the
@@ -90,8 +91,11 @@ pub enum FrameSource {
     Frames(Vec<PathBuf>),
     /// A video file, decoded with ffmpeg.
     Video(PathBuf),
+    /// The frames of a video shown within a time span (one episode of a longer file).
+    VideoSpan(PathBuf, Span),
 }
 
+use super::video::Span;
 use crate::split::Split;
 
 /// One trajectory of a manifest.
@@ -135,6 +139,8 @@ struct RawLine {
     success: Option<bool>,
     frames: Option<Vec<String>>,
     video: Option<String>,
+    video_from: Option<f64>,
+    video_to: Option<f64>,
     dataset: Option<String>,
     split: Option<Split>,
     /// Free-form annotations (the synthetic benchmark's task, goal and policy), kept unread.
@@ -215,6 +221,10 @@ fn parse_line(
             Err(format!("{} does not exist", full.display()))
         }
     };
+    let spanned = raw.video_from.is_some() || raw.video_to.is_some();
+    if raw.video.is_none() && spanned {
+        return Err("\"video_from\" and \"video_to\" need a \"video\"".into());
+    }
     let source = match (raw.frames, raw.video) {
         (Some(_), Some(_)) => return Err("give \"frames\" or \"video\", not both".into()),
         (None, None) => return Err("\"frames\" or \"video\" is missing".into()),
@@ -234,7 +244,19 @@ fn parse_line(
             )
         }
         (None, Some(video)) => {
-            FrameSource::Video(exists(&video).map_err(|e| format!("video {e}"))?)
+            let path = exists(&video).map_err(|e| format!("video {e}"))?;
+            match (raw.video_from, raw.video_to) {
+                (None, None) => FrameSource::Video(path),
+                (Some(from), Some(to)) if from.is_finite() && from >= 0.0 && to > from => {
+                    FrameSource::VideoSpan(path, Span { from, to })
+                }
+                (Some(from), Some(to)) => {
+                    return Err(format!(
+                        "video span [{from}, {to}) is not a time range (0 <= from < to)"
+                    ));
+                }
+                _ => return Err("give both \"video_from\" and \"video_to\", or neither".into()),
+            }
         }
     };
     Ok(Entry {
@@ -285,10 +307,15 @@ mod tests {
                 r#"{"instruction": "turn red", "reward": 0.5, "frames": ["a.png", "a.png"], "meta": {"task": "color"}}"#,
                 "",
                 r#"{"instruction": "curl", "score": 4, "success": true, "video": "v.mp4", "dataset": "d", "split": "test"}"#,
+                r#"{"instruction": "curl", "score": 2, "video": "v.mp4", "video_from": 1.5, "video_to": 2.5}"#,
             ],
         );
         let m = Manifest::read(&p, Some("0:8".parse().unwrap())).unwrap();
-        assert_eq!(m.entries.len(), 2);
+        assert_eq!(m.entries.len(), 3);
+        assert_eq!(
+            m.entries[2].source,
+            FrameSource::VideoSpan(dir.path().join("v.mp4"), Span { from: 1.5, to: 2.5 })
+        );
         assert_eq!(m.entries[0].line, 1);
         assert_eq!(m.entries[1].line, 3);
         assert!(matches!(&m.entries[0].source, FrameSource::Frames(f) if f.len() == 2));
@@ -337,6 +364,18 @@ mod tests {
             (
                 r#"{"instruction": "x", "reward": 4, "frames": ["a.png"]}"#,
                 "outside [0, 1]: pass --reward-map",
+            ),
+            (
+                r#"{"instruction": "x", "reward": 1, "video": "v.mp4", "video_from": 1}"#,
+                "both \"video_from\" and \"video_to\"",
+            ),
+            (
+                r#"{"instruction": "x", "reward": 1, "video": "v.mp4", "video_from": 2, "video_to": 1}"#,
+                "not a time range",
+            ),
+            (
+                r#"{"instruction": "x", "reward": 1, "frames": ["a.png"], "video_to": 1}"#,
+                "need a \"video\"",
             ),
             (
                 r#"{"instruction": "x", "reward": 1, "frames": ["broken.png"]}"#,

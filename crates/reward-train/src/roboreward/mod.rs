@@ -4,8 +4,10 @@
 //! The online half (sampling, pooling, the head's forward pass) lives in [`reward_server::trajectory`]
 //! and [`reward_server::head`], which the server and these tools share.
 
+pub mod attention;
 pub mod cache;
 pub mod evaluate;
+pub mod lerobot;
 pub mod manifest;
 pub mod stats;
 pub mod synth;

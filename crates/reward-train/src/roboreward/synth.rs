@@ -6,6 +6,13 @@
 //! distance of its segments to the named colour, or how closely its joint angles match the named
 //! shape, each mapped into [0, 1]. A reward of 0.8 or more (`SUCCESS_THRESHOLD`) is a success. Frames are
 //! drawn by the trainer's own renderer, so `models/snake-clip` sees what it was trained on.
+//!
+//! The order tasks ([`Tasks::Order`]) are built so that only the order of the frames tells
+//! success from failure, which no mean of frame embeddings can see: each pair of episodes holds
+//! the same frames, once forward (the snake turning from one colour to the named one, or a shape
+//! forming: a success) and once reversed (turning away from it, the shape dissolving: a
+//! failure), under the same instruction. A mean-pooled head gives both the same score, so its
+//! AUROC over whole pairs is 0.5 by construction. Both episodes of a pair share a split.
 
 use std::f32::consts::{FRAC_PI_2, PI};
 use std::path::{Path, PathBuf};
@@ -166,6 +173,21 @@ impl Goal {
     }
 }
 
+/// Which tasks a benchmark holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Tasks {
+    /// Colours and shapes scored on the final state, under four policies
+    #[default]
+    Standard,
+    /// Pairs of episodes with the same frames in opposite orders: success forward, failure reversed
+    Order,
+}
+
+/// Minimum RGB distance between an order task's start and goal colours (reward at most 0.25).
+const ORDER_COLOR_DISTANCE: f32 = 150.0;
+/// Steps that paint the snake its start colour before an order episode is recorded.
+const ORDER_PAINT_STEPS: usize = 30;
+
 /// How an episode's actions are chosen.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -178,6 +200,10 @@ enum Policy {
     Distractor,
     /// Smooth random moves.
     Random,
+    /// An order task's expert, played forward.
+    Forward,
+    /// The same frames played backwards.
+    Reversed,
 }
 
 /// One generated episode.
@@ -283,6 +309,104 @@ fn episode(seed: u64, index: u64, renderer: &mut Renderer) -> Episode {
     }
 }
 
+/// The two episodes of an order task: `frames` forward, then the same frames reversed.
+struct OrderPair {
+    /// The instruction both episodes are given.
+    instruction: String,
+    /// What it asks for.
+    goal: Goal,
+    /// The frames of the forward (successful) episode.
+    frames: Vec<Vec<u8>>,
+    /// Reward of the forward episode (its last frame's state).
+    forward: f32,
+    /// Reward of the reversed episode (the forward episode's first frame's state).
+    reversed: f32,
+}
+
+/// Generates order pair `pair` of the benchmark seeded by `seed`: a colour change or a shape
+/// forming, retried with new draws until forward is a success and reversed a clear failure.
+fn order_pair(seed: u64, pair: u64, renderer: &mut Renderer) -> OrderPair {
+    for attempt in 0u64.. {
+        let mut rng = StdRng::seed_from_u64(
+            seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ pair ^ (attempt << 48) ^ 0x0_7de7,
+        );
+        let mut world = World::new(Robot::Snake, &mut StdRng::seed_from_u64(rng.random()));
+        let still = [0.0f32; JOINTS];
+        let (goal, color_target, shape_target) = if rng.random_bool(0.5) {
+            let to = Color::ALL[rng.random_range(0..Color::ALL.len())];
+            let far: Vec<Color> = Color::ALL
+                .into_iter()
+                .filter(|c| rgb_distance(c.rgb(), to.rgb()) >= ORDER_COLOR_DISTANCE)
+                .collect();
+            let Some(&from) = far.choose(&mut rng) else {
+                continue;
+            };
+            for _ in 0..ORDER_PAINT_STEPS {
+                world.step(&still, &color_step(&world, from.rgb(), 1.0));
+            }
+            (Goal::Color(to), Some(to.rgb()), None)
+        } else {
+            let shape = *SHAPES.choose(&mut rng).expect("shapes");
+            let target = *shape.variants().choose(&mut rng).expect("variants");
+            (Goal::Shape(shape), None, Some(target))
+        };
+        let instruction = goal.instruction(&mut rng);
+        let gain = rng.random_range(0.8..1.5f32);
+        let noise = rng.random_range(0.0..0.1f32);
+        let score = |w: &World| goal.reward(&w.parts().map(|p| p.color), &w.joint_angles());
+        let reversed = score(&world);
+        let mut frames = Vec::with_capacity(FRAMES);
+        frames.push(renderer.render(&world.parts()));
+        for _ in 1..FRAMES {
+            let speeds = match shape_target {
+                Some(target) => {
+                    let angles = world.joint_angles();
+                    std::array::from_fn(|j| {
+                        (gain * 1.5 * wrap_angle(target[j] - angles[j])).clamp(-1.0, 1.0)
+                            + noise * rng.random_range(-1.0..1.0f32)
+                    })
+                }
+                None => still,
+            };
+            let deltas = match color_target {
+                Some(target) => color_step(&world, target, gain),
+                None => [[0.0; 3]; PARTS],
+            };
+            world.step(&speeds, &deltas);
+            frames.push(renderer.render(&world.parts()));
+        }
+        let forward = score(&world);
+        if forward >= SUCCESS_THRESHOLD && reversed < 0.5 {
+            return OrderPair {
+                instruction,
+                goal,
+                frames,
+                forward,
+                reversed,
+            };
+        }
+    }
+    unreachable!("the attempts never end")
+}
+
+/// RGB distance of two colours.
+fn rgb_distance(a: [f32; 3], b: [f32; 3]) -> f32 {
+    a.iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).powi(2))
+        .sum::<f32>()
+        .sqrt()
+}
+
+/// Colour actions that move every segment towards `target` (full speed at `gain` 1).
+fn color_step(world: &World, target: [f32; 3], gain: f32) -> [[f32; 3]; PARTS] {
+    world.parts().map(|p| {
+        std::array::from_fn(|c| {
+            (gain * (target[c] - p.color[c]) / MAX_COLOR_DELTA).clamp(-1.0, 1.0)
+        })
+    })
+}
+
 /// One line of the benchmark's manifest.
 #[derive(Debug, Serialize)]
 struct Line<'a> {
@@ -330,47 +454,34 @@ pub fn write(
     count: usize,
     seed: u64,
     test_fraction: f64,
+    tasks: Tasks,
     threads: usize,
     progress: &(dyn Fn() + Sync),
 ) -> std::io::Result<Summary> {
     let threads = threads.max(1);
+    let units = match tasks {
+        Tasks::Standard => count,
+        Tasks::Order => count.div_ceil(2),
+    };
     let results: Vec<std::io::Result<Vec<Written>>> = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..threads)
             .map(|w| {
                 scope.spawn(move || {
                     let mut renderer = Renderer::default();
                     let mut lines = Vec::new();
-                    for i in (w..count).step_by(threads) {
-                        let ep = episode(seed, i as u64, &mut renderer);
-                        let dir = out.join("frames").join(format!("{i:05}"));
-                        std::fs::create_dir_all(&dir)?;
-                        let mut frames = Vec::with_capacity(FRAMES);
-                        for (t, rgb) in ep.frames.iter().enumerate() {
-                            let name = format!("{t:02}.png");
-                            crate::snake::render::save_png(&dir.join(&name), renderer.size(), rgb)
-                                .map_err(std::io::Error::other)?;
-                            frames.push(format!("frames/{i:05}/{name}"));
-                        }
-                        let mut split_rng = StdRng::seed_from_u64(seed ^ 0x7e57 ^ (i as u64) << 8);
-                        let test = split_rng.random_bool(test_fraction);
-                        let line = Line {
-                            instruction: &ep.instruction,
-                            reward: ep.reward,
-                            success: ep.reward >= SUCCESS_THRESHOLD,
-                            frames,
-                            split: if test { Split::Test } else { Split::Train },
-                            meta: Meta {
-                                task: match ep.goal {
-                                    Goal::Color(_) => "color",
-                                    Goal::Shape(_) => "shape",
-                                },
-                                goal: ep.goal.name(),
-                                policy: ep.policy,
-                            },
+                    for unit in (w..units).step_by(threads) {
+                        let written = match tasks {
+                            Tasks::Standard => {
+                                standard_line(out, seed, unit, test_fraction, &mut renderer)?
+                            }
+                            Tasks::Order => {
+                                order_lines(out, seed, unit, count, test_fraction, &mut renderer)?
+                            }
                         };
-                        let json = serde_json::to_string(&line).expect("a line serialises");
-                        lines.push((i, json, ep.reward, test));
-                        progress();
+                        for l in written {
+                            lines.push(l);
+                            progress();
+                        }
                     }
                     Ok(lines)
                 })
@@ -401,6 +512,108 @@ pub fn write(
         mean_reward: super::stats::mean(&rewards),
         manifest,
     })
+}
+
+/// Writes `frames` as `frames/NNNNN/TT.png` for episode `i`; returns their manifest paths.
+fn save_frames(
+    out: &Path,
+    i: usize,
+    frames: &[Vec<u8>],
+    renderer: &Renderer,
+) -> std::io::Result<Vec<String>> {
+    let dir = out.join("frames").join(format!("{i:05}"));
+    std::fs::create_dir_all(&dir)?;
+    let mut paths = Vec::with_capacity(frames.len());
+    for (t, rgb) in frames.iter().enumerate() {
+        let name = format!("{t:02}.png");
+        crate::snake::render::save_png(&dir.join(&name), renderer.size(), rgb)
+            .map_err(std::io::Error::other)?;
+        paths.push(format!("frames/{i:05}/{name}"));
+    }
+    Ok(paths)
+}
+
+/// Whether split unit `unit` (an episode, or an order pair) is held out.
+fn held_out(seed: u64, unit: usize, test_fraction: f64) -> bool {
+    StdRng::seed_from_u64(seed ^ 0x7e57 ^ (unit as u64) << 8).random_bool(test_fraction)
+}
+
+/// The manifest lines of order pair `pair` (episodes `2 pair` and, if below `count`, `2 pair + 1`),
+/// its frames written once under the first episode's folder.
+fn order_lines(
+    out: &Path,
+    seed: u64,
+    pair: usize,
+    count: usize,
+    test_fraction: f64,
+    renderer: &mut Renderer,
+) -> std::io::Result<Vec<Written>> {
+    let p = order_pair(seed, pair as u64, renderer);
+    let i = 2 * pair;
+    let frames = save_frames(out, i, &p.frames, renderer)?;
+    let test = held_out(seed, pair, test_fraction);
+    let task = match p.goal {
+        Goal::Color(_) => "order-color",
+        Goal::Shape(_) => "order-shape",
+    };
+    let mut lines = Vec::new();
+    for (k, policy, reward) in [
+        (i, Policy::Forward, p.forward),
+        (i + 1, Policy::Reversed, p.reversed),
+    ] {
+        if k >= count {
+            break;
+        }
+        let mut ordered = frames.clone();
+        if policy == Policy::Reversed {
+            ordered.reverse();
+        }
+        let line = Line {
+            instruction: &p.instruction,
+            reward,
+            success: reward >= SUCCESS_THRESHOLD,
+            frames: ordered,
+            split: if test { Split::Test } else { Split::Train },
+            meta: Meta {
+                task,
+                goal: p.goal.name(),
+                policy,
+            },
+        };
+        let json = serde_json::to_string(&line).expect("a line serialises");
+        lines.push((k, json, reward, test));
+    }
+    Ok(lines)
+}
+
+/// The manifest line of standard episode `i`, its frames written.
+fn standard_line(
+    out: &Path,
+    seed: u64,
+    i: usize,
+    test_fraction: f64,
+    renderer: &mut Renderer,
+) -> std::io::Result<Vec<Written>> {
+    let ep = episode(seed, i as u64, renderer);
+    let frames = save_frames(out, i, &ep.frames, renderer)?;
+    let test = held_out(seed, i, test_fraction);
+    let line = Line {
+        instruction: &ep.instruction,
+        reward: ep.reward,
+        success: ep.reward >= SUCCESS_THRESHOLD,
+        frames,
+        split: if test { Split::Test } else { Split::Train },
+        meta: Meta {
+            task: match ep.goal {
+                Goal::Color(_) => "color",
+                Goal::Shape(_) => "shape",
+            },
+            goal: ep.goal.name(),
+            policy: ep.policy,
+        },
+    };
+    let json = serde_json::to_string(&line).expect("a line serialises");
+    Ok(vec![(i, json, ep.reward, test)])
 }
 
 #[cfg(test)]
@@ -459,15 +672,65 @@ mod tests {
     }
 
     #[test]
+    fn order_pairs_succeed_forward_and_fail_reversed() {
+        let mut r = Renderer::default();
+        let mut kinds = std::collections::HashSet::new();
+        for pair in 0..12 {
+            let p = order_pair(3, pair, &mut r);
+            assert!(p.forward >= SUCCESS_THRESHOLD, "pair {pair}: {}", p.forward);
+            assert!(p.reversed < 0.5, "pair {pair}: {}", p.reversed);
+            assert_eq!(p.frames.len(), FRAMES);
+            // The frames change: the first and the last differ.
+            assert_ne!(p.frames[0], p.frames[FRAMES - 1]);
+            kinds.insert(std::mem::discriminant(&p.goal));
+        }
+        assert_eq!(kinds.len(), 2, "both colour and shape pairs");
+        let again = order_pair(3, 5, &mut r);
+        assert_eq!(again.frames, order_pair(3, 5, &mut r).frames);
+    }
+
+    #[test]
+    fn order_episodes_hold_the_same_frames_in_opposite_orders() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = write(dir.path(), 11, 2, 0.3, Tasks::Order, 2, &|| {}).unwrap();
+        assert_eq!(s.trajectories, 11);
+        let m = super::super::manifest::Manifest::read(&s.manifest, None).unwrap();
+        let lines: Vec<serde_json::Value> = std::fs::read_to_string(&s.manifest)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(m.entries.len(), 11);
+        for pair in lines.chunks(2).filter(|c| c.len() == 2) {
+            let (f, b) = (&pair[0], &pair[1]);
+            let mut frames: Vec<_> = f["frames"].as_array().unwrap().clone();
+            frames.reverse();
+            assert_eq!(&frames, b["frames"].as_array().unwrap());
+            assert_eq!(f["instruction"], b["instruction"]);
+            assert_eq!(f["split"], b["split"]);
+            assert_eq!(
+                (f["success"].as_bool(), b["success"].as_bool()),
+                (Some(true), Some(false))
+            );
+            assert_eq!(f["meta"]["policy"], "forward");
+            assert_eq!(b["meta"]["policy"], "reversed");
+            assert!(f["meta"]["task"].as_str().unwrap().starts_with("order-"));
+        }
+        // The odd last episode is a forward one alone.
+        assert_eq!(lines[10]["meta"]["policy"], "forward");
+        assert_eq!(s.successes, 6);
+    }
+
+    #[test]
     fn write_gives_a_manifest_the_reader_accepts() {
         let dir = tempfile::tempdir().unwrap();
-        let s = write(dir.path(), 12, 5, 0.25, 2, &|| {}).unwrap();
+        let s = write(dir.path(), 12, 5, 0.25, Tasks::Standard, 2, &|| {}).unwrap();
         assert_eq!(s.trajectories, 12);
         let m = super::super::manifest::Manifest::read(&s.manifest, None).unwrap();
         assert_eq!(m.entries.len(), 12);
         assert!(m.entries.iter().all(|e| e.split.is_some()));
         let again = tempfile::tempdir().unwrap();
-        write(again.path(), 12, 5, 0.25, 1, &|| {}).unwrap();
+        write(again.path(), 12, 5, 0.25, Tasks::Standard, 1, &|| {}).unwrap();
         assert_eq!(
             std::fs::read(dir.path().join("manifest.jsonl")).unwrap(),
             std::fs::read(again.path().join("manifest.jsonl")).unwrap()

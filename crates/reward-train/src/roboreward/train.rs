@@ -10,6 +10,10 @@
 //! The weights start as PyTorch's `nn.Linear` would (uniform in ±1/sqrt(fan_in)) from a seeded
 //! RNG, mini-batches are shuffled by the same RNG, and the finished weights become a
 //! [`RewardHead`] whose plain-Rust forward pass is what the server runs.
+//!
+//! With [`Pooling::Attention`] the rows are [`reward_server::attention::input`]'s (the sampled
+//! frames' tokens, then the instruction) and an [`AttentionModel`] in front of the MLP is
+//! trained with it, end to end; with [`Pooling::Mean`] the rows are the mean-pooled features.
 
 use std::time::Instant;
 
@@ -18,7 +22,8 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use rand::{Rng, SeedableRng, rngs::StdRng, seq::SliceRandom};
 use serde::Serialize;
 
-use reward_server::head::{HeadMeta, RewardHead};
+use super::attention::{AttentionConfig, AttentionModel};
+use reward_server::head::{self, HeadMeta, RewardHead};
 
 /// Why training failed.
 #[derive(Debug, thiserror::Error)]
@@ -31,9 +36,21 @@ pub enum TrainError {
     Data(String),
 }
 
+/// How the trained head pools frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum Pooling {
+    /// The normalised mean (rows are [`reward_server::trajectory::features`]).
+    Mean,
+    /// A trained attention block (rows are [`reward_server::attention::input`]).
+    Attention(AttentionConfig),
+}
+
 /// The training settings.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TrainConfig {
+    /// How frames are pooled.
+    pub pooling: Pooling,
     /// Most passes over the training set (fewer when early stopping ends training).
     pub epochs: usize,
     /// Trajectories per step.
@@ -58,6 +75,7 @@ impl TrainConfig {
     /// trajectory fitted, no weight decay, no early stopping.
     pub fn study() -> Self {
         Self {
+            pooling: Pooling::Mean,
             epochs: 25,
             batch_size: 32,
             lr: 5e-5,
@@ -158,19 +176,6 @@ impl Mlp {
             self.b2.clone(),
         ]
     }
-
-    /// A copy of the weights as they are now.
-    fn snapshot(&self) -> candle_core::Result<Vec<Tensor>> {
-        self.vars().iter().map(|v| v.as_tensor().copy()).collect()
-    }
-
-    /// Puts back weights taken by [`Mlp::snapshot`].
-    fn restore(&self, weights: &[Tensor]) -> candle_core::Result<()> {
-        for (var, w) in self.vars().iter().zip(weights) {
-            var.set(w)?;
-        }
-        Ok(())
-    }
 }
 
 /// Splits `0..n` into fitted and validation indices: a seeded shuffle, `fraction` of them (at
@@ -187,13 +192,118 @@ fn validation_split(n: usize, fraction: f64, seed: u64) -> (Vec<usize>, Vec<usiz
     (order, validation)
 }
 
+/// The trained network: an optional attention block, then the MLP.
+struct Model {
+    attention: Option<AttentionModel>,
+    mlp: Mlp,
+}
+
+impl Model {
+    /// Seeded initial weights; the MLP is drawn first, so mean-pooled heads are what they were
+    /// before attention existed.
+    fn new(
+        pooling: &Pooling,
+        row: usize,
+        hidden: usize,
+        rng: &mut StdRng,
+    ) -> Result<Self, TrainError> {
+        match pooling {
+            Pooling::Mean => Ok(Self {
+                attention: None,
+                mlp: Mlp::new(row, hidden, rng)?,
+            }),
+            Pooling::Attention(c) => {
+                let shape = c.shape();
+                if row != shape.input_len() {
+                    return Err(TrainError::Data(format!(
+                        "rows of {row} values do not hold {} tokens and an instruction of {}",
+                        shape.positions, shape.embedding_dim
+                    )));
+                }
+                let mlp = Mlp::new(shape.width + shape.embedding_dim, hidden, rng)?;
+                Ok(Self {
+                    attention: Some(AttentionModel::new(shape, rng)?),
+                    mlp,
+                })
+            }
+        }
+    }
+
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let Some(attn) = &self.attention else {
+            return self.mlp.forward(x);
+        };
+        let s = attn.shape();
+        let b = x.dim(0)?;
+        let tokens = x.narrow(1, 0, s.positions * s.embedding_dim)?.reshape((
+            b,
+            s.positions,
+            s.embedding_dim,
+        ))?;
+        let instruction = x.narrow(1, s.positions * s.embedding_dim, s.embedding_dim)?;
+        let z = Tensor::cat(&[&attn.pool(&tokens)?, &instruction], 1)?;
+        self.mlp.forward(&z)
+    }
+
+    fn vars(&self) -> Vec<Var> {
+        let mut v = self.mlp.vars();
+        if let Some(a) = &self.attention {
+            v.extend(a.vars().iter().cloned());
+        }
+        v
+    }
+
+    /// A copy of the weights as they are now.
+    fn snapshot(&self) -> candle_core::Result<Vec<Tensor>> {
+        self.vars().iter().map(|v| v.as_tensor().copy()).collect()
+    }
+
+    /// Puts back weights taken by [`Model::snapshot`].
+    fn restore(&self, weights: &[Tensor]) -> candle_core::Result<()> {
+        for (var, w) in self.vars().iter().zip(weights) {
+            var.set(w)?;
+        }
+        Ok(())
+    }
+
+    /// The weights as a head (metadata but for the pooling and the reward scale left empty).
+    fn to_head(&self, mean: f32, std: f32, embedding_dim: usize) -> Result<RewardHead, TrainError> {
+        let flat = |v: &Var| -> Result<Vec<f32>, TrainError> {
+            Ok(v.as_tensor()
+                .flatten_all()?
+                .to_dtype(DType::F32)?
+                .to_vec1()?)
+        };
+        let pooling = match &self.attention {
+            None => head::Pooling::Mean,
+            Some(a) => head::Pooling::Attention(a.to_pool()?),
+        };
+        Ok(RewardHead {
+            meta: HeadMeta {
+                num_frames: 0,
+                reward_mean: mean,
+                reward_std: std,
+                embedding_dim,
+                clip_fingerprint: String::new(),
+                extra: Default::default(),
+            },
+            pooling,
+            hidden: self.mlp.w1.as_tensor().dim(0)?,
+            w1: flat(&self.mlp.w1)?,
+            b1: flat(&self.mlp.b1)?,
+            w2: flat(&self.mlp.w2)?,
+            b2: flat(&self.mlp.b2)?[0],
+        })
+    }
+}
+
 fn rows_tensor(rows: &[&[f32]]) -> Result<Tensor, TrainError> {
     let d = rows.first().map_or(0, |r| r.len());
     let flat: Vec<f32> = rows.iter().flat_map(|r| r.iter().copied()).collect();
     Ok(Tensor::from_vec(flat, (rows.len(), d), &Device::Cpu)?)
 }
 
-fn mse_on(mlp: &Mlp, x: &Tensor, y: &Tensor) -> Result<f64, TrainError> {
+fn mse_on(mlp: &Model, x: &Tensor, y: &Tensor) -> Result<f64, TrainError> {
     let loss = (mlp.forward(x)? - y)?.sqr()?.mean_all()?;
     Ok(loss.to_scalar::<f32>()? as f64)
 }
@@ -241,7 +351,7 @@ pub fn train(
     let input = train_x[0].len();
     let started = Instant::now();
     let mut rng = StdRng::seed_from_u64(config.seed);
-    let mlp = Mlp::new(input, config.hidden, &mut rng)?;
+    let mlp = Model::new(&config.pooling, input, config.hidden, &mut rng)?;
     let mut opt = AdamW::new(
         mlp.vars(),
         ParamsAdamW {
@@ -308,28 +418,11 @@ pub fn train(
         None => epochs.len(),
     };
     let seconds = started.elapsed().as_secs_f64();
-    let flat = |v: &Var| -> Result<Vec<f32>, TrainError> {
-        Ok(v.as_tensor()
-            .flatten_all()?
-            .to_dtype(DType::F32)?
-            .to_vec1()?)
+    let embedding_dim = match &config.pooling {
+        Pooling::Mean => input / 2,
+        Pooling::Attention(c) => c.embedding_dim,
     };
-    let head = RewardHead {
-        meta: HeadMeta {
-            num_frames: 0,
-            pooling: "mean".into(),
-            reward_mean: mean,
-            reward_std: std,
-            embedding_dim: input / 2,
-            clip_fingerprint: String::new(),
-            extra: Default::default(),
-        },
-        hidden: config.hidden,
-        w1: flat(&mlp.w1)?,
-        b1: flat(&mlp.b1)?,
-        w2: flat(&mlp.w2)?,
-        b2: flat(&mlp.b2)?[0],
-    };
+    let head = mlp.to_head(mean, std, embedding_dim)?;
     Ok(Trained {
         head,
         epochs,
@@ -377,6 +470,108 @@ mod tests {
         let r = super::super::stats::pearson(&pred, &ey).unwrap();
         assert!(r > 0.95, "pearson {r}");
         assert!((t.head.meta.reward_mean - 3.0).abs() < 0.1);
+    }
+
+    fn attention(positions: usize, embedding_dim: usize, width: usize) -> Pooling {
+        Pooling::Attention(AttentionConfig {
+            width,
+            heads: 2,
+            layers: 2,
+            positions,
+            embedding_dim,
+        })
+    }
+
+    #[test]
+    fn the_served_attention_head_computes_what_the_candle_network_computes() {
+        let mut rng = StdRng::seed_from_u64(11);
+        let (d, positions) = (6, 4);
+        let pooling = attention(positions, d, 8);
+        let model = Model::new(&pooling, (positions + 1) * d, 16, &mut rng).unwrap();
+        // Random weights everywhere, LayerNorms and biases included.
+        for v in model.vars() {
+            let t = v.as_tensor();
+            let n = t.elem_count();
+            let r: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            v.set(&Tensor::from_vec(r, t.shape(), &Device::Cpu).unwrap())
+                .unwrap();
+        }
+        let head = model.to_head(0.0, 1.0, d).unwrap();
+        assert_eq!(head.pooling.name(), "attention");
+        // Trajectories of 1, 4 and 7 sampled frames, as the server may see them.
+        let trajectories: Vec<(Vec<Vec<f32>>, Vec<f32>)> = [1usize, 4, 7, 4]
+            .iter()
+            .map(|&t| {
+                let frame =
+                    |rng: &mut StdRng| (0..d).map(|_| rng.random_range(-1.0..1.0)).collect();
+                ((0..t).map(|_| frame(&mut rng)).collect(), frame(&mut rng))
+            })
+            .collect();
+        let rows: Vec<Vec<f32>> = trajectories
+            .iter()
+            .map(|(f, text)| {
+                let refs: Vec<&[f32]> = f.iter().map(|x| &x[..]).collect();
+                head.input(&refs, text).unwrap()
+            })
+            .collect();
+        let refs: Vec<&[f32]> = rows.iter().map(|r| &r[..]).collect();
+        let candle: Vec<f32> = model
+            .forward(&rows_tensor(&refs).unwrap())
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        for ((frames, text), want) in trajectories.iter().zip(&candle) {
+            let refs: Vec<&[f32]> = frames.iter().map(|x| &x[..]).collect();
+            let served = head.score(&refs, text).unwrap();
+            assert!(
+                (served - want).abs() < 1e-5,
+                "served {served}, candle {want}"
+            );
+        }
+        // Through the file, too.
+        let back = RewardHead::from_bytes(&head.to_bytes()).unwrap();
+        assert_eq!(back, head);
+    }
+
+    /// Trajectories of two random frames, in either order; the reward says which order.
+    fn order_data(n: usize, seed: u64) -> (Vec<Vec<f32>>, Vec<f32>) {
+        let mut rng = StdRng::seed_from_u64(seed);
+        let d = 8;
+        let mut x = Vec::new();
+        let mut y = Vec::new();
+        let text = vec![1.0f32; d];
+        for i in 0..n {
+            let first = if i % 2 == 0 { 1.0 } else { -1.0 };
+            let noise = |rng: &mut StdRng| -> Vec<f32> {
+                (0..d).map(|_| rng.random_range(-0.3..0.3f32)).collect()
+            };
+            let (mut a, mut b) = (noise(&mut rng), noise(&mut rng));
+            a[0] += first;
+            b[0] -= first;
+            x.push(reward_server::attention::input(&[&a, &b], &text, 2).unwrap());
+            y.push(if first > 0.0 { 1.0 } else { 0.0 });
+        }
+        (x, y)
+    }
+
+    #[test]
+    fn an_attention_head_learns_an_order_that_mean_pooling_cannot_see() {
+        let (x, y) = order_data(256, 1);
+        let (ex, ey) = order_data(64, 2);
+        let config = TrainConfig {
+            pooling: attention(2, 8, 16),
+            epochs: 40,
+            lr: 3e-3,
+            hidden: 16,
+            ..TrainConfig::study()
+        };
+        let t = train(&x, &y, &ex, &ey, &config, |_| {}).unwrap();
+        let pred: Vec<f32> = ex
+            .iter()
+            .map(|r| t.head.forward(&t.head.features_of(r)))
+            .collect();
+        let r = super::super::stats::pearson(&pred, &ey).unwrap();
+        assert!(r > 0.9, "pearson {r}");
     }
 
     #[test]

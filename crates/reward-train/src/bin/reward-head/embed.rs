@@ -179,6 +179,13 @@ fn load_frames(entries: &[Entry], frames: usize) -> anyhow::Result<Vec<Loaded>> 
                     let bytes = video::decode_frames(path, &keep).with_context(context)?;
                     Ok((total, keep, bytes))
                 }
+                FrameSource::VideoSpan(path, span) => {
+                    let times = video::frame_times(path, Some(*span)).with_context(context)?;
+                    let keep = distinct_indices(times.len(), frames);
+                    let at: Vec<f64> = keep.iter().map(|&i| times[i]).collect();
+                    let bytes = video::decode_at(path, &at).with_context(context)?;
+                    Ok((times.len(), keep, bytes))
+                }
             }
         })
         .collect()

@@ -10,10 +10,11 @@ use indicatif::{ProgressBar, ProgressStyle};
 use reward_server::head::RewardHead;
 use reward_server::trajectory::DEFAULT_FRAMES;
 use reward_server::trajectory::distinct_indices;
+use reward_train::roboreward::attention::AttentionConfig;
 use reward_train::roboreward::cache::{Cache, CachedTrajectory};
 use reward_train::roboreward::evaluate::{Metrics, Prediction, evaluate, split};
 use reward_train::roboreward::stats::mean_and_spread;
-use reward_train::roboreward::train::{EpochLoss, TrainConfig, Trained, train as fit};
+use reward_train::roboreward::train::{EpochLoss, Pooling, TrainConfig, Trained, train as fit};
 use reward_train::roboreward::{synth as bench, train::TrainError};
 use reward_train::snake::plot::{Curve, plot_curves_smoothed};
 use serde::Serialize;
@@ -21,7 +22,13 @@ use serde::Serialize;
 use crate::Frames;
 
 /// Runs `synth`.
-pub fn synth(out: &Path, count: usize, seed: u64, test_fraction: f64) -> anyhow::Result<()> {
+pub fn synth(
+    out: &Path,
+    count: usize,
+    seed: u64,
+    test_fraction: f64,
+    tasks: bench::Tasks,
+) -> anyhow::Result<()> {
     if !(0.0..1.0).contains(&test_fraction) {
         bail!("--test-fraction {test_fraction} must be in [0, 1)");
     }
@@ -32,8 +39,10 @@ pub fn synth(out: &Path, count: usize, seed: u64, test_fraction: f64) -> anyhow:
     );
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let started = std::time::Instant::now();
-    let summary = bench::write(out, count, seed, test_fraction, threads, &|| bar.inc(1))
-        .with_context(|| format!("cannot write the benchmark under {}", out.display()))?;
+    let summary = bench::write(out, count, seed, test_fraction, tasks, threads, &|| {
+        bar.inc(1)
+    })
+    .with_context(|| format!("cannot write the benchmark under {}", out.display()))?;
     bar.finish_and_clear();
     println!(
         "wrote {} trajectories ({} test, {} successes, mean reward {:.3}) in {:.1} s: {}",
@@ -77,6 +86,34 @@ pub struct FitArgs {
     /// Hidden width of the MLP
     #[arg(long, default_value_t = TrainConfig::default().hidden)]
     hidden: usize,
+    /// Width of the attention block (with --pooling attention)
+    #[arg(long, default_value_t = 64)]
+    attention_width: usize,
+    /// Attention heads (dividing the width)
+    #[arg(long, default_value_t = 4)]
+    attention_heads: usize,
+    /// Transformer layers of the attention block
+    #[arg(long, default_value_t = 1)]
+    attention_layers: usize,
+}
+
+/// How a head pools its frames, on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PoolingArg {
+    /// The normalised mean of the frames (order-blind; the study's)
+    Mean,
+    /// A small transformer over the frames in time order, with learned positions
+    Attention,
+}
+
+impl PoolingArg {
+    /// Its name in reports and head files.
+    fn name(self) -> &'static str {
+        match self {
+            PoolingArg::Mean => "mean",
+            PoolingArg::Attention => "attention",
+        }
+    }
 }
 
 /// Parses a share in [0, 1).
@@ -88,6 +125,7 @@ fn parse_fraction(s: &str) -> Result<f64, String> {
 }
 
 impl FitArgs {
+    /// The settings with mean pooling.
     fn config(&self, seed: u64) -> TrainConfig {
         if self.study {
             return TrainConfig {
@@ -106,6 +144,26 @@ impl FitArgs {
             validation_fraction: self.validation_fraction,
             patience: self.patience,
             seed,
+            pooling: Pooling::Mean,
+        }
+    }
+
+    /// The settings for `pooling` over `cache` with `n` frames: an attention block reads `n`
+    /// positions, or with every frame (0) as many as the longest trajectory has.
+    fn config_for(&self, seed: u64, pooling: PoolingArg, cache: &Cache, n: usize) -> TrainConfig {
+        let pooling = match pooling {
+            PoolingArg::Mean => Pooling::Mean,
+            PoolingArg::Attention => Pooling::Attention(AttentionConfig {
+                width: self.attention_width,
+                heads: self.attention_heads,
+                layers: self.attention_layers,
+                positions: positions(cache, n),
+                embedding_dim: cache.meta.embedding_dim,
+            }),
+        };
+        TrainConfig {
+            pooling,
+            ..self.config(seed)
         }
     }
 
@@ -129,6 +187,9 @@ pub struct TrainArgs {
     /// Seed of the weights, the shuffling and (without a manifest split) the 80:20 split
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// How the frames are pooled: their mean, or attention over them in time order
+    #[arg(long, value_enum, default_value_t = PoolingArg::Mean)]
+    pooling: PoolingArg,
     #[command(flatten)]
     fit: FitArgs,
 }
@@ -197,6 +258,9 @@ pub struct AblateArgs {
     /// Seeds of each setting
     #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
     seeds: Vec<u64>,
+    /// Poolings to compare (mean, attention)
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "mean")]
+    pooling: Vec<PoolingArg>,
     /// Output folder: ablation.md, ablation.json, loss_curves.png and every head
     #[arg(long, default_value = "runs/roboreward/ablation")]
     out: PathBuf,
@@ -211,11 +275,37 @@ fn default_frames(cache: &Cache) -> usize {
     }
 }
 
-/// Features and rewards of `items` with `n` frames.
-fn design(items: &[&CachedTrajectory], n: usize) -> anyhow::Result<(Vec<Vec<f32>>, Vec<f32>)> {
+/// Tokens an attention head reads with `n` frames: `n`, or for every frame (0) the longest
+/// trajectory's count (shorter ones repeat frames, as the server's sampling does).
+fn positions(cache: &Cache, n: usize) -> usize {
+    match n {
+        0 => cache
+            .trajectories
+            .iter()
+            .map(|t| t.record.total_frames)
+            .max()
+            .unwrap_or(1)
+            .max(1),
+        n => n,
+    }
+}
+
+/// Training rows and rewards of `items` with `n` frames: the mean-pooled features, or the
+/// attention block's input ([`reward_server::attention::input`], as the served head builds it).
+fn design(
+    items: &[&CachedTrajectory],
+    n: usize,
+    pooling: &Pooling,
+) -> anyhow::Result<(Vec<Vec<f32>>, Vec<f32>)> {
     let x = items
         .iter()
-        .map(|t| t.features(n))
+        .map(|t| match pooling {
+            Pooling::Mean => t.features(n),
+            Pooling::Attention(c) => t.sampled(n).map(|frames| {
+                reward_server::attention::input(&frames, &t.instruction, c.positions)
+                    .expect("a trajectory has frames")
+            }),
+        })
         .collect::<Result<Vec<_>, _>>()?;
     Ok((x, items.iter().map(|t| t.record.reward).collect()))
 }
@@ -232,6 +322,7 @@ fn train_one(
     cache: &Cache,
     n: usize,
     seed: u64,
+    pooling: PoolingArg,
     fit_args: &FitArgs,
     mut on_epoch: impl FnMut(&EpochLoss),
 ) -> anyhow::Result<Run> {
@@ -243,14 +334,13 @@ fn train_one(
         idx.iter().map(|&i| &cache.trajectories[i]).collect()
     };
     let (train_items, test_items) = (pick(&train_idx), pick(&test_idx));
-    let (tx, ty) = design(&train_items, n)?;
-    let (ex, ey) = design(&test_items, n)?;
-    let mut trained =
-        fit(&tx, &ty, &ex, &ey, &fit_args.config(seed), &mut on_epoch).map_err(|e| match e {
-            TrainError::Data(m) => anyhow::anyhow!("{m}"),
-            other => anyhow::Error::new(other),
-        })?;
-    let config = fit_args.config(seed);
+    let config = fit_args.config_for(seed, pooling, cache, n);
+    let (tx, ty) = design(&train_items, n, &config.pooling)?;
+    let (ex, ey) = design(&test_items, n, &config.pooling)?;
+    let mut trained = fit(&tx, &ty, &ex, &ey, &config, &mut on_epoch).map_err(|e| match e {
+        TrainError::Data(m) => anyhow::anyhow!("{m}"),
+        other => anyhow::Error::new(other),
+    })?;
     let meta = &mut trained.head.meta;
     meta.num_frames = n;
     meta.clip_fingerprint = cache.meta.clip_fingerprint.clone();
@@ -315,6 +405,8 @@ struct TrainReport<'a> {
     cache: String,
     manifest: &'a str,
     num_frames: usize,
+    pooling: &'static str,
+    parameters: usize,
     seed: u64,
     recipe: &'static str,
     config: TrainConfig,
@@ -378,16 +470,17 @@ fn loss_curves(path: &Path, title: &str, curves: Vec<Curve>) -> anyhow::Result<(
 pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     let cache = Cache::open(&args.cache)?;
     let n = args.frames.map_or(default_frames(&cache), |f| f.0);
-    let config = args.fit.config(args.seed);
+    let config = args.fit.config_for(args.seed, args.pooling, &cache, n);
     println!(
-        "training on {} trajectories of {} with {} frames each ({} settings)",
+        "training on {} trajectories of {} with {} frames each, {} pooling ({} settings)",
         cache.trajectories.len(),
         args.cache.display(),
         Frames(n),
+        args.pooling.name(),
         args.fit.recipe()
     );
     let epochs = config.epochs;
-    let run = train_one(&cache, n, args.seed, &args.fit, |e| {
+    let run = train_one(&cache, n, args.seed, args.pooling, &args.fit, |e| {
         if e.validation.is_nan() {
             println!(
                 "epoch {:>3}/{epochs}  train loss {:.4}  held-out loss {:.4}",
@@ -417,7 +510,12 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     curves.push(curve("held out", |e| e.eval));
     loss_curves(
         &args.out.join("loss_curve.png"),
-        &format!("reward head, {} frames, seed {}", Frames(n), args.seed),
+        &format!(
+            "reward head, {} frames, {} pooling, seed {}",
+            Frames(n),
+            args.pooling.name(),
+            args.seed
+        ),
         curves,
     )?;
     let (beats_zero_shot, warning) = zero_shot_check(&run.figures[0].1, "held-out", args.fit.study);
@@ -425,6 +523,8 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         cache: args.cache.display().to_string(),
         manifest: &cache.meta.manifest,
         num_frames: n,
+        pooling: args.pooling.name(),
+        parameters: parameters(&run.trained.head),
         seed: args.seed,
         recipe: args.fit.recipe(),
         config,
@@ -455,8 +555,11 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         String::new()
     };
     println!(
-        "trained in {:.2} s ({} fitted, {} held out{kept}); held-out figures:",
-        run.trained.seconds, run.trained.fitted, run.test_n
+        "trained {} weights in {:.2} s ({} fitted, {} held out{kept}); held-out figures:",
+        parameters(&run.trained.head),
+        run.trained.seconds,
+        run.trained.fitted,
+        run.test_n
     );
     print_figures(&run.figures);
     println!("wrote {}", head_path.display());
@@ -464,6 +567,15 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         shout(w);
     }
     Ok(())
+}
+
+/// Weights in a head: its MLP and, with attention pooling, its attention block.
+fn parameters(head: &RewardHead) -> usize {
+    let attention = match &head.pooling {
+        reward_server::head::Pooling::Mean => 0,
+        reward_server::head::Pooling::Attention(a) => a.parameter_count(),
+    };
+    head.w1.len() + head.b1.len() + head.w2.len() + 1 + attention
 }
 
 /// Runs `eval`.
@@ -523,6 +635,8 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
 #[derive(Serialize)]
 struct AblationRow {
     frames: String,
+    pooling: &'static str,
+    parameters: usize,
     seeds: Vec<u64>,
     pearson: (f64, f64),
     mse_normalized: (f64, f64),
@@ -537,29 +651,46 @@ struct AblationRow {
 /// Runs `ablate`.
 pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
     let cache = Cache::open(&args.cache)?;
-    if args.seeds.is_empty() || args.frames.is_empty() {
-        bail!("--frames and --seeds need at least one value each");
+    if args.seeds.is_empty() || args.frames.is_empty() || args.pooling.is_empty() {
+        bail!("--frames, --seeds and --pooling need at least one value each");
     }
     std::fs::create_dir_all(&args.out)?;
-    let bar = ProgressBar::new((args.frames.len() * args.seeds.len()) as u64);
+    let settings: Vec<(PoolingArg, usize)> = args
+        .pooling
+        .iter()
+        .flat_map(|&p| args.frames.iter().map(move |f| (p, f.0)))
+        .collect();
+    let bar = ProgressBar::new((settings.len() * args.seeds.len()) as u64);
     bar.set_style(
         ProgressStyle::with_template("{bar:30} {pos}/{len} heads, eta {eta} {msg}")
             .expect("valid template"),
     );
     let mut rows = Vec::new();
     let mut curves = Vec::new();
-    for &Frames(n) in &args.frames {
+    for &(pooling, n) in &settings {
         let mut figures: Vec<Metrics> = Vec::new();
         let mut seconds = Vec::new();
         let mut test_n = 0;
+        let mut weights = 0;
         for &seed in &args.seeds {
-            bar.set_message(format!("{} frames, seed {seed}", Frames(n)));
-            let run = train_one(&cache, n, seed, &args.fit, |_| {})?;
-            let dir = args.out.join(format!("frames-{}-seed-{seed}", Frames(n)));
+            bar.set_message(format!(
+                "{} frames, {} pooling, seed {seed}",
+                Frames(n),
+                pooling.name()
+            ));
+            let run = train_one(&cache, n, seed, pooling, &args.fit, |_| {})?;
+            // Mean-pooled heads keep the folder names they had before attention existed.
+            let dir = match pooling {
+                PoolingArg::Mean => args.out.join(format!("frames-{}-seed-{seed}", Frames(n))),
+                PoolingArg::Attention => args
+                    .out
+                    .join(format!("frames-{}-attention-seed-{seed}", Frames(n))),
+            };
             run.trained.head.save(&dir.join("head.safetensors"))?;
+            weights = parameters(&run.trained.head);
             if seed == args.seeds[0] {
                 curves.push(Curve {
-                    label: format!("{} frames (held out)", Frames(n)),
+                    label: format!("{} frames, {} (held out)", Frames(n), pooling.name()),
                     points: run
                         .trained
                         .epochs
@@ -579,6 +710,8 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
         let aurocs: Option<Vec<f64>> = figures.iter().map(|m| m.auroc).collect();
         rows.push(AblationRow {
             frames: Frames(n).to_string(),
+            pooling: pooling.name(),
+            parameters: weights,
             seeds: args.seeds.clone(),
             pearson: stat(&|m| m.pearson.unwrap_or(f64::NAN)),
             mse_normalized: stat(&|m| m.mse_normalized),
@@ -611,8 +744,8 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
     let mut md = format!(
         "Held-out figures ({} test trajectories), mean ± standard deviation over seeds {:?}; \
          {} settings: at most {} epochs, batch {}, lr {}{stopping}.\n\n\
-         | frames | Pearson r | MSE (z-scored) | RMSE | AUROC (success) | zero-shot CLIP r | training time (s) | images to embed |\n\
-         |---|---|---|---|---|---|---|---|\n",
+         | frames | pooling | weights | Pearson r | MSE (z-scored) | RMSE | AUROC (success) | zero-shot CLIP r | training time (s) | images to embed |\n\
+         |---|---|---|---|---|---|---|---|---|---|\n",
         rows.first().map_or(0, |r| r.test_trajectories),
         args.seeds,
         args.fit.recipe(),
@@ -622,8 +755,10 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
     );
     for r in &rows {
         md.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
             r.frames,
+            r.pooling,
+            r.parameters,
             pm(r.pearson),
             pm(r.mse_normalized),
             pm(r.rmse),
@@ -636,7 +771,7 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
     let worse: Vec<String> = rows
         .iter()
         .filter(|r| r.pearson.0 < r.zero_shot_pearson.0 || r.pearson.0.is_nan())
-        .map(|r| r.frames.clone())
+        .map(|r| format!("{} ({})", r.frames, r.pooling))
         .collect();
     let warning = (!worse.is_empty()).then(|| {
         format!(
@@ -660,7 +795,7 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
     loss_curves(
         &args.out.join("loss_curves.png"),
         &format!(
-            "held-out loss by frames per trajectory, seed {}",
+            "held-out loss by frames per trajectory and pooling, seed {}",
             args.seeds[0]
         ),
         curves,

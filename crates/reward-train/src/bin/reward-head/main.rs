@@ -3,12 +3,14 @@
 //! embeddings, evaluate it and ablate the number of frames.
 mod embed;
 mod fit;
+mod manifest;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use reward_train::roboreward::manifest::RewardMap;
+use reward_train::roboreward::synth::Tasks;
 
 /// Train and evaluate trajectory reward heads over a frozen CLIP (the RoboReward recipe).
 #[derive(Parser, Debug)]
@@ -62,7 +64,13 @@ enum Command {
         /// Share of trajectories marked "test"
         #[arg(long, default_value_t = 0.2)]
         test_fraction: f64,
+        /// Which tasks: today's colours and shapes, or order pairs (the same frames forward and
+        /// reversed, which only an order-aware head tells apart)
+        #[arg(long, value_enum, default_value_t = Tasks::Standard)]
+        tasks: Tasks,
     },
+    /// Write a manifest of a LeRobot dataset (v2.1 or v3.0): one episode a line, a span of its video
+    Manifest(manifest::ManifestArgs),
     /// Embed a manifest's sampled frames and instructions through a server's Embed, into a cache
     Embed(embed::EmbedArgs),
     /// Train a head on a cache (Adam, MSE on z-scored rewards); writes the head, loss curve, report
@@ -92,7 +100,9 @@ fn main() -> ExitCode {
             count,
             seed,
             test_fraction,
-        } => fit::synth(&out, count, seed, test_fraction),
+            tasks,
+        } => fit::synth(&out, count, seed, test_fraction, tasks),
+        Command::Manifest(a) => manifest::run(a),
         Command::Embed(a) => embed::run(a),
         Command::Train(a) => fit::train(a),
         Command::Eval(a) => fit::eval(a),
