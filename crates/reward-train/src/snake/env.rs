@@ -78,6 +78,9 @@ pub struct Step {
     pub frame: Option<Vec<u8>>,
     /// Whether the episode ended with this step.
     pub done: bool,
+    /// The frame after this step (before any reset), when the environment records every frame
+    /// ([`SnakeEnv::record_frames`]): what a trajectory head scores.
+    pub recorded: Option<Vec<u8>>,
 }
 
 /// One robot, its episode clock and its camera.
@@ -88,6 +91,8 @@ pub struct SnakeEnv {
     world: World,
     t: usize,
     renderer: Renderer,
+    record: bool,
+    start_color: Option<[f32; 3]>,
 }
 
 impl SnakeEnv {
@@ -102,6 +107,8 @@ impl SnakeEnv {
             world,
             t: 0,
             renderer: Renderer::default(),
+            record: false,
+            start_color: None,
         }
     }
 
@@ -125,21 +132,42 @@ impl SnakeEnv {
         self.renderer.render(&self.world.parts())
     }
 
+    /// Paints the robot `rgb` now and at every reset (`None`: the reset's random colours from the
+    /// next reset on).
+    pub fn set_start_color(&mut self, rgb: Option<[f32; 3]>) {
+        self.start_color = rgb;
+        if let Some(rgb) = rgb {
+            self.world.paint(rgb);
+        }
+    }
+
+    /// Whether every step's frame comes back in [`Step::recorded`] (for trajectory heads).
+    pub fn record_frames(&mut self, on: bool) {
+        self.record = on;
+    }
+
     /// Applies `action`; returns the frame when this step is scored, and resets after the last step.
     pub fn step(&mut self, action: &[f32]) -> Step {
         let (speeds, deltas) = split_action(action);
         self.world.step(&speeds, &deltas);
-        let frame = is_reward_step(self.t as isize, self.n_eval).then(|| self.render());
+        let scored = is_reward_step(self.t as isize, self.n_eval);
+        let recorded = (self.record || scored).then(|| self.render());
+        let frame = if scored { recorded.clone() } else { None };
+        let recorded = if self.record { recorded } else { None };
         self.t += 1;
         let done = self.t >= EPISODE_STEPS;
         if done {
             self.world = World::new(self.robot, &mut self.rng);
+            if let Some(rgb) = self.start_color {
+                self.world.paint(rgb);
+            }
             self.t = 0;
         }
         Step {
             obs: self.obs(),
             frame,
             done,
+            recorded,
         }
     }
 }

@@ -6,13 +6,15 @@
 //! - [`world`], [`render`], [`env`](mod@env): the robots, their frames, episodes and reward timing;
 //! - [`vocab`]: the colours and shapes captions and prompts name;
 //! - [`scorer`], [`clip_env`]: frames scored by the server (or the pixel-loss baseline), and the
-//!   vector environment that batches them;
+//!   vector environment that batches them; [`learned`]: whole episodes scored by a trajectory
+//!   reward head (`ScoreTrajectory`), the learned reward inside PPO;
 //! - [`ppo`]: the trainer; [`pendulum`]: the check that it learns at all;
 //! - [`dataset`]: the captioned pictures that trained `models/snake-clip`; [`plot`]: figures.
 
 pub mod clip_env;
 pub mod dataset;
 pub mod env;
+pub mod learned;
 pub mod pendulum;
 pub mod plot;
 pub mod ppo;

@@ -234,7 +234,7 @@ impl Scorer {
 }
 
 /// 64 x 64 RGB frames as the server's raw images.
-fn raw_images(frames: Vec<Vec<u8>>) -> Vec<Image> {
+pub(crate) fn raw_images(frames: Vec<Vec<u8>>) -> Vec<Image> {
     frames
         .into_iter()
         .map(|rgb| Image {

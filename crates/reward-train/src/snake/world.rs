@@ -117,6 +117,15 @@ impl World {
         }
     }
 
+    /// Paints every part `rgb` (the Octopus's hull stays red): a one-colour start, as the order
+    /// tasks' episodes begin.
+    pub fn paint(&mut self, rgb: [f32; 3]) {
+        let skip = usize::from(self.robot == Robot::Octopus);
+        for c in self.colors.iter_mut().skip(skip) {
+            *c = rgb;
+        }
+    }
+
     /// A world reset from `seed` alone.
     pub fn seeded(robot: Robot, seed: u64) -> Self {
         Self::new(robot, &mut StdRng::seed_from_u64(seed))

@@ -1,5 +1,6 @@
 //! `snake-ppo`: train the CLIP Snake with PPO on rewards from `reward-server`, and evaluate it.
 mod density;
+mod heads;
 mod run;
 mod table;
 
@@ -34,6 +35,9 @@ enum Command {
     Table(TableArgs),
     /// The study's reward-density sweep: train one goal at several n_eval, plot and tabulate.
     Density(DensityArgs),
+    /// Score deterministic roll-outs of a policy (or random ones) with trajectory heads, forward
+    /// and reversed, with the colour check at the start and the end.
+    Heads(heads::HeadsArgs),
 }
 
 /// Prompt templates, as the server's `TemplateSet`.
@@ -57,13 +61,41 @@ impl From<Templates> for TemplateSet {
     }
 }
 
-/// Where rewards come from.
-#[derive(Debug, Clone, Copy, ValueEnum, PartialEq)]
+/// Where rewards come from: `clip`, `pixel` or `head:NAME`.
+#[derive(Debug, Clone, PartialEq)]
 pub enum RewardKind {
     /// The server's CLIP similarity.
     Clip,
     /// Minus the mean squared pixel error to reference images (client-side).
     Pixel,
+    /// The server's trajectory head of this name (`ScoreTrajectory`), on whole episodes.
+    Head(String),
+}
+
+impl std::str::FromStr for RewardKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "clip" => Ok(Self::Clip),
+            "pixel" => Ok(Self::Pixel),
+            _ => match s.strip_prefix("head:") {
+                Some(name) if !name.is_empty() => Ok(Self::Head(name.into())),
+                _ => Err(format!(
+                    "unknown reward {s:?}: clip, pixel or head:NAME (a head the server serves)"
+                )),
+            },
+        }
+    }
+}
+
+impl std::fmt::Display for RewardKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Clip => f.write_str("clip"),
+            Self::Pixel => f.write_str("pixel"),
+            Self::Head(name) => write!(f, "head:{name}"),
+        }
+    }
 }
 
 /// Settings of one training run.
@@ -100,8 +132,10 @@ pub struct TrainArgs {
     /// Steps per environment per PPO rollout.
     #[arg(long, default_value_t = 120)]
     rollout: usize,
-    /// Reward source.
-    #[arg(long, value_enum, default_value = "clip")]
+    /// Reward source: `clip`, `pixel`, or `head:NAME`, the learned reward of the server's
+    /// trajectory head NAME on whole episodes (the instruction is --prompt, verbatim), mixed as
+    /// `--env-weight` r_env + `--head-weight` r_learned.
+    #[arg(long, default_value = "clip")]
     reward: RewardKind,
     /// Reference images for `--reward pixel`.
     #[arg(long)]
@@ -109,6 +143,21 @@ pub struct TrainArgs {
     /// Weight of the CLIP (or pixel) reward (the Snake has no reward of its own).
     #[arg(long, default_value_t = 1.0)]
     clip_reward_weight: f32,
+    /// With `--reward head:NAME`: alpha, the weight of r_env, the CLIP reward of --prompt on the
+    /// head's clock (the Snake has no reward of its own; 0: no `Similarity` calls).
+    #[arg(long, default_value_t = 0.0)]
+    env_weight: f32,
+    /// With `--reward head:NAME`: beta, the weight of r_learned, the head's score.
+    #[arg(long, default_value_t = 1.0)]
+    head_weight: f32,
+    /// With `--reward head:NAME`: also score the episode so far every K steps (K divides 30;
+    /// 0: only at the episode's end). Sets the observation's reward flags (replaces --n-eval).
+    #[arg(long, value_name = "K", default_value_t = 0)]
+    head_every: usize,
+    /// Start every episode (and the colour check's roll-outs) with the whole body this colour,
+    /// as the order tasks' episodes begin, instead of random colours per part.
+    #[arg(long, value_name = "COLOR")]
+    start_color: Option<Color>,
     /// Output directory: learning curve, frames, policy, summary.
     #[arg(long, default_value = "runs/snake")]
     out: PathBuf,
@@ -294,6 +343,7 @@ fn main() -> ExitCode {
         Some(Command::Table(args)) => table::table(&args),
         Some(Command::Density(args)) => density::density(&args),
         Some(Command::Dataset(args)) => run::dataset(&args),
+        Some(Command::Heads(args)) => heads::heads(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -11,6 +11,7 @@ use reward_server::client::ConnectArgs;
 use reward_train::snake::clip_env::ClipVecEnv;
 use reward_train::snake::dataset::{body_colors, prompt_color, share_mostly};
 use reward_train::snake::env::{ACTION_DIM, EPISODE_STEPS, OBS_DIM, SnakeEnv, split_action};
+use reward_train::snake::learned::{HeadClock, HeadScorer, LearnedReward, TrajectoryStats};
 use reward_train::snake::plot::{Curve, frame_grid, plot_curves};
 use reward_train::snake::ppo::{Agent, HIDDEN, PpoConfig, UpdateStats, train as ppo_train};
 use reward_train::snake::render::{FRAME_SIZE, save_png};
@@ -46,6 +47,30 @@ pub struct Summary {
     /// The colour check of the trained policy, when the prompt names one colour.
     #[serde(default)]
     color_check: Option<ColorCheck>,
+    /// The learned reward, with `--reward head:NAME`.
+    #[serde(default)]
+    learned: Option<LearnedSummary>,
+    /// The colour every episode started in (`--start-color`), if any.
+    #[serde(default)]
+    start_color: Option<Color>,
+}
+
+/// How a `--reward head:NAME` run mixed its reward, and what it sent to `ScoreTrajectory`.
+#[derive(Debug, Serialize, Deserialize)]
+pub struct LearnedSummary {
+    /// The head.
+    head: String,
+    /// alpha, the weight of r_env (the CLIP reward of the prompt).
+    env_weight: f32,
+    /// beta, the weight of r_learned (the head's score).
+    head_weight: f32,
+    /// Steps between learned rewards (30: only at the episode's end).
+    head_every: usize,
+    /// Mean over the last tenth of the episodes of their learned return (sum of served scores,
+    /// unweighted).
+    final_mean_learned_return: f32,
+    /// What was sent to `ScoreTrajectory`.
+    calls: TrajectoryStats,
 }
 
 impl Summary {
@@ -57,6 +82,16 @@ impl Summary {
     /// Wall-clock seconds of the run.
     pub fn seconds(&self) -> f64 {
         self.seconds
+    }
+
+    /// Steps between rewards the run was trained with (the observation's flags).
+    pub fn n_eval(&self) -> usize {
+        self.n_eval
+    }
+
+    /// The colour every episode started in, if the run set one.
+    pub fn start_color(&self) -> Option<Color> {
+        self.start_color
     }
 }
 
@@ -92,8 +127,10 @@ fn rollout(
     robot: Robot,
     n_eval: usize,
     seed: u64,
+    start: Option<Color>,
 ) -> anyhow::Result<(Vec<Vec<u8>>, [Part; PARTS])> {
     let mut env = SnakeEnv::new(robot, n_eval, seed);
+    env.set_start_color(start.map(Color::rgb));
     let mut frames = Vec::with_capacity(EPISODE_STEPS);
     for t in 0..EPISODE_STEPS {
         let action = agent.mean_actions(&env.obs())?;
@@ -116,11 +153,12 @@ fn color_check(
     n_eval: usize,
     color: Color,
     seeds: &[u64],
+    start: Option<Color>,
 ) -> anyhow::Result<(ColorCheck, Vec<Vec<u8>>)> {
     let mut bodies = Vec::new();
     let mut finals = Vec::new();
     for &seed in seeds {
-        let (frames, parts) = rollout(agent, robot, n_eval, seed)?;
+        let (frames, parts) = rollout(agent, robot, n_eval, seed, start)?;
         bodies.push(body_colors(robot, &parts));
         finals.push(frames.last().cloned().expect("a 30-step roll-out"));
     }
@@ -167,8 +205,9 @@ pub fn goal(prompt: &str, templates: Templates, learned: Option<&str>) -> Goal {
 }
 
 fn source(args: &TrainArgs) -> anyhow::Result<RewardSource> {
-    Ok(match args.reward {
-        RewardKind::Clip => RewardSource::Clip {
+    Ok(match &args.reward {
+        // r_env of a learned reward: the CLIP reward of the prompt.
+        RewardKind::Clip | RewardKind::Head(_) => RewardSource::Clip {
             connect: args.connect.clone(),
             goal: goal(&args.prompt, args.templates, args.learned_prompt.as_deref()),
         },
@@ -188,14 +227,30 @@ fn source(args: &TrainArgs) -> anyhow::Result<RewardSource> {
 pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
+    // A learned reward sets the clock: its rewards land every --head-every steps (or at the
+    // episode's end), and so do the observation's flags and r_env.
+    let clock = match &args.reward {
+        RewardKind::Head(_) => Some(HeadClock::new(args.head_every)?),
+        _ => None,
+    };
+    let n_eval = clock.map_or(args.n_eval, HeadClock::every);
     let mut env = ClipVecEnv::new(
         args.robot,
         args.envs,
-        args.n_eval,
+        n_eval,
         args.seed,
         Scorer::new(source(args)?)?,
-        args.clip_reward_weight,
-    );
+        if clock.is_some() {
+            args.env_weight
+        } else {
+            args.clip_reward_weight
+        },
+    )
+    .with_start_color(args.start_color.map(Color::rgb));
+    if let (RewardKind::Head(head), Some(clock)) = (&args.reward, clock) {
+        let scorer = HeadScorer::connect(&args.connect, head, &args.prompt)?;
+        env = env.with_learned(LearnedReward::new(scorer, args.head_weight, clock));
+    }
     let config = PpoConfig {
         total_steps: args.steps,
         rollout_steps: args.rollout,
@@ -244,13 +299,17 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
         Ok(())
     })?;
     agent.save(&args.out.join("policy.safetensors"))?;
+    let learned = match &args.reward {
+        RewardKind::Head(head) => Some(write_learned(args, head, &env, n_eval, episodes.len())?),
+        _ => None,
+    };
     let points: Vec<(f64, f64)> = episodes
         .iter()
         .map(|e| (e.global_step as f64, f64::from(e.episode_return)))
         .collect();
     plot_curves(
         &args.out.join("learning_curve.png"),
-        &match args.reward {
+        &match &args.reward {
             RewardKind::Clip => match &args.learned_prompt {
                 None => format!(
                     "CLIP reward: \"{}\" ({:?}, n_eval {})",
@@ -264,6 +323,10 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
             RewardKind::Pixel => format!(
                 "pixel-loss reward ({:?}, n_eval {})",
                 args.robot, args.n_eval
+            ),
+            RewardKind::Head(head) => format!(
+                "learned reward: head {head}, \"{}\" ({} r_env + {} r_head, every {n_eval} steps)",
+                args.prompt, args.env_weight, args.head_weight
             ),
         },
         "environment steps",
@@ -284,9 +347,10 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
             let (check, finals) = color_check(
                 &agent,
                 args.robot,
-                args.n_eval,
+                n_eval,
                 color,
                 &check_seeds(CHECK_ROLLOUTS),
+                args.start_color,
             )?;
             save_frames(
                 &args.out.join("final_frames.png"),
@@ -310,8 +374,8 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
         robot: args.robot,
         templates: format!("{:?}", args.templates).to_lowercase(),
         learned_prompt: args.learned_prompt.clone(),
-        reward: format!("{:?}", args.reward).to_lowercase(),
-        n_eval: args.n_eval,
+        reward: args.reward.to_string(),
+        n_eval,
         seed: args.seed,
         steps: args.steps,
         envs: args.envs,
@@ -328,6 +392,8 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
         },
         seconds,
         color_check,
+        learned,
+        start_color: args.start_color,
     };
     std::fs::write(
         args.out.join("summary.json"),
@@ -354,6 +420,57 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<Summary> {
         );
     }
     Ok(summary)
+}
+
+/// Writes a learned-reward run's `rewards.jsonl` (every reward's two terms) and
+/// `last_trajectory/NN.png` (env 0's last scored episode, reset frame first); summarises it.
+fn write_learned(
+    args: &TrainArgs,
+    head: &str,
+    env: &ClipVecEnv,
+    n_eval: usize,
+    episodes: usize,
+) -> anyhow::Result<LearnedSummary> {
+    let log = env.reward_log();
+    reward_server::atomic_file::write_with(&args.out.join("rewards.jsonl"), |w| {
+        for terms in log {
+            writeln!(w, "{}", serde_json::to_string(terms)?)?;
+        }
+        Ok(())
+    })?;
+    if let Some(frames) = env.last_trajectory() {
+        let dir = args.out.join("last_trajectory");
+        std::fs::create_dir_all(&dir)?;
+        for (k, frame) in frames.iter().enumerate() {
+            save_png(&dir.join(format!("{k:02}.png")), FRAME_SIZE, frame)?;
+        }
+    }
+    // Learned returns of each environment's episodes, in order: the sum of its served scores
+    // between resets (rewards land on the clock, and the last one on the episode's last step).
+    let per_episode = (EPISODE_STEPS / n_eval).max(1);
+    let mut by_env: Vec<Vec<f32>> = vec![Vec::new(); args.envs];
+    for t in log {
+        by_env[t.env].push(t.r_learned);
+    }
+    let mut returns: Vec<(usize, f32)> = Vec::new();
+    for scores in &by_env {
+        for (k, chunk) in scores.chunks(per_episode).enumerate() {
+            if chunk.len() == per_episode {
+                returns.push((k, chunk.iter().sum()));
+            }
+        }
+    }
+    returns.sort_by_key(|(k, _)| *k);
+    let returns: Vec<f32> = returns.into_iter().map(|(_, r)| r).collect();
+    let tenth = (episodes / 10).max(1).min(returns.len());
+    Ok(LearnedSummary {
+        head: head.into(),
+        env_weight: args.env_weight,
+        head_weight: args.head_weight,
+        head_every: n_eval,
+        final_mean_learned_return: mean(&returns[returns.len() - tenth..]),
+        calls: env.trajectory_stats(),
+    })
 }
 
 /// Trains `runs` on `jobs` threads at once (each run with its own server connection), or reuses
@@ -422,7 +539,7 @@ pub fn rollouts_scored(
 ) -> anyhow::Result<(Vec<f32>, Vec<Vec<u8>>)> {
     let (mut rewards, mut finals) = (Vec::new(), Vec::new());
     for &seed in seeds {
-        let (frames, _) = rollout(agent, robot, n_eval, seed)?;
+        let (frames, _) = rollout(agent, robot, n_eval, seed, None)?;
         finals.push(frames.last().cloned().expect("a 30-step roll-out"));
         rewards.push(mean(&scorer.score(frames)?.rewards));
     }
@@ -479,7 +596,8 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         None => prompt_color(&args.prompt),
     };
     if let Some(color) = color {
-        let (check, _) = color_check(&agent, args.robot, n_eval, color, &seeds)?;
+        let start = summary_of(&args.policy).and_then(|s| s.start_color);
+        let (check, _) = color_check(&agent, args.robot, n_eval, color, &seeds, start)?;
         println!(
             "colour check: {:.1}% of {} roll-outs end mostly {color} (parts {color} per roll-out: {:?})",
             100.0 * check.share,
