@@ -384,3 +384,38 @@ async fn the_server_side_request_timeout_applies_without_a_caller_deadline() {
     assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
     assert!(status.message().contains("--request-timeout"), "{status:?}");
 }
+
+/// A request's slot is free the moment its answer arrives: callers that send their next call
+/// at once, as many as the slots (with no reserve), are never refused.
+#[tokio::test]
+async fn callers_as_many_as_the_slots_are_never_refused_between_calls() {
+    let server = TestServer::start(&["--max-concurrent-requests", "4", "--fair-reserve", "0"]);
+    let channel = server.channel().await;
+    let tasks: Vec<_> = (0..4)
+        .map(|i| {
+            let mut client = reward_server::proto::reward_service_client::RewardServiceClient::new(
+                channel.clone(),
+            );
+            tokio::spawn(async move {
+                let mut refused = 0;
+                for _ in 0..150 {
+                    let request = SimilarityRequest {
+                        images: vec![frame(8, 8, i)],
+                        text: "a red snake".into(),
+                        ..Default::default()
+                    };
+                    if let Err(status) = client.similarity(request).await {
+                        assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+                        refused += 1;
+                    }
+                }
+                refused
+            })
+        })
+        .collect();
+    let mut refused = 0;
+    for t in tasks {
+        refused += t.await.unwrap();
+    }
+    assert_eq!(refused, 0, "calls refused with 4 callers on 4 slots");
+}

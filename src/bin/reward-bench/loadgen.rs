@@ -85,6 +85,8 @@ pub struct Run {
     pub p99_ms: f64,
     /// Calls measured.
     pub calls: u64,
+    /// Calls refused with RESOURCE_EXHAUSTED (retried after their `RetryInfo` delay).
+    pub refused: u64,
 }
 
 /// Everything one benchmark run found.
@@ -178,6 +180,7 @@ fn median_run(runs: &[Run]) -> Run {
         p50_ms: median(runs.iter().map(|r| r.p50_ms).collect()),
         p99_ms: median(runs.iter().map(|r| r.p99_ms).collect()),
         calls: runs.iter().map(|r| r.calls).sum(),
+        refused: runs.iter().map(|r| r.refused).sum(),
     }
 }
 
@@ -192,6 +195,7 @@ fn summarize(name: impl Into<String>, h: &Histogram<u64>, items: u64, elapsed: D
         p50_ms: h.value_at_quantile(0.5) as f64 / 1e3,
         p99_ms: h.value_at_quantile(0.99) as f64 / 1e3,
         calls: h.len(),
+        refused: 0,
     }
 }
 
@@ -648,6 +652,7 @@ fn python_reference(python: &Path, vision: &Path, config: &BenchConfig) -> anyho
         p50_ms: answer.p50_ms,
         p99_ms: f64::NAN,
         calls: answer.calls,
+        refused: 0,
     })
 }
 
@@ -750,12 +755,22 @@ async fn load(addr: &str, callers: usize, seconds: f64) -> anyhow::Result<Run> {
                 let mut h = histogram();
                 // Items inside the window: a call that straddles an edge counts by its share.
                 let mut share = 0.0f64;
+                let mut refused = 0u64;
                 loop {
                     let t = Instant::now();
                     if t >= deadline {
                         break;
                     }
-                    client.similarity(request.clone()).await?;
+                    // A refusal is retried after the delay it names, as a training worker's
+                    // client would; it is counted, not measured.
+                    if let Err(status) = client.similarity(request.clone()).await {
+                        if status.code() != tonic::Code::ResourceExhausted {
+                            return Err(status);
+                        }
+                        refused += 1;
+                        tokio::time::sleep(retry_delay(&status)).await;
+                        continue;
+                    }
                     let end = Instant::now();
                     let inside = end.min(deadline).saturating_duration_since(t.max(started));
                     share += inside.as_secs_f64() / end.duration_since(t).as_secs_f64().max(1e-9);
@@ -764,16 +779,18 @@ async fn load(addr: &str, callers: usize, seconds: f64) -> anyhow::Result<Run> {
                             .ok();
                     }
                 }
-                Ok::<_, tonic::Status>((h, share))
+                Ok::<_, tonic::Status>((h, share, refused))
             })
         })
         .collect();
     let mut all = histogram();
     let mut items = 0.0;
+    let mut refused = 0;
     for t in tasks {
-        let (h, share) = t.await??;
+        let (h, share, r) = t.await??;
         all.add(h).ok();
         items += share;
+        refused += r;
     }
     let elapsed = deadline.saturating_duration_since(started);
     Ok(Run {
@@ -782,7 +799,17 @@ async fn load(addr: &str, callers: usize, seconds: f64) -> anyhow::Result<Run> {
         p50_ms: all.value_at_quantile(0.5) as f64 / 1e3,
         p99_ms: all.value_at_quantile(0.99) as f64 / 1e3,
         calls: all.len(),
+        refused,
     })
+}
+
+/// The delay a refusal's `RetryInfo` names, 10 ms without one.
+fn retry_delay(status: &tonic::Status) -> Duration {
+    use tonic_types::StatusExt;
+    status
+        .get_details_retry_info()
+        .and_then(|info| info.retry_delay)
+        .unwrap_or(Duration::from_millis(10))
 }
 
 /// The report as the README's table, with the ratios the targets are stated in.
@@ -818,6 +845,12 @@ pub fn render(report: &Report) -> String {
             per_image_ms,
             report.preprocess_jpeg640_ms,
             100.0 * report.preprocess_jpeg640_ms / per_image_ms,
+        );
+    }
+    for r in report.server.iter().filter(|r| r.refused > 0) {
+        out += &format!(
+            "{}: {} calls refused with RESOURCE_EXHAUSTED and retried after their RetryInfo delay (one tenant alone holds at most 1 - --fair-reserve of --max-concurrent-requests)\n",
+            r.name, r.refused
         );
     }
     if let Some(p) = &report.python_batch32 {

@@ -151,6 +151,9 @@ struct Outcome {
 impl Outcome {
     /// Records the request's end with `code` and, for a refusal, its reason.
     fn record(self, code: Code, reason: Option<&str>) {
+        // The slot and bytes go back the moment the answer is out, whenever the request's body
+        // and extensions (which share the ticket) are dropped.
+        self.ticket.release();
         let Some(rpc) = self.rpc else { return };
         let status = code_label(code);
         let elapsed = self.started.elapsed();

@@ -60,7 +60,7 @@ pub(crate) struct Ticket {
     tenant_label: OnceLock<Arc<str>>,
     /// The caller reset the stream mid-message.
     body_broken: AtomicBool,
-    /// Pool permits (a request slot, body bytes) held until the request ends.
+    /// Pool permits (a request slot, body bytes) held until the request ends ([`Ticket::release`]).
     held: Mutex<Vec<PoolPermit>>,
 }
 
@@ -90,6 +90,12 @@ impl Ticket {
             Some(last) => last.merge(permit),
             None => held.push(permit),
         }
+    }
+
+    /// Gives back every permit held: the request has ended (its answer is sent, or its caller
+    /// left), even if its body or extensions are dropped later.
+    pub(crate) fn release(&self) {
+        self.held.lock().unwrap_or_else(|p| p.into_inner()).clear();
     }
 
     /// Notes that the request body failed (the caller reset the stream).
