@@ -17,13 +17,14 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 import pytest
 from stack import MODEL, REPO
 
-from reward_client import NO_RETRY, RewardClient
+from reward_client import NO_RETRY, RewardClient, RewardError
+from reward_client.testing import wait_for
 
 sys.path.insert(0, str(REPO / "tools"))
 chaos = importlib.import_module("chaos")
@@ -60,7 +61,9 @@ def test_the_shipped_configuration_is_valid() -> None:
 def stack(binary: Any) -> Iterator[tuple[list[Any], Any]]:
     """Three tiny-clip replicas (--drain-delay 2s) behind HAProxy, all UP."""
     args = ["--threads", "1", "--drain-delay", "2s"]
-    replicas = [chaos.Replica(str(binary), str(MODEL), args, f"r{i}") for i in range(1, 4)]
+    replicas = [
+        chaos.Replica(str(binary), str(MODEL), args, f"r{i}") for i in range(1, 4)
+    ]
     proxy = None
     try:
         for r in replicas:
@@ -78,10 +81,14 @@ def stack(binary: Any) -> Iterator[tuple[list[Any], Any]]:
 
 
 def _served(replicas: list[Any]) -> list[float]:
-    return [r.server.metric("reward_requests_total", rpc="Similarity") for r in replicas]
+    return [
+        r.server.metric("reward_requests_total", rpc="Similarity") for r in replicas
+    ]
 
 
-def test_calls_are_balanced_one_by_one_over_the_replicas(stack: tuple[list[Any], Any]) -> None:
+def test_calls_are_balanced_one_by_one_over_the_replicas(
+    stack: tuple[list[Any], Any],
+) -> None:
     replicas, proxy = stack
     # One client, so one HTTP/2 connection to HAProxy: spreading its calls takes an L7 balancer.
     with RewardClient(proxy.address, timeout=30, retry=NO_RETRY) as client:
@@ -92,29 +99,66 @@ def test_calls_are_balanced_one_by_one_over_the_replicas(stack: tuple[list[Any],
     assert min(served) >= 8, served
 
 
+class _Load:
+    """Four callers through HAProxy until the block ends: the calls made and the failures seen."""
+
+    def __init__(self, proxy: Any, retry: Any) -> None:
+        self.failures: list[str] = []
+        self.calls = 0
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._threads = [
+            threading.Thread(target=self._call, args=(proxy.address, retry))
+            for _ in range(4)
+        ]
+
+    def _call(self, address: str, retry: Any) -> None:
+        kwargs = {} if retry is None else {"retry": retry}
+        with RewardClient(address, timeout=30, **kwargs) as client:
+            while not self._stop.is_set():
+                try:
+                    client.similarity(FRAME, "a red snake")
+                except RewardError as e:
+                    self.failures.append(str(e))
+                with self._lock:
+                    self.calls += 1
+
+    def more_calls(self, n: int, timeout: float = 20) -> None:
+        """Waits until `n` more calls have ended than now."""
+        with self._lock:
+            goal = self.calls + n
+        assert wait_for(lambda: self.calls >= goal, timeout, 0.05), (
+            f"{self.calls} of {goal} calls in {timeout} s"
+        )
+
+    def __enter__(self) -> Self:
+        for t in self._threads:
+            t.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join()
+
+
+def _wait_served(replica: Any, timeout: float = 20) -> None:
+    """Waits until `replica` has answered a Similarity call since it (re)started."""
+
+    def served() -> bool:
+        return bool(
+            replica.server.metric("reward_requests_total", rpc="Similarity") > 0
+        )
+
+    assert wait_for(served, timeout, 0.05), f"{replica.name} got no call in {timeout} s"
+
+
 def test_sigterm_takes_a_replica_out_before_it_drains_and_no_call_fails(
     stack: tuple[list[Any], Any],
 ) -> None:
     replicas, proxy = stack
-    failures: list[str] = []
-    calls = 0
-    stop = threading.Event()
-
-    def load() -> None:
-        nonlocal calls
-        with RewardClient(proxy.address, timeout=30, retry=NO_RETRY) as client:
-            while not stop.is_set():
-                try:
-                    client.similarity(FRAME, "a red snake")
-                except Exception as e:
-                    failures.append(str(e))
-                calls += 1
-
-    threads = [threading.Thread(target=load) for _ in range(4)]
-    for t in threads:
-        t.start()
-    try:
-        time.sleep(1)
+    with _Load(proxy, NO_RETRY) as load:
+        load.more_calls(20)
         watcher = proxy.watch_down("r2")
         started = time.monotonic()
         replicas[1].terminate()
@@ -125,47 +169,22 @@ def test_sigterm_takes_a_replica_out_before_it_drains_and_no_call_fails(
         assert exited >= 2.0, exited
         replicas[1].start()
         proxy.wait_state("r2", "UP", timeout=15)
-        time.sleep(1)
-    finally:
-        stop.set()
-        for t in threads:
-            t.join()
+        _wait_served(replicas[1])
     # Without client retries: HAProxy alone kept every call away from the draining replica.
-    assert failures == []
-    assert calls > 50
-    assert replicas[1].server.metric("reward_requests_total", rpc="Similarity") > 0
+    assert load.failures == []
+    assert load.calls > 50
 
 
 def test_a_killed_replica_costs_no_call(stack: tuple[list[Any], Any]) -> None:
     replicas, proxy = stack
-    failures: list[str] = []
-    calls = 0
-    stop = threading.Event()
-
-    def load() -> None:
-        nonlocal calls
-        with RewardClient(proxy.address, timeout=30) as client:
-            while not stop.is_set():
-                try:
-                    client.similarity(FRAME, "a red snake")
-                except Exception as e:
-                    failures.append(str(e))
-                calls += 1
-
-    threads = [threading.Thread(target=load) for _ in range(4)]
-    for t in threads:
-        t.start()
-    try:
-        time.sleep(1)
+    with _Load(proxy, None) as load:
+        load.more_calls(20)
         replicas[0].kill()
         proxy.wait_state("r1", "DOWN", timeout=5)
-        time.sleep(1)
+        # Calls go on over the two replicas left.
+        load.more_calls(20)
         replicas[0].start()
         proxy.wait_state("r1", "UP", timeout=15)
-        time.sleep(1)
-    finally:
-        stop.set()
-        for t in threads:
-            t.join()
-    assert failures == []
-    assert calls > 50
+        _wait_served(replicas[0])
+    assert load.failures == []
+    assert load.calls > 50

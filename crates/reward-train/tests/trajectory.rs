@@ -11,7 +11,7 @@ mod common;
 
 use std::path::Path;
 use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use cli::{jsonl, ok, reward_head, s};
 use common::{TestServer, encoded, repo, snake_clip};
@@ -199,18 +199,15 @@ async fn served_trajectory_rewards_equal_the_trainers_and_heads_reload() {
     let tmp = dir.path().join("incoming.safetensors");
     std::fs::copy(head_b.join("head.safetensors"), &tmp).unwrap();
     std::fs::rename(&tmp, &served).unwrap();
-    let deadline = Instant::now() + Duration::from_secs(20);
-    loop {
-        let info = client.info(InfoRequest {}).await.unwrap().into_inner();
-        if info.heads[0].sha256 != sha_a {
-            break;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the changed head was not reloaded"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    server
+        .wait_for_metric(
+            "reward_head_reloads_total{head=\"synth\",result=\"ok\"}",
+            |n| n >= 1.0,
+            Duration::from_secs(20),
+        )
+        .await;
+    let info = client.info(InfoRequest {}).await.unwrap().into_inner();
+    assert_ne!(info.heads[0].sha256, sha_a, "the changed head is served");
     check(
         client
             .score_trajectory(request())
