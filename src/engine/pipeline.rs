@@ -259,60 +259,21 @@ impl Engine {
         if *text.provider() != provider {
             tracing::warn!(vision = %provider, text = %text.provider(), "the towers run on different providers");
         }
+        // The served path against the fp32 CPU provider: it may fall back to the CPU here, so
+        // the GPU batch size and the warm-up follow the decision.
+        let (provider, fidelity) = check_fidelity(
+            &config,
+            &env,
+            &model,
+            &tokenizer,
+            (&mut vision, &mut text, provider),
+            &mut device_reason,
+        )?;
         if let Some(batch) = config.gpu_max_batch.filter(|_| provider.is_gpu()) {
             config.max_batch = batch;
         }
         if provider != Provider::Cpu {
             warm_up(&mut vision, config.max_batch, &model.vision_onnx)?;
-        }
-        let mut provider = provider;
-        let mut fidelity = Fidelity::EXACT;
-        if provider != Provider::Cpu {
-            // The served path against the fp32 CPU provider on the same graph files.
-            let reference = SessionOptions {
-                device: Device::default(),
-                provider_options: Default::default(),
-                io_binding: IoBindingMode::Off,
-                ..config.session.clone()
-            };
-            let mut reference_vision =
-                VisionTower::load(&env, &model.vision_onnx, &reference, model.image.crop_size)?;
-            let mut reference_text = TextTower::load(
-                &env,
-                &model.text_onnx,
-                &reference,
-                model.context_length,
-                config.pad_text_to_context,
-            )?;
-            let probes = Probes::new(&model.image, &tokenizer)
-                .map_err(|e| StartupError::malformed(&model.vision_onnx, e))?;
-            fidelity = fidelity::measure(
-                &probes,
-                (&mut vision, &mut text),
-                (&mut reference_vision, &mut reference_text),
-            )
-            .map_err(|e| {
-                StartupError::malformed(&model.vision_onnx, format!("fidelity probe failed: {e}"))
-            })?;
-            tracing::info!(device = %provider, %fidelity, min_fidelity = %config.min_fidelity, "fidelity against the fp32 CPU provider");
-            if fidelity.lowest() < config.min_fidelity {
-                if config.device != DeviceRequest::Auto {
-                    return Err(StartupError::Runtime(format!(
-                        "--device {provider} is not faithful to the fp32 CPU provider on this model: fidelity {fidelity} is below --min-fidelity {} (lower --min-fidelity, pick another --device or --openvino-precision, or use --device auto, which falls back)",
-                        config.min_fidelity
-                    )));
-                }
-                tracing::warn!(device = %provider, %fidelity, min_fidelity = %config.min_fidelity,
-                    "the chosen path is not faithful enough; falling back to the CPU provider in fp32");
-                device_reason = format!(
-                    "{device_reason}; fell back to cpu: fidelity {fidelity} below --min-fidelity {}",
-                    config.min_fidelity
-                );
-                vision = reference_vision;
-                text = reference_text;
-                provider = Provider::Cpu;
-                fidelity = Fidelity::EXACT;
-            }
         }
         crate::metrics::fidelity(&fidelity);
         // "off", or where the bound buffers live ("page-locked" on CUDA and TensorRT).
@@ -713,6 +674,64 @@ impl Engine {
         }
         Ok(score_with(&loaded, &rows, &plan.picks, &texts))
     }
+}
+
+/// Compares the towers on `provider` with the fp32 CPU provider's on the probes
+/// ([`crate::onnx::fidelity`]); returns the provider served and its fidelity. Below
+/// `--min-fidelity`, `auto` swaps in the CPU sessions (noting why in `reason`) and an explicit
+/// device is refused. The CPU provider is the reference itself and is not checked.
+fn check_fidelity(
+    config: &EngineConfig,
+    env: &ort::environment::Environment,
+    model: &ModelDir,
+    tokenizer: &ClipTokenizer,
+    (vision, text, provider): (&mut VisionTower, &mut TextTower, Provider),
+    reason: &mut String,
+) -> Result<(Provider, Fidelity), StartupError> {
+    if provider == Provider::Cpu {
+        return Ok((provider, Fidelity::EXACT));
+    }
+    let reference = SessionOptions {
+        device: Device::default(),
+        provider_options: Default::default(),
+        io_binding: IoBindingMode::Off,
+        ..config.session.clone()
+    };
+    let mut reference_vision =
+        VisionTower::load(env, &model.vision_onnx, &reference, model.image.crop_size)?;
+    let mut reference_text = TextTower::load(
+        env,
+        &model.text_onnx,
+        &reference,
+        model.context_length,
+        config.pad_text_to_context,
+    )?;
+    let probes = Probes::new(&model.image, tokenizer)
+        .map_err(|e| StartupError::malformed(&model.vision_onnx, e))?;
+    let fidelity = fidelity::measure(
+        &probes,
+        (&mut *vision, &mut *text),
+        (&mut reference_vision, &mut reference_text),
+    )
+    .map_err(|e| {
+        StartupError::malformed(&model.vision_onnx, format!("fidelity probe failed: {e}"))
+    })?;
+    let min = config.min_fidelity;
+    tracing::info!(device = %provider, %fidelity, min_fidelity = %min, "fidelity against the fp32 CPU provider");
+    if fidelity.lowest() >= min {
+        return Ok((provider, fidelity));
+    }
+    if config.device != DeviceRequest::Auto {
+        return Err(StartupError::Runtime(format!(
+            "--device {provider} is not faithful to the fp32 CPU provider on this model: fidelity {fidelity} is below --min-fidelity {min} (lower --min-fidelity, pick another --device or --openvino-precision, or use --device auto, which falls back)"
+        )));
+    }
+    tracing::warn!(device = %provider, %fidelity, min_fidelity = %min,
+        "the chosen path is not faithful enough; falling back to the CPU provider in fp32");
+    *reason = format!("{reason}; fell back to cpu: fidelity {fidelity} below --min-fidelity {min}");
+    *vision = reference_vision;
+    *text = reference_text;
+    Ok((Provider::Cpu, Fidelity::EXACT))
 }
 
 /// Runs the vision tower once at every batch size a batch can take (powers of two up to
