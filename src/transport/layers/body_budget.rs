@@ -79,6 +79,7 @@ impl Check for BodyBudget {
             charged: 0,
             stall_after: self.stall_after,
             stall: None,
+            stall_armed: false,
         });
         Ok(())
     }
@@ -102,8 +103,10 @@ struct Watched {
     charged: u64,
     /// Longest gap between frames of a reward RPC's body.
     stall_after: Duration,
-    /// The gap's timer, armed while the body waits for its next frame.
+    /// The gap's timer: made at the first wait, reset at each later one.
     stall: Option<Pin<Box<Sleep>>>,
+    /// The timer was set for the wait in progress.
+    stall_armed: bool,
 }
 
 impl Watched {
@@ -113,10 +116,14 @@ impl Watched {
         if self.budget.is_none() {
             return false;
         }
-        let after = self.stall_after;
-        let timer = self
-            .stall
-            .get_or_insert_with(|| Box::pin(tokio::time::sleep(after)));
+        if !std::mem::replace(&mut self.stall_armed, true) {
+            let deadline = tokio::time::Instant::now() + self.stall_after;
+            match &mut self.stall {
+                Some(timer) => timer.as_mut().reset(deadline),
+                None => self.stall = Some(Box::pin(tokio::time::sleep_until(deadline))),
+            }
+        }
+        let timer = self.stall.as_mut().expect("armed above");
         timer.as_mut().poll(cx).is_ready()
     }
 
@@ -167,7 +174,7 @@ impl http_body::Body for Watched {
         let polled = Pin::new(&mut self.inner).poll_frame(cx);
         if polled.is_pending() {
             if self.stalled(cx) {
-                self.stall = None;
+                self.stall_armed = false;
                 metrics::counter!("reward_stalled_requests_total").increment(1);
                 return Poll::Ready(Some(Err(status_for(
                     Code::DeadlineExceeded,
@@ -181,7 +188,7 @@ impl http_body::Body for Watched {
             }
             return polled;
         }
-        self.stall = None;
+        self.stall_armed = false;
         match &polled {
             Poll::Ready(Some(Err(_))) => self.ticket.mark_body_broken(),
             Poll::Ready(Some(Ok(frame))) => {
@@ -234,6 +241,7 @@ mod tests {
             charged: 0,
             stall_after: Duration::from_secs(10),
             stall: None,
+            stall_armed: false,
         }
     }
 
