@@ -50,17 +50,26 @@ pub struct Limits {
     /// Longest custom template in bytes.
     #[arg(long, env = "REWARD_MAX_TEMPLATE_BYTES", default_value_t = 1024)]
     pub max_template_bytes: usize,
-    /// Most reward RPCs running at once; more are refused with RESOURCE_EXHAUSTED before their
-    /// message is read.
+    /// Most reward RPCs running at once; more wait for a slot (--max-waiting-requests), before
+    /// their message is read.
     #[arg(long, env = "REWARD_MAX_CONCURRENT_REQUESTS", default_value_t = 64)]
     pub max_concurrent_requests: usize,
+    /// Most reward RPCs waiting for a request slot, served in fair order as slots free; more
+    /// are refused with RESOURCE_EXHAUSTED (0: refuse as soon as the slots are full).
+    #[arg(long, env = "REWARD_MAX_WAITING_REQUESTS", default_value_t = 256)]
+    pub max_waiting_requests: usize,
+    /// Longest a reward RPC waits for a request slot before it is refused with
+    /// RESOURCE_EXHAUSTED, e.g. "5s" (the caller's deadline may end it sooner).
+    #[arg(long, env = "REWARD_ADMISSION_WAIT", default_value = "5s", value_parser = humantime::parse_duration)]
+    pub admission_wait: Duration,
     /// Most bytes of request messages held at once, server-wide; a message that arrives while
     /// the budget is spent is refused with RESOURCE_EXHAUSTED. At least --max-message-bytes.
     #[arg(long, env = "REWARD_MAX_INFLIGHT_REQUEST_BYTES", default_value_t = 256 << 20)]
     pub max_inflight_request_bytes: u64,
-    /// The part of each bounded pool (concurrent requests, request bytes, queue slots), 0 to 0.9,
-    /// kept for tenants within their weighted fair share: a tenant alone uses the rest, and one
-    /// over its share is refused (TENANT_OVER_SHARE) before one within it (docs/sharing.md).
+    /// The part of each bounded pool (request bytes, queue slots, places to wait for a request
+    /// slot; the request slots themselves when --max-waiting-requests is 0), 0 to 0.9, kept for
+    /// tenants within their weighted fair share: a tenant alone uses the rest, and one over its
+    /// share is refused (TENANT_OVER_SHARE) before one within it (docs/sharing.md).
     #[arg(long, env = "REWARD_FAIR_RESERVE", default_value_t = 0.25, value_parser = fraction)]
     pub fair_reserve: f64,
 }
@@ -105,5 +114,7 @@ mod tests {
         assert_eq!(l.max_concurrent_requests, 64);
         assert_eq!(l.max_message_bytes, 64 << 20);
         assert_eq!(l.fair_reserve, 0.25);
+        assert_eq!(l.max_waiting_requests, 256);
+        assert_eq!(l.admission_wait, Duration::from_secs(5));
     }
 }

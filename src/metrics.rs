@@ -210,6 +210,16 @@ fn describe() {
     );
     metrics::counter!("reward_deadline_estimate_misses_total").increment(0);
     metrics::counter!("reward_text_cache_hits_total").increment(0);
+    describe_gauge!(
+        "reward_admission_waiting",
+        "reward RPCs waiting for a request slot (--max-waiting-requests)"
+    );
+    describe_histogram!(
+        "reward_admission_wait_seconds",
+        Unit::Seconds,
+        "time an admitted reward RPC waited for its request slot (0 when one was free)"
+    );
+    metrics::gauge!("reward_admission_waiting").set(0.0);
 }
 
 /// The refusal reasons a tenant's series start with, so dashboards see 0 rather than no data.

@@ -26,7 +26,7 @@ use crate::transport::connection::ConnectionLimits;
 use crate::transport::layers::CheckLayer;
 use crate::transport::layers::RecentLatency;
 use crate::transport::layers::accounting::{AccountingLayer, InFlight};
-use crate::transport::layers::admission::Admission;
+use crate::transport::layers::admission::AdmissionLayer;
 use crate::transport::layers::authentication::Authentication;
 use crate::transport::layers::body_budget::BodyBudget;
 use crate::transport::layers::deadline::DeadlineLayer;
@@ -304,13 +304,12 @@ async fn serve(
         ))
         .layer(DeadlineLayer::new(config.request_timeout))
         .layer(CheckLayer(Authentication::new(access.keys.clone())))
-        .layer(CheckLayer(Admission::new(
-            limits.max_concurrent_requests,
-            limits.fair_reserve,
+        .layer(AdmissionLayer::new(
+            limits,
             access.tenants.clone(),
             config.tenant_from_client_cert,
             recent.clone(),
-        )))
+        ))
         .layer(CheckLayer(BodyBudget::new(
             limits.max_inflight_request_bytes,
             limits.fair_reserve,

@@ -195,6 +195,8 @@ async fn a_request_body_that_stops_arriving_fails_at_the_header_deadline_and_fre
         "1s",
         "--max-concurrent-requests",
         "1",
+        "--max-waiting-requests",
+        "0",
         "--idle-timeout",
         "60s",
     ]);

@@ -203,10 +203,17 @@ async fn a_full_queue_answers_resource_exhausted_and_recovers() {
     assert!(after.is_ok());
 }
 
-/// Too many requests at once are refused before their messages are read.
+/// Too many requests at once, with no place to wait, are refused before their messages are read.
 #[tokio::test]
 async fn concurrent_requests_are_capped() {
-    let server = TestServer::start(&["--max-concurrent-requests", "2", "--max-batch", "1"]);
+    let server = TestServer::start(&[
+        "--max-concurrent-requests",
+        "2",
+        "--max-waiting-requests",
+        "0",
+        "--max-batch",
+        "1",
+    ]);
     let outcomes = concurrent_embeds(&server, 8, |i| {
         (0..16).map(|k| frame(320, 240, i * 16 + k)).collect()
     })
@@ -385,20 +392,21 @@ async fn the_server_side_request_timeout_applies_without_a_caller_deadline() {
     assert!(status.message().contains("--request-timeout"), "{status:?}");
 }
 
-/// A request's slot is free the moment its answer arrives: callers that send their next call
-/// at once, as many as the slots (with no reserve), are never refused.
+/// A request's slot is free the moment its answer arrives, and a tenant alone uses every slot:
+/// three times as many callers as slots, with default flags otherwise, wait their turn and are
+/// never refused.
 #[tokio::test]
-async fn callers_as_many_as_the_slots_are_never_refused_between_calls() {
-    let server = TestServer::start(&["--max-concurrent-requests", "4", "--fair-reserve", "0"]);
+async fn callers_beyond_the_slots_wait_their_turn_and_are_never_refused() {
+    let server = TestServer::start(&["--max-concurrent-requests", "4"]);
     let channel = server.channel().await;
-    let tasks: Vec<_> = (0..4)
+    let tasks: Vec<_> = (0..12)
         .map(|i| {
             let mut client = reward_server::proto::reward_service_client::RewardServiceClient::new(
                 channel.clone(),
             );
             tokio::spawn(async move {
                 let mut refused = 0;
-                for _ in 0..150 {
+                for _ in 0..60 {
                     let request = SimilarityRequest {
                         images: vec![frame(8, 8, i)],
                         text: "a red snake".into(),
@@ -417,5 +425,125 @@ async fn callers_as_many_as_the_slots_are_never_refused_between_calls() {
     for t in tasks {
         refused += t.await.unwrap();
     }
-    assert_eq!(refused, 0, "calls refused with 4 callers on 4 slots");
+    assert_eq!(refused, 0, "calls refused with 12 callers on 4 slots");
+    assert_eq!(server.metric("reward_admission_wait_seconds_count"), 720.0);
+    assert_eq!(server.metric("reward_admission_waiting"), 0.0);
+}
+
+/// Waiting for a request slot is bounded three ways: by the places in the line (a tenant alone
+/// takes those before the fair reserve, `--max-waiting-requests`), by `--admission-wait`, and by
+/// the caller's deadline. A waiter is served as soon as a slot frees, and none is left behind.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn waiting_for_a_slot_is_bounded_in_places_time_and_deadline() {
+    use reward_server::proto::InfoRequest;
+    use tonic_types::StatusExt;
+    let server = TestServer::start(&[
+        "--max-concurrent-requests",
+        "1",
+        "--max-waiting-requests",
+        "4",
+        "--admission-wait",
+        "500ms",
+        "--header-timeout",
+        "3s",
+        "--idle-timeout",
+        "60s",
+    ]);
+    let channel = server.channel().await;
+    let client =
+        || reward_server::proto::reward_service_client::RewardServiceClient::new(channel.clone());
+    // A body that never arrives holds the only slot until the 3 s header deadline.
+    let _stuck = common::stuck_stream(&server.addr);
+    let held_since = Instant::now();
+    server
+        .wait_for_metric(
+            "reward_requests_in_flight",
+            |n| n >= 1.0,
+            Duration::from_secs(5),
+        )
+        .await;
+    let busy_reason = |s: &tonic::Status| {
+        assert_eq!(s.code(), Code::ResourceExhausted, "{s:?}");
+        let details = s.get_error_details();
+        assert!(details.retry_info().is_some(), "{s:?}");
+        details.error_info().expect("ErrorInfo").reason.clone()
+    };
+    // Three wait: the line's places before its reserve.
+    let waiters: Vec<_> = (0..3)
+        .map(|_| {
+            let mut c = client();
+            tokio::spawn(async move { (c.info(InfoRequest {}).await, Instant::now()) })
+        })
+        .collect();
+    server
+        .wait_for_metric(
+            "reward_admission_waiting",
+            |n| n == 3.0,
+            Duration::from_secs(5),
+        )
+        .await;
+    let sent = Instant::now();
+    let refused = client().info(InfoRequest {}).await.unwrap_err();
+    assert!(
+        sent.elapsed() < Duration::from_millis(400),
+        "no place: refused at once"
+    );
+    assert_eq!(busy_reason(&refused), "SERVER_BUSY");
+    for w in waiters {
+        let (outcome, ended) = w.await.unwrap();
+        assert_eq!(busy_reason(&outcome.unwrap_err()), "SERVER_BUSY");
+        let waited = ended - sent;
+        assert!(
+            waited < Duration::from_millis(2500),
+            "gave up at --admission-wait, after {waited:?}"
+        );
+    }
+    // A caller whose deadline passes while it waits leaves the line (the server answers
+    // DEADLINE_EXCEEDED just before the client's own timer would cancel).
+    let mut short = tonic::Request::new(InfoRequest {});
+    short.set_timeout(Duration::from_millis(200));
+    let status = client().info(short).await.unwrap_err();
+    assert!(
+        matches!(status.code(), Code::DeadlineExceeded | Code::Cancelled),
+        "{status:?}"
+    );
+    server
+        .wait_for_metric(
+            "reward_admission_waiting",
+            |n| n == 0.0,
+            Duration::from_secs(5),
+        )
+        .await;
+    // Waiting long enough, a caller gets the slot the stalled body gives back.
+    let server_wait = TestServer::start(&[
+        "--max-concurrent-requests",
+        "1",
+        "--header-timeout",
+        "1s",
+        "--idle-timeout",
+        "60s",
+    ]);
+    let _stuck = common::stuck_stream(&server_wait.addr);
+    server_wait
+        .wait_for_metric(
+            "reward_requests_in_flight",
+            |n| n >= 1.0,
+            Duration::from_secs(5),
+        )
+        .await;
+    let started = Instant::now();
+    server_wait
+        .client()
+        .await
+        .info(InfoRequest {})
+        .await
+        .expect("served once the slot frees");
+    assert!(
+        started.elapsed() >= Duration::from_millis(300),
+        "it waited for the slot ({:?})",
+        started.elapsed()
+    );
+    assert!(server_wait.metric("reward_admission_wait_seconds_sum") >= 0.3);
+    assert_eq!(server_wait.metric("reward_admission_waiting"), 0.0);
+    assert!(held_since.elapsed() < Duration::from_secs(30));
 }

@@ -21,14 +21,17 @@ use tonic::transport::Channel;
 use tonic::{Code, Request, Status};
 use tonic_types::StatusExt;
 
-/// Greedy callers: more than the 16 request slots these tests give the server
-/// (`--max-concurrent-requests 16`, so 12 before the fair reserve), so the greedy tenant holds all
-/// it may. `reward-bench --tenants` measures the same with 128 callers and default flags.
+/// Greedy callers: more than the 16 request slots and 8 places to wait for one that these tests
+/// give the server (a tenant alone takes 6 places before the fair reserve), so the greedy tenant
+/// holds all it may and is refused beyond. `reward-bench --tenants` measures the same with 64
+/// callers and default flags.
 const GREEDY: usize = 32;
 /// Sequential calls of the polite caller.
 const POLITE_CALLS: usize = 30;
 /// The request slots of the fairness tests.
 const SLOTS: &str = "16";
+/// The places to wait for a request slot in the fairness tests.
+const WAITING: &str = "8";
 
 /// An Embed request of `n` small frames.
 fn embed(n: u32, seed: u32) -> EmbedRequest {
@@ -149,7 +152,12 @@ async fn greedy_against_polite(
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_polite_tenant_is_never_refused_while_a_greedy_one_floods() {
-    let server = TestServer::start(&["--max-concurrent-requests", SLOTS]);
+    let server = TestServer::start(&[
+        "--max-concurrent-requests",
+        SLOTS,
+        "--max-waiting-requests",
+        WAITING,
+    ]);
     let channel = server.channel().await;
     let (polite, ok, refused) = greedy_against_polite(
         &server,
@@ -183,6 +191,8 @@ async fn tenants_from_api_keys_share_fairly_and_ignore_the_header() {
         keys.to_str().unwrap(),
         "--max-concurrent-requests",
         SLOTS,
+        "--max-waiting-requests",
+        WAITING,
     ]);
     // Key-file tenants are exported from the start.
     assert!(
@@ -230,6 +240,8 @@ async fn tenants_from_client_certificates_share_fairly() {
         "--tenant-from-client-cert",
         "--max-concurrent-requests",
         SLOTS,
+        "--max-waiting-requests",
+        WAITING,
     ]);
     let connect = |cn: &str| {
         let (cert, key) = ca.issue_client_named(cn);

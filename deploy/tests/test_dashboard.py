@@ -25,7 +25,14 @@ REQUIRED_PANELS = {
         "reward_queue_time_seconds",
         "reward_inference_duration_seconds",
     ],
-    "Requests in flight": ["reward_requests_in_flight"],
+    "Requests in flight and waiting for a slot": [
+        "reward_requests_in_flight",
+        "reward_admission_waiting",
+    ],
+    "Wait for a request slot p50 / p99": [
+        "histogram_quantile(0.5, sum by (le) (rate(reward_admission_wait_seconds_bucket",
+        "histogram_quantile(0.99, sum by (le) (rate(reward_admission_wait_seconds_bucket",
+    ],
     "Text-cache hit rate": ["reward_text_cache_hits_total", "reward_text_cache_misses_total"],
     "Reward-head and learned-prompt reloads": [
         "reward_head_reloads_total",

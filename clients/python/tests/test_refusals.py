@@ -117,7 +117,7 @@ def refused(server: LocalServer) -> float:
     ("flags", "reason", "flag", "check"),
     [
         (
-            ("--max-concurrent-requests", "1"),
+            ("--max-concurrent-requests", "1", "--max-waiting-requests", "0"),
             "SERVER_BUSY",
             "--max-concurrent-requests",
             lambda e: e.metadata.get("limit") == "1",

@@ -849,7 +849,7 @@ pub fn render(report: &Report) -> String {
     }
     for r in report.server.iter().filter(|r| r.refused > 0) {
         out += &format!(
-            "{}: {} calls refused with RESOURCE_EXHAUSTED and retried after their RetryInfo delay (one tenant alone holds at most 1 - --fair-reserve of --max-concurrent-requests)\n",
+            "{}: {} calls refused with RESOURCE_EXHAUSTED and retried after their RetryInfo delay (all --max-concurrent-requests slots and the places to wait for one were taken)\n",
             r.name, r.refused
         );
     }

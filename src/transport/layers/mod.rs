@@ -8,8 +8,9 @@
 //! 2. [`deadline`]: ends a request at the caller's deadline (or `--request-timeout`) with
 //!    DEADLINE_EXCEEDED, just before tonic would answer CANCELLED.
 //! 3. [`authentication`]: with `--api-key-file`, every RPC but health needs a valid key.
-//! 4. [`admission`]: resolves the tenant and takes a request slot from the fair pool, or
-//!    refuses with RESOURCE_EXHAUSTED before the body is read.
+//! 4. [`admission`]: resolves the tenant and takes a request slot from the fair pool, waiting
+//!    for one in fair order when they are all taken, or refuses with RESOURCE_EXHAUSTED; all
+//!    before the body is read.
 //! 5. [`body_budget`]: request bodies take their bytes from the server-wide fair budget.
 //!
 //! The layers share what they learn about a request through its extensions: the
