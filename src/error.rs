@@ -331,7 +331,8 @@ impl ServiceError {
     }
 
     /// The `google.rpc` details of this error: `ErrorInfo` always, `RetryInfo` on every
-    /// RESOURCE_EXHAUSTED, `BadRequest` naming the field, `QuotaFailure` for quotas.
+    /// RESOURCE_EXHAUSTED and on `DEADLINE_TOO_SHORT`, `BadRequest` naming the field,
+    /// `QuotaFailure` for quotas.
     pub fn details(&self) -> ErrorDetails {
         let mut metadata: HashMap<String, String> = HashMap::new();
         let mut details = ErrorDetails::new();
@@ -413,6 +414,11 @@ impl ServiceError {
                 put("tower", (*tower).into());
                 put("left_ms", left.as_millis().to_string());
                 put("estimated_wait_ms", wait.as_millis().to_string());
+                // By then the work ahead has shrunk by what the deadline lacked: a caller that
+                // retries with the same deadline at once would only be refused again.
+                details.set_retry_info(Some(
+                    wait.saturating_sub(*left).max(Duration::from_millis(10)),
+                ));
             }
             Self::Inference { tower, .. } => put("tower", (*tower).into()),
         }
@@ -481,5 +487,22 @@ mod tests {
         assert!(q.len() < 100 && q.ends_with("... (65536 bytes)"), "{q}");
         // Cut on a character boundary.
         assert!(quoted(&"é".repeat(100)).starts_with("\"é"));
+    }
+
+    #[test]
+    fn a_deadline_too_short_says_when_the_same_deadline_would_fit() {
+        let e = ServiceError::DeadlineTooShort {
+            tower: "vision",
+            left: Duration::from_millis(150),
+            wait: Duration::from_millis(400),
+        };
+        let details = e.details();
+        let info = details.error_info().expect("ErrorInfo");
+        assert_eq!(info.reason, "DEADLINE_TOO_SHORT");
+        assert_eq!(info.metadata["estimated_wait_ms"], "400");
+        assert_eq!(
+            details.retry_info().and_then(|r| r.retry_delay),
+            Some(Duration::from_millis(250))
+        );
     }
 }

@@ -111,6 +111,11 @@ struct Shared<I> {
     /// Recent model run time per batch (an exponential average), in microseconds; 0 before
     /// the first batch.
     batch_micros: AtomicU64,
+    /// When the batch running now began, in microseconds after `epoch` plus one; 0 while none
+    /// runs.
+    running_since: AtomicU64,
+    /// The origin of `running_since`.
+    epoch: Instant,
 }
 
 impl<I> Shared<I> {
@@ -230,6 +235,8 @@ impl<I: Send + 'static> Batcher<I> {
             }),
             ready: Condvar::new(),
             batch_micros: AtomicU64::new(0),
+            running_since: AtomicU64::new(0),
+            epoch: Instant::now(),
         });
         let worker = Worker {
             model,
@@ -257,12 +264,13 @@ impl<I: Send + 'static> Batcher<I> {
         }
     }
 
-    /// How long `caller`'s next items would wait for the batches ahead of them: its tenant's own
-    /// backlog scaled by its share (fair order serves the others' items in between), at most the
-    /// whole queue, in full batches of the recent batch time. Zero with nothing queued ahead, so
-    /// a slow recent batch never refuses a request into an empty queue (and the estimate always
-    /// recovers: refusals empty the queue, and the next batch updates the time).
-    pub(crate) fn estimated_wait(&self, caller: &Caller) -> Option<Duration> {
+    /// How long until `caller`'s next `count` items have run: what is left of the batch running
+    /// now, then the batches ahead of them (its tenant's own backlog scaled by its share, since
+    /// fair order serves the others' items in between, at most the whole queue) and the batch
+    /// they finish in, each at the recent batch time. Zero while the tower is idle with nothing
+    /// queued, so a slow recent batch never refuses a request into an idle tower (and the
+    /// estimate always recovers: refusals empty the queue, and the next batch updates the time).
+    pub(crate) fn estimated_wait(&self, caller: &Caller, count: usize) -> Option<Duration> {
         let batch = self.batch_time()?;
         let (own, total, weights) = {
             let queue = self.shared.lock();
@@ -275,13 +283,28 @@ impl<I: Send + 'static> Batcher<I> {
         };
         let scaled = (own as u64 * weights / u64::from(caller.tenant.weight())) as usize;
         let ahead = scaled.min(total);
-        let batches = ahead.div_ceil(self.config.max_batch) as u32;
-        Some(batch * batches)
+        let running = self.running_left(batch);
+        if ahead == 0 && running.is_none() {
+            return Some(Duration::ZERO);
+        }
+        let batches = (ahead + count.max(1)).div_ceil(self.config.max_batch) as u32;
+        Some(running.unwrap_or_default() + batch * batches)
+    }
+
+    /// What is left of the batch running now, at the recent batch time; `None` while none runs.
+    fn running_left(&self, batch: Duration) -> Option<Duration> {
+        match self.shared.running_since.load(Ordering::Relaxed) {
+            0 => None,
+            since => {
+                let began = self.shared.epoch + Duration::from_micros(since - 1);
+                Some(batch.saturating_sub(began.elapsed()))
+            }
+        }
     }
 
     /// The retry delay to give a refused caller: its estimated wait, at least 10 ms.
     fn retry_after(&self, caller: &Caller) -> Duration {
-        self.estimated_wait(caller)
+        self.estimated_wait(caller, 1)
             .unwrap_or(Duration::from_millis(100))
             .max(Duration::from_millis(10))
     }
@@ -322,7 +345,7 @@ impl<I: Send + 'static> Batcher<I> {
             ));
         }
         if let Some(deadline) = caller.deadline
-            && let Some(wait) = self.estimated_wait(caller)
+            && let Some(wait) = self.estimated_wait(caller, count)
         {
             let left = deadline.saturating_duration_since(Instant::now());
             if left < wait {
@@ -500,7 +523,10 @@ impl<M: BatchModel> Worker<M> {
         // The batched jobs leave the queue: their slots are free for new requests.
         let (inputs, replies): (Vec<_>, Vec<_>) =
             jobs.into_iter().map(|(_, j)| (j.input, j.reply)).unzip();
+        let since = started.duration_since(self.shared.epoch).as_micros() as u64 + 1;
+        self.shared.running_since.store(since, Ordering::Relaxed);
         let result = self.run_model(&inputs);
+        self.shared.running_since.store(0, Ordering::Relaxed);
         let elapsed = started.elapsed();
         self.note_batch_time(elapsed);
         // Recorded before anyone is answered, so a caller that reads the metrics next sees it.
@@ -787,5 +813,35 @@ mod tests {
         }
         // The queue drained: the same deadline is admitted again.
         assert!(b.submit(&short(100), 3).is_ok());
+    }
+
+    #[tokio::test]
+    async fn the_batch_running_now_and_the_requests_own_batch_count_in_the_estimate() {
+        let (b, _) = spawn(config(4, 0, 100), Duration::from_millis(80));
+        b.run_all(&c(), vec![0]).await.unwrap();
+        let within = |ms| Caller {
+            tenant: crate::tenancy::Tenant::anonymous("local"),
+            deadline: Some(Instant::now() + Duration::from_millis(ms)),
+        };
+        let running = b.submit(&c(), 1).unwrap();
+        tokio::time::sleep(Duration::from_millis(10)).await;
+        // Nothing queued, but a batch of 80 ms is running and this one's own batch follows it.
+        let wait = b.estimated_wait(&c(), 1).unwrap();
+        assert!(
+            wait > Duration::from_millis(120) && wait <= Duration::from_millis(160),
+            "{wait:?}"
+        );
+        let err = b.submit(&within(100), 2).unwrap_err();
+        assert!(
+            matches!(err, ServiceError::DeadlineTooShort { .. }),
+            "{err:?}"
+        );
+        running.await.unwrap().unwrap();
+        assert_eq!(
+            b.estimated_wait(&c(), 1),
+            Some(Duration::ZERO),
+            "idle again"
+        );
+        assert!(b.submit(&within(100), 3).is_ok());
     }
 }
