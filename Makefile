@@ -15,9 +15,10 @@ OPENVINO_LIB = $(firstword $(wildcard $(OPENVINO_VENV)/lib/python3*/site-package
 # bf16 where the CPU has AMX (2-3x here); without it OpenVINO's bf16 is slower than fp32.
 OPENVINO_PRECISION ?= $(if $(shell grep -m 1 -ow amx_bf16 /proc/cpuinfo 2>/dev/null),bf16,fp32)
 MODEL ?= models/snake-clip
-# The trajectory reward head served with the default model (trained by `reward-head train`); a
-# head only works with the CLIP it was trained on, so another MODEL serves no head unless HEADS says.
-HEADS ?= $(if $(filter models/snake-clip,$(MODEL)),--head synth=models/snake-clip/heads/synth/head.safetensors)
+# The trajectory reward heads served with the default model: every head it ships under heads/
+# (trained by `reward-head train`); a head only works with the CLIP it was trained on, so another
+# MODEL serves no head unless HEADS says.
+HEADS ?= $(if $(filter models/snake-clip,$(MODEL)),--model-heads)
 CARGO ?= cargo
 ARGS ?=
 # The Python client and deployment tests: pinned test dependencies plus the client package itself,

@@ -78,7 +78,14 @@ async fn without_model_the_shipped_snake_clip_and_its_head_serve_from_any_folder
         .iter()
         .map(|h| (h.name.as_str(), h.pooling.as_str()))
         .collect();
-    assert_eq!(heads, [("order", "attention"), ("synth", "mean")]);
+    assert_eq!(
+        heads,
+        [
+            ("order", "attention"),
+            ("order-env", "attention"),
+            ("synth", "mean")
+        ]
+    );
 }
 
 #[tokio::test]

@@ -221,7 +221,7 @@ fn a_head_the_server_lacks_and_a_clock_off_the_episode_are_refused() {
     );
     assert!(!ok);
     assert!(
-        stderr.contains("no head named \"nope\"") && stderr.contains("order, synth"),
+        stderr.contains("no head named \"nope\"") && stderr.contains("order, order-env, synth"),
         "{stderr}"
     );
     let (ok, stderr) = train(

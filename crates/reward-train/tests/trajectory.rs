@@ -410,6 +410,50 @@ fn a_malformed_manifest_line_is_named_and_nothing_is_written() {
     assert!(!cache.exists(), "nothing is written for a bad manifest");
 }
 
+#[test]
+fn synth_order_tasks_start_at_the_environments_reset_when_asked() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("reset");
+    let args = [
+        "synth", "--tasks", "order", "--start", "reset", "--count", "8",
+    ];
+    let printed = ok(&[&args[..], &["--seed", "1", "--out", s(&out)]].concat());
+    assert!(printed.contains("wrote 8 trajectories"), "{printed}");
+    let lines = jsonl(&out.join("manifest.jsonl"));
+    let policies: Vec<&str> = lines
+        .iter()
+        .map(|l| l["meta"]["policy"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        policies,
+        ["forward", "reversed", "distractor", "distractor-reversed"].repeat(2)
+    );
+    // Only the goal's own clip, played forward, succeeds.
+    let successes: Vec<bool> = lines
+        .iter()
+        .map(|l| l["success"].as_bool().unwrap())
+        .collect();
+    assert_eq!(successes, [true, false, false, false].repeat(2));
+    // The standard tasks start from the reset already: --start is refused for them.
+    let (success, _, stderr) = reward_head(
+        &[
+            "synth",
+            "--start",
+            "reset",
+            "--count",
+            "2",
+            "--out",
+            s(&out),
+        ],
+        None,
+    );
+    assert!(!success);
+    assert!(
+        stderr.contains("--start applies to --tasks order"),
+        "{stderr}"
+    );
+}
+
 /// Whether the ffmpeg tools are installed (CI installs them; see `.ci/run`).
 fn have_ffmpeg() -> bool {
     ["ffmpeg", "ffprobe"].iter().all(|t| {

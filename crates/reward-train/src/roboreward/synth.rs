@@ -25,6 +25,11 @@ use crate::snake::vocab::Color;
 use crate::snake::world::{JOINTS, MAX_COLOR_DELTA, PARTS, Robot, World, wrap_angle};
 use crate::split::Split;
 
+mod order;
+mod reset;
+
+use order::{order_lines, per_unit};
+
 /// Frames in one episode.
 const FRAMES: usize = 30;
 /// Rewards at or above this count as success.
@@ -160,6 +165,11 @@ impl Goal {
         }
     }
 
+    /// The reward of `world`'s state now.
+    fn score(self, world: &World) -> f32 {
+        self.reward(&world.parts().map(|p| p.color), &world.joint_angles())
+    }
+
     fn other(self, rng: &mut StdRng) -> Goal {
         loop {
             let g = match self {
@@ -183,6 +193,17 @@ pub enum Tasks {
     Order,
 }
 
+/// How the order tasks' colour episodes start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Start {
+    /// The whole snake painted one colour far from the goal, joints still
+    #[default]
+    Painted,
+    /// The Snake environment's own reset (random colours per segment), joints wandering; each
+    /// unit adds the same start changing to another colour (or shape), a failure both ways
+    Reset,
+}
+
 /// Minimum RGB distance between an order task's start and goal colours (reward at most 0.25).
 const ORDER_COLOR_DISTANCE: f32 = 150.0;
 /// Steps that paint the snake its start colour before an order episode is recorded.
@@ -204,6 +225,9 @@ enum Policy {
     Forward,
     /// The same frames played backwards.
     Reversed,
+    /// An order task's distractor (another goal from the same start) played backwards.
+    #[serde(rename = "distractor-reversed")]
+    DistractorReversed,
 }
 
 /// One generated episode.
@@ -309,104 +333,6 @@ fn episode(seed: u64, index: u64, renderer: &mut Renderer) -> Episode {
     }
 }
 
-/// The two episodes of an order task: `frames` forward, then the same frames reversed.
-struct OrderPair {
-    /// The instruction both episodes are given.
-    instruction: String,
-    /// What it asks for.
-    goal: Goal,
-    /// The frames of the forward (successful) episode.
-    frames: Vec<Vec<u8>>,
-    /// Reward of the forward episode (its last frame's state).
-    forward: f32,
-    /// Reward of the reversed episode (the forward episode's first frame's state).
-    reversed: f32,
-}
-
-/// Generates order pair `pair` of the benchmark seeded by `seed`: a colour change or a shape
-/// forming, retried with new draws until forward is a success and reversed a clear failure.
-fn order_pair(seed: u64, pair: u64, renderer: &mut Renderer) -> OrderPair {
-    for attempt in 0u64.. {
-        let mut rng = StdRng::seed_from_u64(
-            seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ pair ^ (attempt << 48) ^ 0x0_7de7,
-        );
-        let mut world = World::new(Robot::Snake, &mut StdRng::seed_from_u64(rng.random()));
-        let still = [0.0f32; JOINTS];
-        let (goal, color_target, shape_target) = if rng.random_bool(0.5) {
-            let to = Color::ALL[rng.random_range(0..Color::ALL.len())];
-            let far: Vec<Color> = Color::ALL
-                .into_iter()
-                .filter(|c| rgb_distance(c.rgb(), to.rgb()) >= ORDER_COLOR_DISTANCE)
-                .collect();
-            let Some(&from) = far.choose(&mut rng) else {
-                continue;
-            };
-            for _ in 0..ORDER_PAINT_STEPS {
-                world.step(&still, &color_step(&world, from.rgb(), 1.0));
-            }
-            (Goal::Color(to), Some(to.rgb()), None)
-        } else {
-            let shape = *SHAPES.choose(&mut rng).expect("shapes");
-            let target = *shape.variants().choose(&mut rng).expect("variants");
-            (Goal::Shape(shape), None, Some(target))
-        };
-        let instruction = goal.instruction(&mut rng);
-        let gain = rng.random_range(0.8..1.5f32);
-        let noise = rng.random_range(0.0..0.1f32);
-        let score = |w: &World| goal.reward(&w.parts().map(|p| p.color), &w.joint_angles());
-        let reversed = score(&world);
-        let mut frames = Vec::with_capacity(FRAMES);
-        frames.push(renderer.render(&world.parts()));
-        for _ in 1..FRAMES {
-            let speeds = match shape_target {
-                Some(target) => {
-                    let angles = world.joint_angles();
-                    std::array::from_fn(|j| {
-                        (gain * 1.5 * wrap_angle(target[j] - angles[j])).clamp(-1.0, 1.0)
-                            + noise * rng.random_range(-1.0..1.0f32)
-                    })
-                }
-                None => still,
-            };
-            let deltas = match color_target {
-                Some(target) => color_step(&world, target, gain),
-                None => [[0.0; 3]; PARTS],
-            };
-            world.step(&speeds, &deltas);
-            frames.push(renderer.render(&world.parts()));
-        }
-        let forward = score(&world);
-        if forward >= SUCCESS_THRESHOLD && reversed < 0.5 {
-            return OrderPair {
-                instruction,
-                goal,
-                frames,
-                forward,
-                reversed,
-            };
-        }
-    }
-    unreachable!("the attempts never end")
-}
-
-/// RGB distance of two colours.
-fn rgb_distance(a: [f32; 3], b: [f32; 3]) -> f32 {
-    a.iter()
-        .zip(&b)
-        .map(|(x, y)| (x - y).powi(2))
-        .sum::<f32>()
-        .sqrt()
-}
-
-/// Colour actions that move every segment towards `target` (full speed at `gain` 1).
-fn color_step(world: &World, target: [f32; 3], gain: f32) -> [[f32; 3]; PARTS] {
-    world.parts().map(|p| {
-        std::array::from_fn(|c| {
-            (gain * (target[c] - p.color[c]) / MAX_COLOR_DELTA).clamp(-1.0, 1.0)
-        })
-    })
-}
-
 /// One line of the benchmark's manifest.
 #[derive(Debug, Serialize)]
 struct Line<'a> {
@@ -444,24 +370,43 @@ pub struct Summary {
     pub manifest: PathBuf,
 }
 
-/// Writes `count` episodes under `out` (`frames/NNNNN/TT.png` and `manifest.jsonl`), with
-/// `test_fraction` of them marked "test"; `progress` is called once per episode written.
+/// What a benchmark holds: how many episodes, from which seed, of which tasks.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Spec {
+    /// Episodes (trajectories) to write.
+    pub count: usize,
+    /// Seed of every episode.
+    pub seed: u64,
+    /// Share of split units (episodes, or order units) marked "test".
+    pub test_fraction: f64,
+    /// Which tasks.
+    pub tasks: Tasks,
+    /// How the order tasks' colour episodes start (ignored by the standard tasks).
+    pub start: Start,
+}
+
+/// Writes `spec.count` episodes under `out` (`frames/NNNNN/TT.png` and `manifest.jsonl`), with
+/// `spec.test_fraction` of them marked "test"; `progress` is called once per episode written.
 ///
 /// The manifest is written last, under a temporary name and renamed, so a benchmark folder either
 /// has a complete manifest or none.
 pub fn write(
     out: &Path,
-    count: usize,
-    seed: u64,
-    test_fraction: f64,
-    tasks: Tasks,
+    spec: &Spec,
     threads: usize,
     progress: &(dyn Fn() + Sync),
 ) -> std::io::Result<Summary> {
+    let Spec {
+        count,
+        seed,
+        test_fraction,
+        tasks,
+        start,
+    } = *spec;
     let threads = threads.max(1);
     let units = match tasks {
         Tasks::Standard => count,
-        Tasks::Order => count.div_ceil(2),
+        Tasks::Order => count.div_ceil(per_unit(start)),
     };
     let results: Vec<std::io::Result<Vec<Written>>> = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..threads)
@@ -474,9 +419,15 @@ pub fn write(
                             Tasks::Standard => {
                                 standard_line(out, seed, unit, test_fraction, &mut renderer)?
                             }
-                            Tasks::Order => {
-                                order_lines(out, seed, unit, count, test_fraction, &mut renderer)?
-                            }
+                            Tasks::Order => order_lines(
+                                out,
+                                seed,
+                                unit,
+                                count,
+                                test_fraction,
+                                start,
+                                &mut renderer,
+                            )?,
                         };
                         for l in written {
                             lines.push(l);
@@ -538,54 +489,6 @@ fn held_out(seed: u64, unit: usize, test_fraction: f64) -> bool {
     StdRng::seed_from_u64(seed ^ 0x7e57 ^ (unit as u64) << 8).random_bool(test_fraction)
 }
 
-/// The manifest lines of order pair `pair` (episodes `2 pair` and, if below `count`, `2 pair + 1`),
-/// its frames written once under the first episode's folder.
-fn order_lines(
-    out: &Path,
-    seed: u64,
-    pair: usize,
-    count: usize,
-    test_fraction: f64,
-    renderer: &mut Renderer,
-) -> std::io::Result<Vec<Written>> {
-    let p = order_pair(seed, pair as u64, renderer);
-    let i = 2 * pair;
-    let frames = save_frames(out, i, &p.frames, renderer)?;
-    let test = held_out(seed, pair, test_fraction);
-    let task = match p.goal {
-        Goal::Color(_) => "order-color",
-        Goal::Shape(_) => "order-shape",
-    };
-    let mut lines = Vec::new();
-    for (k, policy, reward) in [
-        (i, Policy::Forward, p.forward),
-        (i + 1, Policy::Reversed, p.reversed),
-    ] {
-        if k >= count {
-            break;
-        }
-        let mut ordered = frames.clone();
-        if policy == Policy::Reversed {
-            ordered.reverse();
-        }
-        let line = Line {
-            instruction: &p.instruction,
-            reward,
-            success: reward >= SUCCESS_THRESHOLD,
-            frames: ordered,
-            split: if test { Split::Test } else { Split::Train },
-            meta: Meta {
-                task,
-                goal: p.goal.name(),
-                policy,
-            },
-        };
-        let json = serde_json::to_string(&line).expect("a line serialises");
-        lines.push((k, json, reward, test));
-    }
-    Ok(lines)
-}
-
 /// The manifest line of standard episode `i`, its frames written.
 fn standard_line(
     out: &Path,
@@ -619,6 +522,17 @@ fn standard_line(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The spec of `count` episodes from `seed`.
+    fn spec(count: usize, seed: u64, test_fraction: f64, tasks: Tasks, start: Start) -> Spec {
+        Spec {
+            count,
+            seed,
+            test_fraction,
+            tasks,
+            start,
+        }
+    }
 
     #[test]
     fn rewards_score_the_final_state() {
@@ -672,27 +586,15 @@ mod tests {
     }
 
     #[test]
-    fn order_pairs_succeed_forward_and_fail_reversed() {
-        let mut r = Renderer::default();
-        let mut kinds = std::collections::HashSet::new();
-        for pair in 0..12 {
-            let p = order_pair(3, pair, &mut r);
-            assert!(p.forward >= SUCCESS_THRESHOLD, "pair {pair}: {}", p.forward);
-            assert!(p.reversed < 0.5, "pair {pair}: {}", p.reversed);
-            assert_eq!(p.frames.len(), FRAMES);
-            // The frames change: the first and the last differ.
-            assert_ne!(p.frames[0], p.frames[FRAMES - 1]);
-            kinds.insert(std::mem::discriminant(&p.goal));
-        }
-        assert_eq!(kinds.len(), 2, "both colour and shape pairs");
-        let again = order_pair(3, 5, &mut r);
-        assert_eq!(again.frames, order_pair(3, 5, &mut r).frames);
-    }
-
-    #[test]
     fn order_episodes_hold_the_same_frames_in_opposite_orders() {
         let dir = tempfile::tempdir().unwrap();
-        let s = write(dir.path(), 11, 2, 0.3, Tasks::Order, 2, &|| {}).unwrap();
+        let s = write(
+            dir.path(),
+            &spec(11, 2, 0.3, Tasks::Order, Start::Painted),
+            2,
+            &|| {},
+        )
+        .unwrap();
         assert_eq!(s.trajectories, 11);
         let m = super::super::manifest::Manifest::read(&s.manifest, None).unwrap();
         let lines: Vec<serde_json::Value> = std::fs::read_to_string(&s.manifest)
@@ -722,15 +624,67 @@ mod tests {
     }
 
     #[test]
+    fn reset_units_write_four_episodes_each() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = write(
+            dir.path(),
+            &spec(10, 2, 0.3, Tasks::Order, Start::Reset),
+            2,
+            &|| {},
+        )
+        .unwrap();
+        assert_eq!(s.trajectories, 10);
+        let lines: Vec<serde_json::Value> = std::fs::read_to_string(&s.manifest)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        for unit in lines.chunks(4).filter(|c| c.len() == 4) {
+            let policies: Vec<_> = unit.iter().map(|l| l["meta"]["policy"].clone()).collect();
+            assert_eq!(
+                policies,
+                ["forward", "reversed", "distractor", "distractor-reversed"]
+            );
+            let success: Vec<_> = unit.iter().map(|l| l["success"].as_bool()).collect();
+            assert_eq!(success, [Some(true), Some(false), Some(false), Some(false)]);
+            for pair in unit.chunks(2) {
+                let mut frames = pair[0]["frames"].as_array().unwrap().clone();
+                frames.reverse();
+                assert_eq!(&frames, pair[1]["frames"].as_array().unwrap());
+            }
+            assert!(unit.iter().all(|l| l["split"] == unit[0]["split"]));
+            assert!(
+                unit.iter()
+                    .all(|l| l["instruction"] == unit[0]["instruction"])
+            );
+        }
+        // The last unit is cut at the count: its own clip only.
+        assert_eq!(lines[9]["meta"]["policy"], "reversed");
+        assert_eq!(s.successes, 3);
+    }
+
+    #[test]
     fn write_gives_a_manifest_the_reader_accepts() {
         let dir = tempfile::tempdir().unwrap();
-        let s = write(dir.path(), 12, 5, 0.25, Tasks::Standard, 2, &|| {}).unwrap();
+        let s = write(
+            dir.path(),
+            &spec(12, 5, 0.25, Tasks::Standard, Start::Painted),
+            2,
+            &|| {},
+        )
+        .unwrap();
         assert_eq!(s.trajectories, 12);
         let m = super::super::manifest::Manifest::read(&s.manifest, None).unwrap();
         assert_eq!(m.entries.len(), 12);
         assert!(m.entries.iter().all(|e| e.split.is_some()));
         let again = tempfile::tempdir().unwrap();
-        write(again.path(), 12, 5, 0.25, Tasks::Standard, 1, &|| {}).unwrap();
+        write(
+            again.path(),
+            &spec(12, 5, 0.25, Tasks::Standard, Start::Painted),
+            1,
+            &|| {},
+        )
+        .unwrap();
         assert_eq!(
             std::fs::read(dir.path().join("manifest.jsonl")).unwrap(),
             std::fs::read(again.path().join("manifest.jsonl")).unwrap()

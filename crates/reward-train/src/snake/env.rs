@@ -83,6 +83,12 @@ pub struct Step {
     pub recorded: Option<Vec<u8>>,
 }
 
+/// A reset of `robot` drawn from `rng`: the random pose and random colours per part that every
+/// episode starts from (before any start colour is painted).
+pub fn reset_world(robot: Robot, rng: &mut StdRng) -> World {
+    World::new(robot, rng)
+}
+
 /// One robot, its episode clock and its camera.
 pub struct SnakeEnv {
     robot: Robot,
@@ -99,7 +105,7 @@ impl SnakeEnv {
     /// An environment whose resets are drawn from `seed`.
     pub fn new(robot: Robot, n_eval: usize, seed: u64) -> Self {
         let mut rng = StdRng::seed_from_u64(seed);
-        let world = World::new(robot, &mut rng);
+        let world = reset_world(robot, &mut rng);
         Self {
             robot,
             n_eval: n_eval.max(1),
@@ -157,7 +163,7 @@ impl SnakeEnv {
         self.t += 1;
         let done = self.t >= EPISODE_STEPS;
         if done {
-            self.world = World::new(self.robot, &mut self.rng);
+            self.world = reset_world(self.robot, &mut self.rng);
             if let Some(rgb) = self.start_color {
                 self.world.paint(rgb);
             }

@@ -28,9 +28,13 @@ pub fn synth(
     seed: u64,
     test_fraction: f64,
     tasks: bench::Tasks,
+    start: bench::Start,
 ) -> anyhow::Result<()> {
     if !(0.0..1.0).contains(&test_fraction) {
         bail!("--test-fraction {test_fraction} must be in [0, 1)");
+    }
+    if tasks == bench::Tasks::Standard && start != bench::Start::default() {
+        bail!("--start applies to --tasks order (the standard tasks start from the reset already)");
     }
     let bar = ProgressBar::new(count as u64);
     bar.set_style(
@@ -39,10 +43,15 @@ pub fn synth(
     );
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let started = std::time::Instant::now();
-    let summary = bench::write(out, count, seed, test_fraction, tasks, threads, &|| {
-        bar.inc(1)
-    })
-    .with_context(|| format!("cannot write the benchmark under {}", out.display()))?;
+    let spec = bench::Spec {
+        count,
+        seed,
+        test_fraction,
+        tasks,
+        start,
+    };
+    let summary = bench::write(out, &spec, threads, &|| bar.inc(1))
+        .with_context(|| format!("cannot write the benchmark under {}", out.display()))?;
     bar.finish_and_clear();
     println!(
         "wrote {} trajectories ({} test, {} successes, mean reward {:.3}) in {:.1} s: {}",
