@@ -186,3 +186,26 @@ fn reward_bench_compares_bound_and_plain_in_the_same_rounds() {
     // The server it started was bound too.
     assert!(stderr.contains("io_binding=ordinary"), "{stderr}");
 }
+
+/// `--also-auto` serves a second server on `--device auto` (its own library and path) in the same
+/// rounds, and reports what auto chose, why, the fidelity it measured, and its throughput beside
+/// the `--device cpu` server's.
+#[test]
+fn also_auto_reports_what_auto_chose_and_its_fidelity_beside_the_cpu_server() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("report.json");
+    let (ok, stdout, stderr) = bench(&["--also-auto", "--json", json.to_str().unwrap()]);
+    assert!(ok, "{stderr}");
+    let report = report(&json);
+    let auto = &report["auto"];
+    let reason = auto["path"]["reason"].as_str().unwrap();
+    assert!(reason.starts_with("auto:"), "{reason}");
+    let fidelity = auto["path"]["fidelity"].as_f64().unwrap();
+    assert!(fidelity > 0.99 && fidelity <= 1.0, "{fidelity}");
+    let runs = auto["server"].as_array().unwrap();
+    assert_eq!(runs.len(), 1);
+    assert!(runs[0]["items_per_second"].as_f64().unwrap() > 0.0);
+    assert!(auto["vs_configured"][0].as_f64().unwrap() > 0.0);
+    assert!(stdout.contains("--device auto chose"), "{stdout}");
+    assert!(stdout.contains("of raw batch-1 throughput"), "{stdout}");
+}

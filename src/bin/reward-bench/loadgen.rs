@@ -35,6 +35,8 @@ use reward_server::proto::reward_service_client::RewardServiceClient;
 use reward_server::proto::{Image, RawImage, SimilarityRequest, image::Data};
 use reward_server::tokenize::ClipTokenizer;
 
+use super::auto_path::{AutoPath, AutoReport, serve_auto};
+
 /// What to measure.
 #[derive(Debug, Clone)]
 pub struct BenchConfig {
@@ -70,6 +72,10 @@ pub struct BenchConfig {
     pub rounds: usize,
     /// Python interpreter with onnxruntime for the plain reference (`None`: skip it).
     pub python: Option<PathBuf>,
+    /// Also run the server on `--device auto`, in the same rounds (`--also-auto`).
+    pub also_auto: bool,
+    /// The server's `--device` when it is not `device` (the auto server's "auto").
+    pub server_device: Option<String>,
 }
 
 /// Throughput and latency of one measurement.
@@ -122,6 +128,9 @@ pub struct Report {
     pub server: Vec<Run>,
     /// Each server run as a share of the baselines of its own round, medians over rounds.
     pub ratios: Vec<Ratio>,
+    /// The server on `--device auto` (`--also-auto`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub auto: Option<AutoReport>,
     /// Median preprocessing time of a 64x64 raw frame, ms.
     pub preprocess_raw64_ms: f64,
     /// Median preprocessing time of a 640x480 JPEG, ms.
@@ -136,6 +145,9 @@ pub struct Ratio {
     /// Median over rounds of server / raw vision batch 32 (this process's own session on the CPU
     /// provider, whatever the device).
     pub of_raw_batch32: f64,
+    /// Median over rounds of server / raw vision batch 1 on the CPU provider: what a lone
+    /// caller keeps of a plain batch-1 loop.
+    pub of_raw_batch1: f64,
     /// Median over rounds of server / raw vision batch 32 on the device, when it was measured.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub of_device_raw_batch32: Option<f64>,
@@ -459,6 +471,10 @@ struct Rounds {
     python: Vec<Option<Run>>,
     /// The server, one window per caller count.
     server: Vec<Vec<Run>>,
+    /// The server on `--device auto`, one window per caller count (empty rows without it).
+    auto: Vec<Vec<Run>>,
+    /// What auto chose, with `--also-auto`.
+    auto_path: Option<AutoPath>,
     device_provider: Option<String>,
     bound_provider: Option<(String, String)>,
 }
@@ -476,6 +492,10 @@ impl Rounds {
             .worker_threads(1)
             .enable_all()
             .build()?;
+        let auto = match config.also_auto {
+            true => Some(serve_auto(config, &runtime)?),
+            false => None,
+        };
         let count = config.rounds.max(1);
         let mut python_ok = config.python.is_some();
         let mut rounds = Rounds {
@@ -485,6 +505,8 @@ impl Rounds {
             bound: Vec::new(),
             python: Vec::new(),
             server: Vec::new(),
+            auto: Vec::new(),
+            auto_path: auto.as_ref().map(|(_, path)| path.clone()),
             device_provider: sessions.device.as_ref().map(|t| t.provider().to_string()),
             bound_provider: sessions
                 .bound
@@ -532,6 +554,19 @@ impl Rounds {
                 this_server.push(runtime.block_on(load(&server.addr, callers, seconds))?);
             }
             rounds.server.push(this_server);
+            let mut this_auto = Vec::new();
+            if let Some((served, path)) = &auto {
+                for &callers in &config.callers {
+                    eprintln!(
+                        "{label}: server on auto ({}), {callers} concurrent callers ...",
+                        path.device
+                    );
+                    let mut run = runtime.block_on(load(&served.addr, callers, seconds))?;
+                    run.name = format!("server on auto ({}), {callers} callers", path.device);
+                    this_auto.push(run);
+                }
+            }
+            rounds.auto.push(this_auto);
         }
         Ok(rounds)
     }
@@ -589,6 +624,7 @@ impl Rounds {
             .map(|i| Ratio {
                 name: self.server[0][i].name.clone(),
                 of_raw_batch32: self.over(|r| ips(&self.server, r, i) / ips(&self.raw, r, 1)),
+                of_raw_batch1: self.over(|r| ips(&self.server, r, i) / ips(&self.raw, r, 0)),
                 of_device_raw_batch32: self
                     .device_provider
                     .as_ref()
@@ -598,6 +634,15 @@ impl Rounds {
                     .map(|runs| self.over(|r| ips(&self.server, r, i) / runs[r].items_per_second)),
             })
             .collect();
+        let auto = self.auto_path.as_ref().map(|path| AutoReport {
+            path: path.clone(),
+            server: (0..config.callers.len())
+                .map(|i| Self::column(&self.auto, i))
+                .collect(),
+            vs_configured: (0..config.callers.len())
+                .map(|i| self.over(|r| ips(&self.auto, r, i) / ips(&self.server, r, i)))
+                .collect(),
+        });
         Report {
             model: config.model.display().to_string(),
             precision: config.precision.to_string(),
@@ -613,6 +658,7 @@ impl Rounds {
                 .map(|i| Self::column(&self.server, i))
                 .collect(),
             ratios,
+            auto,
             preprocess_raw64_ms,
             preprocess_jpeg640_ms,
         }
@@ -690,7 +736,8 @@ pub fn serve_with(config: &BenchConfig, binary: &Path, extra: &[String]) -> anyh
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit());
     cmd.args(["--precision", config.precision.name()]);
-    cmd.arg("--device").arg(config.device.to_string());
+    let device = (config.server_device.clone()).unwrap_or_else(|| config.device.to_string());
+    cmd.arg("--device").arg(device);
     cmd.arg("--io-binding").arg(config.io_binding.to_string());
     let provider = &config.provider_options;
     if let Some(precision) = provider.openvino_precision {
@@ -818,11 +865,13 @@ pub fn render(report: &Report) -> String {
         "model {} ({}), device {}, {} thread(s) per session, spinning {}\n\n| measurement | items/s | p50 ms | p99 ms |\n|---|---:|---:|---:|\n",
         report.model, report.precision, report.device, report.threads, report.spinning
     );
+    let auto_runs = report.auto.iter().flat_map(|a| &a.server);
     for r in report
         .raw
         .iter()
         .chain(&report.python_batch32)
         .chain(&report.server)
+        .chain(auto_runs)
     {
         out += &format!(
             "| {} | {:.1} | {:.2} | {:.2} |\n",
@@ -900,10 +949,19 @@ pub fn render(report: &Report) -> String {
             None => out += "\n",
         }
     }
+    if let Some(auto) = &report.auto {
+        out += &super::auto_path::render(auto, &report.server);
+    }
     let server1 = report.server.iter().find(|r| r.name == "server, 1 callers");
     if let (Some(b1), Some(s1)) = (find("raw vision batch 1"), server1) {
+        let kept = report
+            .ratios
+            .iter()
+            .find(|r| r.name == s1.name)
+            .map_or(f64::NAN, |r| r.of_raw_batch1);
         out += &format!(
-            "1 caller p50 minus raw batch-1 p50: {:+.2} ms\n",
+            "1 caller: {:.3} of raw batch-1 throughput (median of in-round ratios), p50 minus raw batch-1 p50: {:+.2} ms\n",
+            kept,
             s1.p50_ms - b1.p50_ms
         );
     }

@@ -6,6 +6,7 @@ use clap::Parser;
 use reward_server::device::{Device, OpenVinoPrecision, ProviderOptions};
 use reward_server::io_binding::IoBindingMode;
 use reward_server::model_dir::Precision;
+mod auto_path;
 #[path = "../../../benches/fixtures/mod.rs"]
 mod fixtures;
 mod loadgen;
@@ -78,6 +79,11 @@ struct Args {
     /// provider when --device is cpu), in the same rounds, and print bound / plain.
     #[arg(long)]
     compare_io_binding: bool,
+    /// Also run the server on --device auto (what a user gets by default: it finds its own
+    /// library and path), in the same rounds right after the --device server; prints what auto
+    /// chose, why, the fidelity it measured, and auto / --device per caller count.
+    #[arg(long)]
+    also_auto: bool,
     /// Rounds of interleaved windows (raw, Python, server); figures are medians over rounds.
     #[arg(long, default_value_t = 3)]
     rounds: usize,
@@ -148,6 +154,8 @@ fn bench(args: Args) -> anyhow::Result<()> {
         },
         io_binding: args.io_binding,
         compare_io_binding: args.compare_io_binding,
+        also_auto: args.also_auto,
+        server_device: None,
         rounds: args.rounds.max(1),
         python: (!args.no_python).then(|| {
             args.python.unwrap_or_else(|| {
