@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 import yaml
 from reward_client import RewardClient
-from reward_client.testing import free_port, wait_for
+from reward_client.testing import wait_for
 from stack import REPO, dockerfile_instructions, ignored_by, makefile_variable, wheel_library
 
 DOCKERFILE = REPO / "deploy" / "Dockerfile"
@@ -366,14 +366,25 @@ def start_image_like(binary: Path, lib_dir: Path, ort_version: str, run: dict[st
     values["REWARD_MODEL"] = str(REPO / model.group(1))
     values["ORT_DYLIB_PATH"] = values["ORT_DYLIB_PATH"].replace(
         "/opt/onnxruntime/lib", str(lib_dir))
-    values["REWARD_LISTEN"] = f"127.0.0.1:{free_port()}"
-    values["REWARD_METRICS_LISTEN"] = f"127.0.0.1:{free_port()}"
+    # Port 0, and the bound address read from the server's first line: a port picked here and
+    # passed on could be taken by another process before the server binds it.
+    values["REWARD_LISTEN"] = "127.0.0.1:0"
+    values["REWARD_METRICS_LISTEN"] = "127.0.0.1:0"
     values.update(run)
     env = {"PATH": os.environ.get("PATH", "/usr/bin:/bin"), **values}
+    out = cwd / "server.out"
     process = subprocess.Popen(
-        [str(binary)], env=env, cwd=cwd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+        [str(binary)], env=env, cwd=cwd, stdin=subprocess.DEVNULL, stdout=open(out, "w"),
         stderr=open(cwd / "server.log", "w"), text=True,
     )
+
+    def listening() -> bool:
+        found = re.search(r"^reward-server listening on (\S+)$", out.read_text(), flags=re.M)
+        if found:
+            values["REWARD_LISTEN"] = found.group(1)
+        return bool(found) or process.poll() is not None
+
+    wait_for(listening, 120.0, interval=0.1)
     return process, values
 
 
