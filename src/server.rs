@@ -55,6 +55,9 @@ pub struct ServerConfig {
     pub api_key_file: Option<std::path::PathBuf>,
     /// HTTP/2 streams (concurrent requests) one connection may open.
     pub max_concurrent_streams: u32,
+    /// Streams a peer may reset before the server accepted them, waiting at once on one
+    /// connection; more close the connection (GOAWAY ENHANCE_YOUR_CALM: a rapid-reset flood).
+    pub max_pending_reset_streams: usize,
     /// Interval of HTTP/2 keepalive pings; `None` sends none.
     pub http2_keepalive_interval: Option<Duration>,
     /// How long a keepalive ping may go unanswered before the connection is closed.
@@ -292,6 +295,9 @@ async fn serve(
     }
     builder = builder
         .max_concurrent_streams(Some(config.max_concurrent_streams.max(1)))
+        // h2's default (20) closes the connection of an honest client that cancels a burst of
+        // calls while the server is busy, and every call on it ends UNAVAILABLE.
+        .http2_max_pending_accept_reset_streams(Some(config.max_pending_reset_streams.max(1)))
         .http2_keepalive_interval(config.http2_keepalive_interval)
         .http2_keepalive_timeout(Some(config.http2_keepalive_timeout));
     // The request layers, outermost first (their order is explained in transport::layers).

@@ -1,8 +1,9 @@
 //! Connections against the real binary: the advertised stream limit; silent, slow-loris and idle
 //! connections closed by the handshake and idle timeouts while a normal caller keeps its latency
 //! (plain and TLS); HEADERS that never complete closed at `--header-timeout`; a busy connection
-//! never taken for idle; a peer that answers no keepalive ping; and running out of file
-//! descriptors.
+//! never taken for idle; a peer that answers no keepalive ping; bursts of streams reset before
+//! the server accepted them (an honest burst of cancellations kept, a rapid-reset flood closed);
+//! and running out of file descriptors.
 
 #[path = "common/certs.rs"]
 mod certs;
@@ -329,4 +330,83 @@ async fn running_out_of_file_descriptors_backs_off() {
     // No wait: the call's connection stays in the listen backlog until an accept succeeds (the
     // server retries every 100 ms), once the dropped connections have given their descriptors back.
     assert!(embed_images(&server, vec![frame(8, 8, 0)]).await.is_ok());
+}
+
+/// Opens a raw HTTP/2 connection and, in one write, opens `n` Info streams and resets each at
+/// once (RST_STREAM CANCEL), as a client cancelling a burst of calls does; then reads the
+/// server's frames for `listen` and returns the error code of its GOAWAY, if it sent one.
+fn reset_burst(addr: &str, n: u32, listen: Duration) -> Option<u32> {
+    let mut s = TcpStream::connect(addr).unwrap();
+    let mut out = PREFACE.to_vec();
+    out.extend_from_slice(&[0, 0, 0, 4, 0, 0, 0, 0, 0]);
+    let block = common::grpc_request_headers("/reward.v1.RewardService/Info");
+    for i in 0..n {
+        let id = (2 * i + 1).to_be_bytes();
+        let len = (block.len() as u32).to_be_bytes();
+        // HEADERS, END_HEADERS (the body never starts), then RST_STREAM CANCEL (0x8).
+        out.extend_from_slice(&[len[1], len[2], len[3], 1, 4, id[0], id[1], id[2], id[3]]);
+        out.extend_from_slice(&block);
+        out.extend_from_slice(&[0, 0, 4, 3, 0, id[0], id[1], id[2], id[3], 0, 0, 0, 8]);
+    }
+    s.write_all(&out).unwrap();
+    s.set_read_timeout(Some(Duration::from_millis(100)))
+        .unwrap();
+    let until = Instant::now() + listen;
+    let mut buf = Vec::new();
+    let mut chunk = [0u8; 4096];
+    while Instant::now() < until {
+        match s.read(&mut chunk) {
+            Ok(0) => break,
+            Ok(k) => buf.extend_from_slice(&chunk[..k]),
+            Err(_) => {}
+        }
+    }
+    // Walk the frames: GOAWAY (type 7) carries its error code after the last stream id.
+    let mut at = 0;
+    while at + 9 <= buf.len() {
+        let len = u32::from_be_bytes([0, buf[at], buf[at + 1], buf[at + 2]]) as usize;
+        let kind = buf[at + 3];
+        let payload = &buf[(at + 9).min(buf.len())..(at + 9 + len).min(buf.len())];
+        if kind == 7 && payload.len() >= 8 {
+            return Some(u32::from_be_bytes([
+                payload[4], payload[5], payload[6], payload[7],
+            ]));
+        }
+        at += 9 + len;
+    }
+    None
+}
+
+/// ENHANCE_YOUR_CALM, HTTP/2's error code for a peer that floods.
+const ENHANCE_YOUR_CALM: u32 = 0xb;
+
+/// A client that cancels 100 calls at once before the server took them keeps its connection
+/// (h2's own limit, 20, would close it and fail every call on it with UNAVAILABLE), and a normal
+/// caller is served meanwhile; past `--http2-max-pending-resets` the flood is closed.
+#[tokio::test]
+async fn a_burst_of_cancellations_keeps_its_connection_and_a_reset_flood_is_closed() {
+    let server = TestServer::start(&[]);
+    assert_eq!(
+        reset_burst(&server.addr, 100, Duration::from_millis(800)),
+        None,
+        "100 cancellations within the default bound of 128"
+    );
+    server
+        .client()
+        .await
+        .info(InfoRequest {})
+        .await
+        .expect("served");
+    let strict = TestServer::start(&["--http2-max-pending-resets", "16"]);
+    assert_eq!(
+        reset_burst(&strict.addr, 100, Duration::from_secs(3)),
+        Some(ENHANCE_YOUR_CALM),
+        "past the bound the connection is closed as a flood"
+    );
+    strict
+        .client()
+        .await
+        .info(InfoRequest {})
+        .await
+        .expect("other connections are served");
 }

@@ -564,18 +564,14 @@ pub fn closed_within(s: &mut TcpStream, limit: Duration) -> bool {
     false
 }
 
-/// Opens an HTTP/2 connection with one Embed stream whose body never finishes.
-pub fn stuck_stream(addr: &str) -> TcpStream {
-    let mut s = TcpStream::connect(addr).unwrap();
-    s.write_all(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n").unwrap();
-    // An empty SETTINGS frame.
-    s.write_all(&[0, 0, 0, 4, 0, 0, 0, 0, 0]).unwrap();
-    // HEADERS (END_HEADERS, not END_STREAM), every field a literal without indexing.
+/// The HPACK block of a gRPC request's headers for `path`, every field a literal without
+/// indexing (so any number of HEADERS frames may carry it).
+pub fn grpc_request_headers(path: &str) -> Vec<u8> {
     let mut block = Vec::new();
     for (name, value) in [
         (":method", "POST"),
         (":scheme", "http"),
-        (":path", "/reward.v1.RewardService/Embed"),
+        (":path", path),
         (":authority", "localhost"),
         ("content-type", "application/grpc"),
         ("te", "trailers"),
@@ -586,6 +582,17 @@ pub fn stuck_stream(addr: &str) -> TcpStream {
         block.push(value.len() as u8);
         block.extend_from_slice(value.as_bytes());
     }
+    block
+}
+
+/// Opens an HTTP/2 connection with one Embed stream whose body never finishes.
+pub fn stuck_stream(addr: &str) -> TcpStream {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.write_all(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n").unwrap();
+    // An empty SETTINGS frame.
+    s.write_all(&[0, 0, 0, 4, 0, 0, 0, 0, 0]).unwrap();
+    // HEADERS (END_HEADERS, not END_STREAM).
+    let block = grpc_request_headers("/reward.v1.RewardService/Embed");
     let len = block.len() as u32;
     s.write_all(&[
         (len >> 16) as u8,

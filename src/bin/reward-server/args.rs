@@ -116,6 +116,11 @@ pub struct Args {
     /// HTTP/2 streams (concurrent requests) one connection may open (SETTINGS_MAX_CONCURRENT_STREAMS).
     #[arg(long, env = "REWARD_MAX_CONCURRENT_STREAMS", default_value_t = 128)]
     max_concurrent_streams: u32,
+    /// HTTP/2 streams a peer may reset before the server accepted them, waiting at once on one
+    /// connection; more close the connection with GOAWAY ENHANCE_YOUR_CALM (the rapid-reset
+    /// defence; h2's own default, 20, also closes honest clients that cancel a burst of calls).
+    #[arg(long, env = "REWARD_HTTP2_MAX_PENDING_RESETS", default_value_t = 128, value_parser = clap::value_parser!(u32).range(1..))]
+    http2_max_pending_resets: u32,
     /// Interval of HTTP/2 keepalive pings to clients ("0s": none).
     #[arg(long, env = "REWARD_HTTP2_KEEPALIVE_INTERVAL", default_value = "30s", value_parser = humantime::parse_duration)]
     http2_keepalive_interval: Duration,
@@ -341,6 +346,7 @@ impl Args {
             request_timeout: (!self.request_timeout.is_zero()).then_some(self.request_timeout),
             api_key_file: self.api_key_file,
             max_concurrent_streams: self.max_concurrent_streams,
+            max_pending_reset_streams: self.http2_max_pending_resets as usize,
             http2_keepalive_interval: (!self.http2_keepalive_interval.is_zero())
                 .then_some(self.http2_keepalive_interval),
             http2_keepalive_timeout: self.http2_keepalive_timeout,
