@@ -189,9 +189,9 @@ fn reward_bench_compares_bound_and_plain_in_the_same_rounds() {
 
 /// `--also-auto` serves a second server on `--device auto` (its own library and path) in the same
 /// rounds, and reports what auto chose, why, the fidelity it measured, and its throughput beside
-/// the `--device cpu` server's.
+/// the `--device cpu` server's; the 1-caller window reports the lone caller's stages.
 #[test]
-fn also_auto_reports_what_auto_chose_and_its_fidelity_beside_the_cpu_server() {
+fn also_auto_reports_what_auto_chose_and_the_lone_caller_its_stages() {
     let dir = tempfile::tempdir().unwrap();
     let json = dir.path().join("report.json");
     let (ok, stdout, stderr) = bench(&["--also-auto", "--json", json.to_str().unwrap()]);
@@ -208,4 +208,20 @@ fn also_auto_reports_what_auto_chose_and_its_fidelity_beside_the_cpu_server() {
     assert!(auto["vs_configured"][0].as_f64().unwrap() > 0.0);
     assert!(stdout.contains("--device auto chose"), "{stdout}");
     assert!(stdout.contains("of raw batch-1 throughput"), "{stdout}");
+    // The 1-caller window also says where the lone caller's time went, from the server's metrics:
+    // the stages inside the server fit in its request time, which fits in the call.
+    let lone = &report["lone_caller"];
+    let ms = |k: &str| {
+        lone[k]
+            .as_f64()
+            .unwrap_or_else(|| panic!("no {k} in {lone}"))
+    };
+    assert!(
+        ms("inference_ms") > 0.0 && ms("preprocess_ms") > 0.0,
+        "{lone}"
+    );
+    let inside = ms("admission_ms") + ms("preprocess_ms") + ms("queue_ms") + ms("inference_ms");
+    assert!(inside <= ms("server_ms") * 1.05, "{lone}");
+    assert!(ms("server_ms") <= ms("call_ms") * 1.05, "{lone}");
+    assert!(stdout.contains("stage by stage"), "{stdout}");
 }

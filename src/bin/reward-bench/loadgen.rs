@@ -36,6 +36,7 @@ use reward_server::proto::{Image, RawImage, SimilarityRequest, image::Data};
 use reward_server::tokenize::ClipTokenizer;
 
 use super::auto_path::{AutoPath, AutoReport, serve_auto};
+use super::stages::{Stages, scrape};
 
 /// What to measure.
 #[derive(Debug, Clone)]
@@ -131,6 +132,9 @@ pub struct Report {
     /// The server on `--device auto` (`--also-auto`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub auto: Option<AutoReport>,
+    /// The lone caller's mean call, stage by stage, when a 1-caller window ran.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lone_caller: Option<Stages>,
     /// Median preprocessing time of a 64x64 raw frame, ms.
     pub preprocess_raw64_ms: f64,
     /// Median preprocessing time of a 640x480 JPEG, ms.
@@ -473,6 +477,8 @@ struct Rounds {
     server: Vec<Vec<Run>>,
     /// The server on `--device auto`, one window per caller count (empty rows without it).
     auto: Vec<Vec<Run>>,
+    /// The lone caller's stages, per round with a 1-caller window.
+    stages: Vec<Stages>,
     /// What auto chose, with `--also-auto`.
     auto_path: Option<AutoPath>,
     device_provider: Option<String>,
@@ -506,6 +512,7 @@ impl Rounds {
             python: Vec::new(),
             server: Vec::new(),
             auto: Vec::new(),
+            stages: Vec::new(),
             auto_path: auto.as_ref().map(|(_, path)| path.clone()),
             device_provider: sessions.device.as_ref().map(|t| t.provider().to_string()),
             bound_provider: sessions
@@ -551,7 +558,19 @@ impl Rounds {
             let mut this_server = Vec::new();
             for &callers in &config.callers {
                 eprintln!("{label}: server, {callers} concurrent callers ...");
-                this_server.push(runtime.block_on(load(&server.addr, callers, seconds))?);
+                let lone = (callers == 1).then_some(()).and(server.metrics.as_deref());
+                let before = lone.map(scrape).transpose()?;
+                let run = runtime.block_on(load(&server.addr, callers, seconds))?;
+                if let (Some(addr), Some(before)) = (lone, before) {
+                    let raw_batch1 = rounds.raw[round - 1][0].items_per_second;
+                    rounds.stages.push(Stages::between(
+                        &before,
+                        &scrape(addr)?,
+                        1e3 / run.items_per_second,
+                        1e3 / raw_batch1,
+                    ));
+                }
+                this_server.push(run);
             }
             rounds.server.push(this_server);
             let mut this_auto = Vec::new();
@@ -659,6 +678,7 @@ impl Rounds {
                 .collect(),
             ratios,
             auto,
+            lone_caller: (!self.stages.is_empty()).then(|| Stages::median(&self.stages)),
             preprocess_raw64_ms,
             preprocess_jpeg640_ms,
         }
@@ -708,6 +728,8 @@ pub struct Served {
     pub child: Child,
     /// Its gRPC address.
     pub addr: String,
+    /// Its metrics address (host:port).
+    pub metrics: Option<String>,
 }
 
 impl Drop for Served {
@@ -728,7 +750,7 @@ pub fn serve_with(config: &BenchConfig, binary: &Path, extra: &[String]) -> anyh
     cmd.args(extra);
     cmd.arg("--model")
         .arg(&config.model)
-        .args(["--listen", "127.0.0.1:0", "--no-metrics"])
+        .args(["--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0"])
         .args(["--threads", &config.threads.to_string()])
         .args(["--ort-spinning", &config.spinning.to_string()])
         .args(["--max-batch", &config.max_batch.to_string()])
@@ -757,18 +779,26 @@ pub fn serve_with(config: &BenchConfig, binary: &Path, extra: &[String]) -> anyh
         .map_err(|e| anyhow::anyhow!("cannot start {}: {e}", binary.display()))?;
     let stdout = child.stdout.take().expect("piped");
     let mut lines = BufReader::new(stdout).lines();
+    let mut metrics = None;
     let addr = loop {
         match lines.next() {
             Some(Ok(line)) => {
                 if let Some(a) = line.strip_prefix("reward-server listening on ") {
                     break a.to_string();
                 }
+                if let Some(m) = line.strip_prefix("metrics listening on http://") {
+                    metrics = Some(m.trim_end_matches("/metrics").to_string());
+                }
             }
             _ => anyhow::bail!("reward-server exited before listening"),
         }
     };
     std::thread::spawn(move || for _ in lines {});
-    Ok(Served { child, addr })
+    Ok(Served {
+        child,
+        addr,
+        metrics,
+    })
 }
 
 /// One benchmark caller's request: a single raw 64 x 64 Snake frame against "a red snake".
@@ -964,6 +994,9 @@ pub fn render(report: &Report) -> String {
             kept,
             s1.p50_ms - b1.p50_ms
         );
+    }
+    if let Some(stages) = &report.lone_caller {
+        out += &stages.render();
     }
     if let (Some(d), Some(s1)) = (device, server1)
         && let Some(b1) = find(&format!("raw vision batch 1 on {}", d.provider))

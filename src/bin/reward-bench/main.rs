@@ -11,6 +11,7 @@ mod auto_path;
 mod fixtures;
 mod loadgen;
 mod soak;
+mod stages;
 mod tenants;
 
 use loadgen::BenchConfig;
