@@ -562,7 +562,11 @@ impl Rounds {
                 let before = lone.map(scrape).transpose()?;
                 let run = runtime.block_on(load(&server.addr, callers, seconds))?;
                 if let (Some(addr), Some(before)) = (lone, before) {
-                    let raw_batch1 = rounds.raw[round - 1][0].items_per_second;
+                    // The raw session on the provider the server serves on: the device's, if any.
+                    let raw = rounds.device[round - 1]
+                        .first()
+                        .unwrap_or(&rounds.raw[round - 1][0]);
+                    let raw_batch1 = raw.items_per_second;
                     rounds.stages.push(Stages::between(
                         &before,
                         &scrape(addr)?,

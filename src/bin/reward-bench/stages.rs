@@ -72,7 +72,8 @@ impl Scrape {
 /// A lone caller's mean call, stage by stage, in ms.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Stages {
-    /// A plain batch-1 `Session::run` in the benchmark's own process, for comparison.
+    /// A plain batch-1 `Session::run` in the benchmark's own process on the provider the server
+    /// serves on (the device's session with `--device`), for comparison.
     pub raw_batch1_ms: f64,
     /// The call as the caller sees it.
     pub call_ms: f64,
@@ -130,7 +131,7 @@ impl Stages {
         let inside = self.admission_ms + self.preprocess_ms + self.queue_ms + self.inference_ms;
         let rows = [
             (
-                "raw vision batch 1 (Session::run, this process)",
+                "raw vision batch 1 (Session::run on the same provider, this process)",
                 self.raw_batch1_ms,
             ),
             ("server: waiting for a request slot", self.admission_ms),
