@@ -16,7 +16,7 @@ use std::net::TcpStream;
 use std::time::{Duration, Instant};
 
 use certs::Ca;
-use common::{TestServer, closed_within, embed_images, frame, stuck_stream};
+use common::{TestServer, closed_within, embed_images, frame};
 use reward_server::proto::{EmbedRequest, InfoRequest};
 use tls_files::{Files, info_ok, tls_client};
 
@@ -202,16 +202,9 @@ async fn a_request_body_that_stops_arriving_fails_at_the_header_deadline_and_fre
         "60s",
     ]);
     let mut client = server.client().await;
-    let _stuck = stuck_stream(&server.addr);
     let opened = Instant::now();
     // The stuck Embed holds the only request slot until the deadline.
-    server
-        .wait_for_metric(
-            "reward_requests_in_flight",
-            |n| n >= 1.0,
-            Duration::from_secs(5),
-        )
-        .await;
+    let _stuck = server.hold_a_slot().await;
     let busy = client.info(InfoRequest {}).await.unwrap_err();
     assert_eq!(busy.code(), tonic::Code::ResourceExhausted, "{busy:?}");
     server

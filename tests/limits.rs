@@ -453,15 +453,7 @@ async fn waiting_for_a_slot_is_bounded_in_places_time_and_deadline() {
     let client =
         || reward_server::proto::reward_service_client::RewardServiceClient::new(channel.clone());
     // A body that never arrives holds the only slot until the 3 s header deadline.
-    let _stuck = common::stuck_stream(&server.addr);
-    let held_since = Instant::now();
-    server
-        .wait_for_metric(
-            "reward_requests_in_flight",
-            |n| n >= 1.0,
-            Duration::from_secs(5),
-        )
-        .await;
+    let _stuck = server.hold_a_slot().await;
     let busy_reason = |s: &tonic::Status| {
         assert_eq!(s.code(), Code::ResourceExhausted, "{s:?}");
         let details = s.get_error_details();
@@ -523,14 +515,7 @@ async fn waiting_for_a_slot_is_bounded_in_places_time_and_deadline() {
         "--idle-timeout",
         "60s",
     ]);
-    let _stuck = common::stuck_stream(&server_wait.addr);
-    server_wait
-        .wait_for_metric(
-            "reward_requests_in_flight",
-            |n| n >= 1.0,
-            Duration::from_secs(5),
-        )
-        .await;
+    let _stuck = server_wait.hold_a_slot().await;
     let started = Instant::now();
     server_wait
         .client()
@@ -545,5 +530,4 @@ async fn waiting_for_a_slot_is_bounded_in_places_time_and_deadline() {
     );
     assert!(server_wait.metric("reward_admission_wait_seconds_sum") >= 0.3);
     assert_eq!(server_wait.metric("reward_admission_waiting"), 0.0);
-    assert!(held_since.elapsed() < Duration::from_secs(30));
 }

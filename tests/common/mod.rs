@@ -222,6 +222,19 @@ impl TestServer {
             .map_or(0.0, |v| v.trim().parse().unwrap())
     }
 
+    /// Opens a [`stuck_stream`] and waits until the server counts it in flight: it then holds
+    /// one request slot until `--header-timeout`.
+    pub async fn hold_a_slot(&self) -> TcpStream {
+        let stuck = stuck_stream(&self.addr);
+        self.wait_for_metric(
+            "reward_requests_in_flight",
+            |n| n >= 1.0,
+            Duration::from_secs(5),
+        )
+        .await;
+        stuck
+    }
+
     /// Sends SIGTERM and waits for the exit status.
     pub fn terminate(&mut self) -> std::process::ExitStatus {
         let mut child = self.child.take().expect("still running");

@@ -558,7 +558,11 @@ impl Rounds {
             let mut this_server = Vec::new();
             for &callers in &config.callers {
                 eprintln!("{label}: server, {callers} concurrent callers ...");
-                let lone = (callers == 1).then_some(()).and(server.metrics.as_deref());
+                let lone = if callers == 1 {
+                    server.metrics.as_deref()
+                } else {
+                    None
+                };
                 let before = lone.map(scrape).transpose()?;
                 let run = runtime.block_on(load(&server.addr, callers, seconds))?;
                 if let (Some(addr), Some(before)) = (lone, before) {
