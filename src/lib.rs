@@ -41,6 +41,7 @@ mod engine;
 mod error;
 mod input;
 mod limits;
+mod memory;
 mod metrics;
 mod onnx;
 mod recipe;

@@ -41,6 +41,11 @@ pub struct Limits {
     /// tensors); images wait for their share, and one that could never fit is refused.
     #[arg(long, env = "REWARD_MAX_DECODE_BYTES", default_value_t = 512 << 20)]
     pub max_decode_bytes: u64,
+    /// Raw frames whose preprocessing holds at most this many bytes in all (per request) are
+    /// preprocessed on the async runtime instead of the decode pool, saving two thread hops a
+    /// call; 0 sends every image to the pool. Encoded images always go to the pool.
+    #[arg(long, env = "REWARD_INLINE_PREPROCESS_BYTES", default_value_t = 256 << 10)]
+    pub inline_preprocess_bytes: u64,
     /// Most texts in one Embed request.
     #[arg(long, env = "REWARD_MAX_TEXTS", default_value_t = 256)]
     pub max_texts_per_request: usize,

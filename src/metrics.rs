@@ -77,6 +77,14 @@ fn describe() {
         "decode, resize and normalise time of one image"
     );
     describe_counter!(
+        "reward_memory_trims_total",
+        "times the allocator handed free pages back to the kernel (--memory-trim-interval)"
+    );
+    describe_counter!(
+        "reward_preprocess_inline_total",
+        "raw frames preprocessed on the async runtime (small requests, --inline-preprocess-bytes) instead of the decode pool"
+    );
+    describe_counter!(
         "reward_text_cache_hits_total",
         "prompts served from the text-embedding cache"
     );

@@ -44,6 +44,8 @@ pub struct ServerConfig {
     pub max_connection_age: Option<std::time::Duration>,
     /// How often head files are checked for changes; `None` never reloads them.
     pub head_reload_interval: Option<std::time::Duration>,
+    /// How often freed heap memory is handed back to the kernel; `None` never.
+    pub memory_trim_interval: Option<Duration>,
     /// Longest SIGTERM waits for in-flight requests before closing what is left.
     pub shutdown_grace: Duration,
     /// How long after SIGTERM the server reports NOT_SERVING but still accepts and serves,
@@ -85,6 +87,9 @@ pub async fn run(
     check(&config)?;
     let metrics = crate::metrics::install()?;
     let upkeep_task = tokio::spawn(crate::metrics::upkeep(metrics.clone()));
+    let trim_task = config
+        .memory_trim_interval
+        .map(|every| tokio::spawn(crate::memory::trim_every(every)));
     let engine = load_engine(&config).await?;
 
     let (stop_tx, stop_rx) = watch::channel(false);
@@ -131,6 +136,9 @@ pub async fn run(
         let _ = task.await;
     }
     upkeep_task.abort();
+    if let Some(task) = trim_task {
+        task.abort();
+    }
     served?;
     tracing::info!("stopped");
     Ok(())

@@ -58,6 +58,49 @@ async fn decoding_is_bounded_by_the_decode_budget() {
     );
 }
 
+/// A request of a few small raw frames is preprocessed on the async runtime, skipping the decode
+/// pool's two thread hops; what one request may spend there is bounded by
+/// --inline-preprocess-bytes, and encoded images never are. The rows are the same either way.
+/// (On the shipped snake-clip, whose 64 px crop keeps a 64 x 64 frame's working memory at 72 KiB;
+/// tiny-clip's 224 px crop, like ViT-B/32's, always goes to the pool at the default bound.)
+#[tokio::test]
+async fn only_small_raw_requests_are_preprocessed_on_the_runtime() {
+    let model = repo().join("models/snake-clip");
+    let server = TestServer::start_with_model(&model, &[]);
+    let inline = || server.metric("reward_preprocess_inline_total");
+    let pooled = || server.metric("reward_preprocess_duration_seconds_count");
+    let start = (inline(), pooled());
+    let one = embed_images(&server, vec![frame(64, 64, 1)]).await.unwrap();
+    assert_eq!((inline(), pooled()), (start.0 + 1.0, start.1 + 1.0));
+    // A PNG of the same size goes to the pool: decoding costs more than its size shows.
+    let small_png = png(image::DynamicImage::ImageRgb8(image::RgbImage::new(64, 64)));
+    embed_images(&server, vec![encoded(small_png)])
+        .await
+        .unwrap();
+    assert_eq!(inline(), start.0 + 1.0);
+    // 64 frames hold far more than the default 256 KiB in all: the whole request is pooled.
+    let many = embed_images(&server, (0..64).map(|k| frame(64, 64, k)).collect())
+        .await
+        .unwrap();
+    assert_eq!(inline(), start.0 + 1.0);
+    assert_eq!(pooled(), start.1 + 66.0);
+    // The same frame in a batch of 32 rather than 1: equal up to the kernels' rounding.
+    let gap = many[1]
+        .iter()
+        .zip(&one[0])
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(
+        gap < 1e-5,
+        "the pooled row differs from the inline one by {gap}"
+    );
+    // With the bound at 0 nothing runs on the runtime, and the row is the same.
+    let off = TestServer::start_with_model(&model, &["--inline-preprocess-bytes", "0"]);
+    let pooled_row = embed_images(&off, vec![frame(64, 64, 1)]).await.unwrap();
+    assert_eq!(off.metric("reward_preprocess_inline_total"), 0.0);
+    assert_eq!(pooled_row, one);
+}
+
 /// Requests that can never fit are INVALID_ARGUMENT (do not retry), not RESOURCE_EXHAUSTED.
 #[tokio::test]
 async fn requests_that_never_fit_are_invalid_argument() {

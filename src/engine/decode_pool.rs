@@ -9,6 +9,13 @@
 //! worker goes to the waiting tenant next in weighted fair order ([`FairSemaphore`]), so a greedy
 //! tenant's backlog cannot hold every worker when preprocessing is the bottleneck.
 //!
+//! Small raw frames skip the pool: a request whose raw frames hold at most
+//! `--inline-preprocess-bytes` of working memory in all is preprocessed where it runs, on the
+//! async runtime. That is tens of microseconds of resizing, cheaper than the two thread hops to
+//! the blocking pool and back, which a lone RL worker sending one frame a step pays on every call.
+//! The bound caps what one request can spend on a runtime thread; encoded images, whose decoding
+//! costs more than their size shows, always go to the pool.
+//!
 //! Admission comes before work: the request's vision queue slots are reserved before any image is
 //! decoded, so an overloaded server refuses at the cost of reading headers. The finished tensors
 //! of a request are queued together, so they share batches.
@@ -34,46 +41,81 @@ pub(crate) struct DecodePool {
     preprocessor: Preprocessor,
     budget: Arc<Semaphore>,
     budget_bytes: u64,
+    inline_bytes: u64,
     workers: Arc<FairSemaphore>,
 }
 
+/// An image refused by preprocessing: its index in the request, and why.
+type Refused = (usize, PreprocessError);
+
+/// Reads each image's header and its working memory, or the first that is refused, by index.
+fn inspect_each(
+    pre: &Preprocessor,
+    images: Vec<ImageData>,
+) -> Result<Vec<(ImageData, u64)>, Refused> {
+    images
+        .into_iter()
+        .enumerate()
+        .map(|(i, image)| {
+            pre.inspect(&image)
+                .map(|h| (image, h.working_bytes))
+                .map_err(|e| (i, e))
+        })
+        .collect()
+}
+
+/// The error for item `i`, named by `name`, that preprocessing refused.
+fn invalid_image(name: &impl Fn(usize) -> String, i: usize, e: PreprocessError) -> ServiceError {
+    ServiceError::invalid_field("INVALID_IMAGE", Some(name(i)), format!("{}: {e}", name(i)))
+}
+
+/// Preprocesses `image` and records how long it took.
+fn timed_preprocess(pre: &Preprocessor, image: &ImageData) -> Result<Vec<f32>, PreprocessError> {
+    let started = Instant::now();
+    let tensor = pre.preprocess(image);
+    metrics::histogram!("reward_preprocess_duration_seconds")
+        .record(started.elapsed().as_secs_f64());
+    tensor
+}
+
 impl DecodePool {
-    /// A pool that holds at most `budget_bytes` of preprocessing memory and runs at most
-    /// `workers` images at once.
-    pub(crate) fn new(preprocessor: Preprocessor, budget_bytes: u64, workers: usize) -> Self {
+    /// A pool that holds at most `budget_bytes` of preprocessing memory, runs at most `workers`
+    /// images at once, and preprocesses a request's raw frames in place when they hold at most
+    /// `inline_bytes` in all.
+    pub(crate) fn new(
+        preprocessor: Preprocessor,
+        budget_bytes: u64,
+        workers: usize,
+        inline_bytes: u64,
+    ) -> Self {
         let units = (budget_bytes / UNIT).clamp(1, Semaphore::MAX_PERMITS as u64) as usize;
         Self {
             preprocessor,
             budget: Arc::new(Semaphore::new(units)),
             budget_bytes,
+            inline_bytes,
             workers: FairSemaphore::new(workers),
         }
     }
 
-    /// Reads every image's header off the runtime and checks that each could fit the budget.
+    /// Reads every image's header (encoded ones off the runtime) and checks that each could fit
+    /// the budget.
     /// Returns each image with its working memory in budget units.
     async fn inspect_all(
         &self,
         images: Vec<ImageData>,
         name: &(impl Fn(usize) -> String + Sync),
     ) -> Result<Vec<(ImageData, u32)>, ServiceError> {
-        let pre = self.preprocessor.clone();
-        let inspected = tokio::task::spawn_blocking(move || {
-            images
-                .into_iter()
-                .enumerate()
-                .map(|(i, image)| {
-                    pre.inspect(&image)
-                        .map(|h| (image, h.working_bytes))
-                        .map_err(|e| (i, e))
-                })
-                .collect::<Result<Vec<_>, (usize, PreprocessError)>>()
-        })
-        .await
-        .map_err(|e| ServiceError::Unavailable(format!("preprocessing stopped: {e}")))?
-        .map_err(|(i, e)| {
-            ServiceError::invalid_field("INVALID_IMAGE", Some(name(i)), format!("{}: {e}", name(i)))
-        })?;
+        // A raw frame's header is its width and height: nothing to parse, so no hop.
+        let inspected = if images.iter().all(|i| matches!(i, ImageData::Raw { .. })) {
+            inspect_each(&self.preprocessor, images)
+        } else {
+            let pre = self.preprocessor.clone();
+            tokio::task::spawn_blocking(move || inspect_each(&pre, images))
+                .await
+                .map_err(|e| ServiceError::Unavailable(format!("preprocessing stopped: {e}")))?
+        }
+        .map_err(|(i, e)| invalid_image(name, i, e))?;
         inspected
             .into_iter()
             .enumerate()
@@ -104,6 +146,12 @@ impl DecodePool {
         }
         let items = self.inspect_all(images, &name).await?;
         let mut reservation = vision.reserve(caller, items.len())?;
+        if let Some(tensors) = self.try_inline(&items) {
+            let pending =
+                reservation.submit_all(tensors.map_err(|(i, e)| invalid_image(&name, i, e))?)?;
+            drop(reservation);
+            return vision.wait_all(pending).await;
+        }
         let name = &name;
         let (tenant, weight) = (caller.tenant.key(), caller.tenant.weight());
         let jobs = items
@@ -123,21 +171,11 @@ impl DecodePool {
                 // if the caller goes away meanwhile.
                 tokio::task::spawn_blocking(move || {
                     let _held = (memory, worker);
-                    let started = Instant::now();
-                    let tensor = pre.preprocess(&image);
-                    metrics::histogram!("reward_preprocess_duration_seconds")
-                        .record(started.elapsed().as_secs_f64());
-                    tensor
+                    timed_preprocess(&pre, &image)
                 })
                 .await
                 .map_err(|e| ServiceError::Unavailable(format!("preprocessing stopped: {e}")))?
-                .map_err(|e| {
-                    ServiceError::invalid_field(
-                        "INVALID_IMAGE",
-                        Some(name(i)),
-                        format!("{}: {e}", name(i)),
-                    )
-                })
+                .map_err(|e| invalid_image(name, i, e))
             });
         // The request's tensors go to the batcher as one group, so they share a batch. Until then
         // they sit in reserved queue slots: all tensors waiting anywhere number at most
@@ -146,5 +184,32 @@ impl DecodePool {
         let pending = reservation.submit_all(tensors)?;
         drop(reservation);
         vision.wait_all(pending).await
+    }
+
+    /// Preprocesses `items` right here if they are raw frames within the inline bound and their
+    /// memory is free in the budget now; `None` sends them to the pool.
+    fn try_inline(&self, items: &[(ImageData, u32)]) -> Option<Result<Vec<Vec<f32>>, Refused>> {
+        let units: u64 = items.iter().map(|(_, u)| u64::from(*u)).sum();
+        let raw = items
+            .iter()
+            .all(|(i, _)| matches!(i, ImageData::Raw { .. }));
+        if !raw || units * UNIT > self.inline_bytes {
+            return None;
+        }
+        // Held until the tensors exist, as on the pool; a full budget means waiting, on the pool.
+        let _memory = self
+            .budget
+            .try_acquire_many(u32::try_from(units).ok()?)
+            .ok()?;
+        metrics::counter!("reward_preprocess_inline_total").increment(items.len() as u64);
+        Some(
+            items
+                .iter()
+                .enumerate()
+                .map(|(i, (image, _))| {
+                    timed_preprocess(&self.preprocessor, image).map_err(|e| (i, e))
+                })
+                .collect(),
+        )
     }
 }

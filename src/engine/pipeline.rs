@@ -363,6 +363,7 @@ impl Engine {
                 preprocessor,
                 config.limits.max_decode_bytes,
                 config.decode_threads,
+                config.limits.inline_preprocess_bytes,
             ),
             tokenizer,
             cache: TextCache::new(

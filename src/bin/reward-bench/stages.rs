@@ -46,7 +46,7 @@ pub fn scrape(addr: &str) -> anyhow::Result<Scrape> {
 
 impl Scrape {
     /// The sum over series of `name` whose labels contain `needle` (all with "").
-    fn total(&self, name: &str, needle: &str) -> f64 {
+    pub fn total(&self, name: &str, needle: &str) -> f64 {
         self.0
             .iter()
             .filter(|(k, _)| {

@@ -178,6 +178,10 @@ pub struct Args {
     /// How often head and prompt files are checked for changes and reloaded (e.g. "1s"; "0s" never).
     #[arg(long, env = "REWARD_HEAD_RELOAD_INTERVAL", default_value = "1s", value_parser = humantime::parse_duration)]
     head_reload_interval: Duration,
+    /// How often the allocator's free pages are handed back to the kernel, which keeps resident
+    /// memory flat under churn (glibc's malloc_trim; "0s" never).
+    #[arg(long, env = "REWARD_MEMORY_TRIM_INTERVAL", default_value = "30s", value_parser = humantime::parse_duration)]
+    memory_trim_interval: Duration,
 }
 
 /// The shipped models/snake-clip: above the executable (a cargo build's target/<profile>/, so
@@ -338,6 +342,8 @@ impl Args {
         Ok(ServerConfig {
             head_reload_interval: (!self.head_reload_interval.is_zero())
                 .then_some(self.head_reload_interval),
+            memory_trim_interval: (!self.memory_trim_interval.is_zero())
+                .then_some(self.memory_trim_interval),
             listen: self.listen,
             metrics_listen: (!self.no_metrics).then_some(self.metrics_listen),
             max_connection_age: self.max_connection_age,

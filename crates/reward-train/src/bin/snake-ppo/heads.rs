@@ -15,7 +15,7 @@ use clap::Args;
 use rand::{Rng, SeedableRng, rngs::StdRng};
 use reward_server::client::ConnectArgs;
 use reward_train::snake::dataset::{body_colors, mostly, prompt_color};
-use reward_train::snake::env::{ACTION_DIM, EPISODE_STEPS, SnakeEnv, split_action};
+use reward_train::snake::env::{ACTION_DIM, EPISODE_STEPS};
 use reward_train::snake::learned::{Frames, HeadScorer};
 use reward_train::snake::plot::{Curve, plot_curves_smoothed};
 use reward_train::snake::ppo::{Agent, Episode};
@@ -23,7 +23,7 @@ use reward_train::snake::vocab::Color;
 use reward_train::snake::world::Robot;
 use serde::Serialize;
 
-use crate::run::{check_seeds, load_agent, mean_sd, summary_of};
+use crate::run::{check_seeds, load_agent, mean_sd, play, summary_of};
 
 /// Settings of `snake-ppo heads`.
 #[derive(Args, Debug, Clone)]
@@ -111,30 +111,18 @@ fn trajectory(
     seed: u64,
     start_color: Option<Color>,
 ) -> anyhow::Result<(Frames, Vec<Color>, Vec<Color>)> {
-    let mut env = SnakeEnv::new(robot, n_eval, seed);
-    env.set_start_color(start_color.map(Color::rgb));
     let mut rng = StdRng::seed_from_u64(seed ^ 0x5eed);
-    let start = body_colors(robot, &env.world().parts());
-    let mut frames = Vec::with_capacity(EPISODE_STEPS + 1);
-    frames.push(env.render());
-    for t in 0..EPISODE_STEPS {
-        let action: Vec<f32> = match actor {
-            Actor::Policy(agent) => agent.mean_actions(&env.obs())?,
-            Actor::Random => (0..ACTION_DIM)
-                .map(|_| rng.random_range(-1.0..=1.0f32))
-                .collect(),
-        };
-        // As the colour check does: the last step acts on the world, so no reset hides it.
-        if t + 1 < EPISODE_STEPS {
-            env.step(&action);
-        } else {
-            let (speeds, deltas) = split_action(&action);
-            env.world_mut().step(&speeds, &deltas);
-        }
-        frames.push(env.render());
-    }
-    let end = body_colors(robot, &env.world().parts());
-    Ok((frames, start, end))
+    let played = play(robot, n_eval, seed, start_color, |obs| match actor {
+        Actor::Policy(agent) => Ok(agent.mean_actions(obs)?),
+        Actor::Random => Ok((0..ACTION_DIM)
+            .map(|_| rng.random_range(-1.0..=1.0f32))
+            .collect()),
+    })?;
+    Ok((
+        played.frames,
+        body_colors(robot, &played.start),
+        body_colors(robot, &played.end),
+    ))
 }
 
 /// `snake-ppo heads`.

@@ -118,22 +118,35 @@ pub fn check_seeds(n: u64) -> Vec<u64> {
     (CHECK_SEED_BASE + 1..=CHECK_SEED_BASE + n).collect()
 }
 
-/// A deterministic 30-step roll-out: the frame after every step, and the final parts.
+/// A 30-step roll-out from the reset of `seed`.
+pub struct Played {
+    /// The reset frame, then the frame after every step (31 in all).
+    pub frames: Vec<Vec<u8>>,
+    /// The parts at the reset.
+    pub start: [Part; PARTS],
+    /// The parts after the last step.
+    pub end: [Part; PARTS],
+}
+
+/// Plays a 30-step roll-out from the reset of `seed`, `act` choosing each step's action from the
+/// observation.
 ///
 /// The last step is applied to the world directly: `SnakeEnv::step` would reset the world after
 /// the episode's last step, and the last frame must show where the episode ended.
-fn rollout(
-    agent: &Agent,
+pub fn play(
     robot: Robot,
     n_eval: usize,
     seed: u64,
     start: Option<Color>,
-) -> anyhow::Result<(Vec<Vec<u8>>, [Part; PARTS])> {
+    mut act: impl FnMut(&[f32]) -> anyhow::Result<Vec<f32>>,
+) -> anyhow::Result<Played> {
     let mut env = SnakeEnv::new(robot, n_eval, seed);
     env.set_start_color(start.map(Color::rgb));
-    let mut frames = Vec::with_capacity(EPISODE_STEPS);
+    let parts = env.world().parts();
+    let mut frames = Vec::with_capacity(EPISODE_STEPS + 1);
+    frames.push(env.render());
     for t in 0..EPISODE_STEPS {
-        let action = agent.mean_actions(&env.obs())?;
+        let action = act(&env.obs())?;
         if t + 1 < EPISODE_STEPS {
             env.step(&action);
         } else {
@@ -142,7 +155,25 @@ fn rollout(
         }
         frames.push(env.render());
     }
-    Ok((frames, env.world().parts()))
+    Ok(Played {
+        frames,
+        start: parts,
+        end: env.world().parts(),
+    })
+}
+
+/// `agent`'s deterministic roll-out: the frame after every step (30), and the final parts.
+fn rollout(
+    agent: &Agent,
+    robot: Robot,
+    n_eval: usize,
+    seed: u64,
+    start: Option<Color>,
+) -> anyhow::Result<(Vec<Vec<u8>>, [Part; PARTS])> {
+    let played = play(robot, n_eval, seed, start, |obs| {
+        Ok(agent.mean_actions(obs)?)
+    })?;
+    Ok((played.frames[1..].to_vec(), played.end))
 }
 
 /// The colour check over `seeds`: the share of roll-outs that end mostly `color`, and their final
