@@ -218,6 +218,10 @@ fn describe() {
     );
     metrics::counter!("reward_deadline_estimate_misses_total").increment(0);
     metrics::counter!("reward_text_cache_hits_total").increment(0);
+    // Zero from the start, so the dashboard's pool series (all preprocessed images minus these)
+    // has data on a model whose frames never fit the inline bound.
+    metrics::counter!("reward_preprocess_inline_total").increment(0);
+    metrics::counter!("reward_memory_trims_total").increment(0);
     describe_gauge!(
         "reward_admission_waiting",
         "reward RPCs waiting for a request slot (--max-waiting-requests)"
