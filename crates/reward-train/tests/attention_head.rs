@@ -84,6 +84,25 @@ async fn an_attention_head_serves_the_trainers_scores_over_one_n_and_more_than_n
         s(&preds_path),
     ]);
     let preds = jsonl(&preds_path);
+    // --by-task adds each task's figures, the tasks read from the manifest's meta.task.
+    let by_task = ok(&[
+        "eval",
+        s(&cache),
+        "--head",
+        s(&head_path),
+        "--split",
+        "all",
+        "--by-task",
+    ]);
+    let counted: usize = ["order-color", "order-shape", "order-swing"]
+        .iter()
+        .filter_map(|task| {
+            let row = by_task.lines().find(|l| l.starts_with(task))?;
+            row.split_whitespace().nth(1)?.parse::<usize>().ok()
+        })
+        .sum();
+    assert_eq!(counted, manifest_lines.len(), "{by_task}");
+    assert!(by_task.contains("order-swing"), "{by_task}");
 
     let spec = format!("order={}", s(&head_path));
     let server = TestServer::start_with_model(&snake_clip(), &["--head", &spec]);

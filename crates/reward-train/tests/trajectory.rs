@@ -454,6 +454,43 @@ fn synth_order_tasks_start_at_the_environments_reset_when_asked() {
     );
 }
 
+#[test]
+fn synth_writes_the_order_tasks_asked_for() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("swing");
+    let args = ["synth", "--tasks", "order", "--order-tasks", "swing"];
+    ok(&[
+        &args[..],
+        &["--count", "6", "--seed", "1", "--out", s(&out)],
+    ]
+    .concat());
+    let lines = jsonl(&out.join("manifest.jsonl"));
+    assert_eq!(lines.len(), 6);
+    for l in &lines {
+        assert_eq!(l["meta"]["task"], "order-swing", "{l}");
+        let instruction = l["instruction"].as_str().unwrap();
+        assert!(instruction.contains("the tail to the"), "{instruction}");
+    }
+    // The standard tasks have no kinds to pick: --order-tasks is refused for them.
+    let (success, _, stderr) = reward_head(
+        &[
+            "synth",
+            "--order-tasks",
+            "color",
+            "--count",
+            "2",
+            "--out",
+            s(&out),
+        ],
+        None,
+    );
+    assert!(!success);
+    assert!(
+        stderr.contains("--order-tasks applies to --tasks order"),
+        "{stderr}"
+    );
+}
+
 /// Whether the ffmpeg tools are installed (CI installs them; see `.ci/run`).
 fn have_ffmpeg() -> bool {
     ["ffmpeg", "ffprobe"].iter().all(|t| {

@@ -9,10 +9,12 @@
 //!
 //! The order tasks ([`Tasks::Order`]) are built so that only the order of the frames tells
 //! success from failure, which no mean of frame embeddings can see: each pair of episodes holds
-//! the same frames, once forward (the snake turning from one colour to the named one, or a shape
-//! forming: a success) and once reversed (turning away from it, the shape dissolving: a
+//! the same frames, once forward (the snake turning from one colour to the named one, a shape
+//! forming, or the tail swinging to the named side of the frame: a success) and once reversed
+//! (turning away from the colour, the shape dissolving, the tail swinging to the other side: a
 //! failure), under the same instruction. A mean-pooled head gives both the same score, so its
 //! AUROC over whole pairs is 0.5 by construction. Both episodes of a pair share a split.
+//! [`OrderTasks`] picks the kinds; a third of the units are swing ones by default.
 
 use std::f32::consts::{FRAC_PI_2, PI};
 use std::path::{Path, PathBuf};
@@ -22,13 +24,15 @@ use serde::Serialize;
 
 use crate::snake::render::Renderer;
 use crate::snake::vocab::Color;
-use crate::snake::world::{JOINTS, MAX_COLOR_DELTA, PARTS, Robot, World, wrap_angle};
+use crate::snake::world::{JOINTS, MAX_COLOR_DELTA, PARTS, Part, Robot, World, wrap_angle};
 use crate::split::Split;
 
 mod order;
 mod reset;
+mod swing;
 
 use order::{order_lines, per_unit};
+use swing::Side;
 
 /// Frames in one episode.
 const FRAMES: usize = 30;
@@ -107,14 +111,17 @@ enum Goal {
     Color(Color),
     /// The named shape.
     Shape(Shape),
+    /// The tail on the named side of the frame ([`swing`]).
+    Swing(Side),
 }
 
 impl Goal {
-    /// The goal's short name ("red", "circle").
+    /// The goal's short name ("red", "circle", "tail-left").
     pub fn name(self) -> &'static str {
         match self {
             Goal::Color(c) => c.name(),
             Goal::Shape(s) => s.name(),
+            Goal::Swing(side) => side.goal_name(),
         }
     }
 
@@ -127,47 +134,22 @@ impl Goal {
                 format!("{verb} {c}")
             }
             Goal::Shape(s) => s.phrasings().choose(rng).expect("phrasings").to_string(),
+            Goal::Swing(side) => side.instruction(rng),
         }
     }
 
-    /// The ground-truth reward of a final state, in [0, 1].
-    pub fn reward(self, colors: &[[f32; 3]; PARTS], angles: &[f32; JOINTS]) -> f32 {
+    /// The ground-truth reward of a final state (every segment's pose and colour), in [0, 1].
+    pub fn reward(self, parts: &[Part; PARTS]) -> f32 {
         match self {
-            Goal::Color(c) => {
-                let target = c.rgb();
-                let d = colors
-                    .iter()
-                    .map(|col| {
-                        col.iter()
-                            .zip(&target)
-                            .map(|(a, b)| (a - b).powi(2))
-                            .sum::<f32>()
-                            .sqrt()
-                    })
-                    .sum::<f32>()
-                    / PARTS as f32;
-                (1.0 - d / COLOR_SCALE).clamp(0.0, 1.0)
-            }
-            Goal::Shape(s) => {
-                let err = s
-                    .variants()
-                    .iter()
-                    .map(|v| {
-                        v.iter()
-                            .zip(angles)
-                            .map(|(t, a)| wrap_angle(a - t).abs())
-                            .sum::<f32>()
-                            / JOINTS as f32
-                    })
-                    .fold(f32::INFINITY, f32::min);
-                (1.0 - err / SHAPE_SCALE).clamp(0.0, 1.0)
-            }
+            Goal::Color(c) => color_reward(c, &parts.map(|p| p.color)),
+            Goal::Shape(s) => shape_reward(s, &joint_angles(parts)),
+            Goal::Swing(side) => swing::reward(side, parts),
         }
     }
 
     /// The reward of `world`'s state now.
     fn score(self, world: &World) -> f32 {
-        self.reward(&world.parts().map(|p| p.color), &world.joint_angles())
+        self.reward(&world.parts())
     }
 
     fn other(self, rng: &mut StdRng) -> Goal {
@@ -175,6 +157,7 @@ impl Goal {
             let g = match self {
                 Goal::Color(_) => Goal::Color(Color::ALL[rng.random_range(0..Color::ALL.len())]),
                 Goal::Shape(_) => Goal::Shape(*SHAPES.choose(rng).expect("shapes")),
+                Goal::Swing(side) => Goal::Swing(side.other()),
             };
             if g != self {
                 return g;
@@ -183,24 +166,132 @@ impl Goal {
     }
 }
 
+/// A colour goal's reward: 1 less the segments' mean RGB distance to `color` over
+/// [`COLOR_SCALE`], clamped to [0, 1].
+fn color_reward(color: Color, colors: &[[f32; 3]; PARTS]) -> f32 {
+    let target = color.rgb();
+    let d = colors
+        .iter()
+        .map(|col| {
+            col.iter()
+                .zip(&target)
+                .map(|(a, b)| (a - b).powi(2))
+                .sum::<f32>()
+                .sqrt()
+        })
+        .sum::<f32>()
+        / PARTS as f32;
+    (1.0 - d / COLOR_SCALE).clamp(0.0, 1.0)
+}
+
+/// A shape goal's reward: 1 less the mean joint-angle error to the nearest variant of `shape`
+/// over [`SHAPE_SCALE`], clamped to [0, 1].
+fn shape_reward(shape: Shape, angles: &[f32; JOINTS]) -> f32 {
+    let err = shape
+        .variants()
+        .iter()
+        .map(|v| {
+            v.iter()
+                .zip(angles)
+                .map(|(t, a)| wrap_angle(a - t).abs())
+                .sum::<f32>()
+                / JOINTS as f32
+        })
+        .fold(f32::INFINITY, f32::min);
+    (1.0 - err / SHAPE_SCALE).clamp(0.0, 1.0)
+}
+
+/// The Snake's joint angles from its segments' poses, as [`World`] computes them.
+fn joint_angles(parts: &[Part; PARTS]) -> [f32; JOINTS] {
+    std::array::from_fn(|j| wrap_angle(parts[j + 1].angle - parts[j].angle))
+}
+
 /// Which tasks a benchmark holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum Tasks {
     /// Colours and shapes scored on the final state, under four policies
     #[default]
     Standard,
-    /// Pairs of episodes with the same frames in opposite orders: success forward, failure reversed
+    /// Pairs of episodes with the same frames in opposite orders: success forward, failure
+    /// reversed (colours, shapes and the tail swinging to one side; see `--order-tasks`)
     Order,
 }
 
-/// How the order tasks' colour episodes start.
+/// One kind of order task.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum OrderTask {
+    /// The snake turning to the named colour (`order-color`)
+    Color,
+    /// The named shape forming (`order-shape`)
+    Shape,
+    /// The tail swinging to the named side of the frame (`order-swing`)
+    Swing,
+}
+
+/// Which kinds of order task a benchmark draws from: never none.
+///
+/// A unit is a swing one with probability (swing kinds) / (kinds), drawn from a stream of its
+/// own; any other unit is drawn exactly as before swing existed, its colour-or-shape draws
+/// redrawn while they pick a kind left out. So with colour and shape alone a benchmark is the
+/// one written before the swing task existed, and with all three its colour and shape units are
+/// those of the same units without swing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct OrderTasks {
+    color: bool,
+    shape: bool,
+    swing: bool,
+}
+
+impl Default for OrderTasks {
+    fn default() -> Self {
+        Self {
+            color: true,
+            shape: true,
+            swing: true,
+        }
+    }
+}
+
+impl OrderTasks {
+    /// The kinds in `kinds`, or `None` when it names none.
+    pub fn new(kinds: &[OrderTask]) -> Option<Self> {
+        let t = Self {
+            color: kinds.contains(&OrderTask::Color),
+            shape: kinds.contains(&OrderTask::Shape),
+            swing: kinds.contains(&OrderTask::Swing),
+        };
+        (t.color || t.shape || t.swing).then_some(t)
+    }
+
+    /// Whether a colour draw (`color`), or else a shape draw, picks a kind these tasks hold.
+    fn draws(self, color: bool) -> bool {
+        if color { self.color } else { self.shape }
+    }
+
+    /// Whether unit `unit` of the benchmark seeded by `seed` is a swing unit.
+    fn swing_unit(self, seed: u64, unit: u64) -> bool {
+        if !self.swing {
+            return false;
+        }
+        let kinds = [self.color, self.shape, self.swing]
+            .iter()
+            .filter(|&&k| k)
+            .count();
+        let mut rng =
+            StdRng::seed_from_u64(seed.wrapping_mul(0x2545_F491_4F6C_DD1D) ^ unit ^ 0x5_717e);
+        rng.random_bool(1.0 / kinds as f64)
+    }
+}
+
+/// How the order tasks' colour and swing episodes start.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum Start {
-    /// The whole snake painted one colour far from the goal, joints still
+    /// The whole snake painted one colour (far from a colour goal), joints still
     #[default]
     Painted,
     /// The Snake environment's own reset (random colours per segment), joints wandering; each
-    /// unit adds the same start changing to another colour (or shape), a failure both ways
+    /// unit adds the same start changing to another colour (or shape, or the tail swinging the
+    /// other way), a failure both ways
     Reset,
 }
 
@@ -269,11 +360,11 @@ fn episode(seed: u64, index: u64, renderer: &mut Renderer) -> Episode {
     };
     let color_target = match pursued {
         Goal::Color(c) => Some(c.rgb()),
-        Goal::Shape(_) => None,
+        Goal::Shape(_) | Goal::Swing(_) => None,
     };
     let shape_target = match pursued {
         Goal::Shape(s) => Some(*s.variants().choose(&mut rng).expect("variants")),
-        Goal::Color(_) => None,
+        Goal::Color(_) | Goal::Swing(_) => None,
     };
     let gain = rng.random_range(0.4..1.5f32);
     let noise = rng.random_range(0.0..0.4f32);
@@ -322,8 +413,7 @@ fn episode(seed: u64, index: u64, renderer: &mut Renderer) -> Episode {
         world.step(&speeds, &deltas);
         frames.push(renderer.render(&world.parts()));
     }
-    let colors = world.parts().map(|p| p.color);
-    let reward = goal.reward(&colors, &world.joint_angles());
+    let reward = goal.score(&world);
     Episode {
         instruction,
         goal,
@@ -381,8 +471,10 @@ pub struct Spec {
     pub test_fraction: f64,
     /// Which tasks.
     pub tasks: Tasks,
-    /// How the order tasks' colour episodes start (ignored by the standard tasks).
+    /// How the order tasks' colour and swing episodes start (ignored by the standard tasks).
     pub start: Start,
+    /// Which kinds of order task (ignored by the standard tasks).
+    pub order_tasks: OrderTasks,
 }
 
 /// Writes `spec.count` episodes under `out` (`frames/NNNNN/TT.png` and `manifest.jsonl`), with
@@ -402,6 +494,7 @@ pub fn write(
         test_fraction,
         tasks,
         start,
+        ..
     } = *spec;
     let threads = threads.max(1);
     let units = match tasks {
@@ -419,15 +512,7 @@ pub fn write(
                             Tasks::Standard => {
                                 standard_line(out, seed, unit, test_fraction, &mut renderer)?
                             }
-                            Tasks::Order => order_lines(
-                                out,
-                                seed,
-                                unit,
-                                count,
-                                test_fraction,
-                                start,
-                                &mut renderer,
-                            )?,
+                            Tasks::Order => order_lines(out, spec, unit, &mut renderer)?,
                         };
                         for l in written {
                             lines.push(l);
@@ -510,6 +595,7 @@ fn standard_line(
             task: match ep.goal {
                 Goal::Color(_) => "color",
                 Goal::Shape(_) => "shape",
+                Goal::Swing(_) => unreachable!("the standard tasks draw no swing goal"),
             },
             goal: ep.goal.name(),
             policy: ep.policy,
@@ -531,34 +617,40 @@ mod tests {
             test_fraction,
             tasks,
             start,
+            order_tasks: OrderTasks::default(),
         }
     }
 
     #[test]
     fn rewards_score_the_final_state() {
         let red = Color::Red.rgb();
-        assert_eq!(
-            Goal::Color(Color::Red).reward(&[red; PARTS], &[0.0; JOINTS]),
-            1.0
-        );
+        assert_eq!(color_reward(Color::Red, &[red; PARTS]), 1.0);
         let blue = Color::Blue.rgb();
-        assert!(Goal::Color(Color::Red).reward(&[blue; PARTS], &[0.0; JOINTS]) < 0.1);
+        assert!(color_reward(Color::Red, &[blue; PARTS]) < 0.1);
         // Half the segments red, half 100 away: mean distance 60 (3 of 5 at 100) -> 0.7.
         let off = [red[0] - 100.0, red[1], red[2]];
         let colors = [red, red, off, off, off];
-        assert!((Goal::Color(Color::Red).reward(&colors, &[0.0; JOINTS]) - 0.7).abs() < 1e-5);
+        assert!((color_reward(Color::Red, &colors) - 0.7).abs() < 1e-5);
         let circle = [2.0 * PI / 5.0; JOINTS];
-        assert_eq!(Goal::Shape(Shape::Circle).reward(&colors, &circle), 1.0);
+        assert_eq!(shape_reward(Shape::Circle, &circle), 1.0);
         // The mirror image is the same shape.
-        assert_eq!(
-            Goal::Shape(Shape::Circle).reward(&colors, &circle.map(|a| -a)),
-            1.0
-        );
-        assert_eq!(Goal::Shape(Shape::Line).reward(&colors, &circle), 0.0);
+        assert_eq!(shape_reward(Shape::Circle, &circle.map(|a| -a)), 1.0);
+        assert_eq!(shape_reward(Shape::Line, &circle), 0.0);
         let l = [0.0, 0.0, -FRAC_PI_2, 0.0];
-        assert_eq!(Goal::Shape(Shape::L).reward(&colors, &l), 1.0);
+        assert_eq!(shape_reward(Shape::L, &l), 1.0);
         // 0.4 rad mean error -> 0.5.
-        assert!((Goal::Shape(Shape::Line).reward(&colors, &[0.4; JOINTS]) - 0.5).abs() < 1e-5);
+        assert!((shape_reward(Shape::Line, &[0.4; JOINTS]) - 0.5).abs() < 1e-5);
+        // A goal scores a state through these, from the segments' colours and poses.
+        let world = World::seeded(Robot::Snake, 3);
+        let parts = world.parts();
+        assert_eq!(
+            Goal::Color(Color::Red).reward(&parts),
+            color_reward(Color::Red, &parts.map(|p| p.color))
+        );
+        assert_eq!(
+            Goal::Shape(Shape::U).reward(&parts),
+            shape_reward(Shape::U, &world.joint_angles())
+        );
     }
 
     #[test]
@@ -621,6 +713,99 @@ mod tests {
         // The odd last episode is a forward one alone.
         assert_eq!(lines[10]["meta"]["policy"], "forward");
         assert_eq!(s.successes, 6);
+    }
+
+    /// The manifest lines of `spec` written under `dir`.
+    fn lines(dir: &Path, spec: &Spec) -> Vec<serde_json::Value> {
+        let s = write(dir, spec, 2, &|| {}).unwrap();
+        std::fs::read_to_string(&s.manifest)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn swing_episodes_hold_the_same_frames_in_opposite_orders() {
+        let swing = OrderTasks::new(&[OrderTask::Swing]).unwrap();
+        for (start, per) in [(Start::Painted, 2), (Start::Reset, 4)] {
+            let dir = tempfile::tempdir().unwrap();
+            let s = Spec {
+                order_tasks: swing,
+                ..spec(12, 4, 0.3, Tasks::Order, start)
+            };
+            let lines = lines(dir.path(), &s);
+            assert_eq!(lines.len(), 12);
+            for unit in lines.chunks(per) {
+                assert!(unit.iter().all(|l| l["meta"]["task"] == "order-swing"));
+                assert!(
+                    unit.iter()
+                        .all(|l| l["instruction"] == unit[0]["instruction"])
+                );
+                assert!(unit.iter().all(|l| l["split"] == unit[0]["split"]));
+                let side = unit[0]["meta"]["goal"].as_str().unwrap();
+                let named = side.strip_prefix("tail-").unwrap();
+                assert!(
+                    unit[0]["instruction"]
+                        .as_str()
+                        .unwrap()
+                        .ends_with(&format!("the tail to the {named}")),
+                    "{}",
+                    unit[0]
+                );
+                for pair in unit.chunks(2) {
+                    let mut frames = pair[0]["frames"].as_array().unwrap().clone();
+                    frames.reverse();
+                    assert_eq!(&frames, pair[1]["frames"].as_array().unwrap());
+                }
+                let success: Vec<_> = unit.iter().map(|l| l["success"].as_bool()).collect();
+                let rewards: Vec<f64> =
+                    unit.iter().map(|l| l["reward"].as_f64().unwrap()).collect();
+                assert_eq!(success[..2], [Some(true), Some(false)]);
+                assert!(rewards[1] < 0.5, "{rewards:?}");
+                if per == 4 {
+                    assert_eq!(success[2..], [Some(false), Some(false)]);
+                    assert!(rewards[2] < 0.5, "{rewards:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn swing_units_leave_the_other_order_units_as_they_were() {
+        let before = OrderTasks::new(&[OrderTask::Color, OrderTask::Shape]).unwrap();
+        for start in [Start::Painted, Start::Reset] {
+            let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+            let mixed = lines(a.path(), &spec(40, 3, 0.3, Tasks::Order, start));
+            let without = Spec {
+                order_tasks: before,
+                ..spec(40, 3, 0.3, Tasks::Order, start)
+            };
+            let without = lines(b.path(), &without);
+            let mut swung = 0;
+            for (m, w) in mixed.iter().zip(&without) {
+                assert_ne!(w["meta"]["task"], "order-swing");
+                if m["meta"]["task"] == "order-swing" {
+                    swung += 1;
+                    continue;
+                }
+                assert_eq!(m, w);
+                for f in m["frames"].as_array().unwrap() {
+                    let f = f.as_str().unwrap();
+                    assert_eq!(
+                        std::fs::read(a.path().join(f)).unwrap(),
+                        std::fs::read(b.path().join(f)).unwrap()
+                    );
+                }
+            }
+            assert!(swung > 0, "{start:?}: no swing episodes");
+        }
+        // A third of the units swing by default; none without swing, all with swing alone.
+        let share = |t: OrderTasks| (0..3000).filter(|&u| t.swing_unit(3, u)).count();
+        assert!((900..1100).contains(&share(OrderTasks::default())));
+        assert_eq!(share(before), 0);
+        assert_eq!(share(OrderTasks::new(&[OrderTask::Swing]).unwrap()), 3000);
+        assert!(OrderTasks::new(&[]).is_none());
     }
 
     #[test]

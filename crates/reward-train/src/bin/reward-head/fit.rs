@@ -12,7 +12,7 @@ use reward_server::trajectory::DEFAULT_FRAMES;
 use reward_server::trajectory::distinct_indices;
 use reward_train::roboreward::attention::AttentionConfig;
 use reward_train::roboreward::cache::{Cache, CachedTrajectory};
-use reward_train::roboreward::evaluate::{Metrics, Prediction, evaluate, split};
+use reward_train::roboreward::evaluate::{Figures, Metrics, Prediction, evaluate, metrics, split};
 use reward_train::roboreward::stats::mean_and_spread;
 use reward_train::roboreward::train::{EpochLoss, Pooling, TrainConfig, Trained, train as fit};
 use reward_train::roboreward::{synth as bench, train::TrainError};
@@ -21,20 +21,42 @@ use serde::Serialize;
 
 use crate::Frames;
 
+/// What `synth` was asked to write.
+pub struct SynthArgs {
+    /// Trajectories.
+    pub count: usize,
+    /// Seed of every episode.
+    pub seed: u64,
+    /// Share of split units marked "test".
+    pub test_fraction: f64,
+    /// Standard or order tasks.
+    pub tasks: bench::Tasks,
+    /// How the order tasks start.
+    pub start: bench::Start,
+    /// Which kinds of order task.
+    pub order_tasks: Vec<bench::OrderTask>,
+}
+
 /// Runs `synth`.
-pub fn synth(
-    out: &Path,
-    count: usize,
-    seed: u64,
-    test_fraction: f64,
-    tasks: bench::Tasks,
-    start: bench::Start,
-) -> anyhow::Result<()> {
+pub fn synth(out: &Path, args: &SynthArgs) -> anyhow::Result<()> {
+    let SynthArgs {
+        count,
+        seed,
+        test_fraction,
+        tasks,
+        start,
+        ..
+    } = *args;
     if !(0.0..1.0).contains(&test_fraction) {
         bail!("--test-fraction {test_fraction} must be in [0, 1)");
     }
     if tasks == bench::Tasks::Standard && start != bench::Start::default() {
         bail!("--start applies to --tasks order (the standard tasks start from the reset already)");
+    }
+    let order_tasks = bench::OrderTasks::new(&args.order_tasks)
+        .context("--order-tasks needs at least one of color, shape and swing")?;
+    if tasks == bench::Tasks::Standard && order_tasks != bench::OrderTasks::default() {
+        bail!("--order-tasks applies to --tasks order");
     }
     let bar = ProgressBar::new(count as u64);
     bar.set_style(
@@ -49,6 +71,7 @@ pub fn synth(
         test_fraction,
         tasks,
         start,
+        order_tasks,
     };
     let summary = bench::write(out, &spec, threads, &|| bar.inc(1))
         .with_context(|| format!("cannot write the benchmark under {}", out.display()))?;
@@ -254,6 +277,10 @@ pub struct EvalArgs {
     /// Write the figures here (JSON)
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Also give the figures of each task (`meta.task` of the synthetic benchmark's lines), read
+    /// from the manifest the cache was embedded from
+    #[arg(long)]
+    by_task: bool,
 }
 
 /// `reward-head ablate` arguments.
@@ -273,6 +300,10 @@ pub struct AblateArgs {
     /// Output folder: ablation.md, ablation.json, loss_curves.png and every head
     #[arg(long, default_value = "runs/roboreward/ablation")]
     out: PathBuf,
+    /// Also give the held-out figures of each task (`meta.task` of the synthetic benchmark's
+    /// lines), read from the manifest the cache was embedded from
+    #[arg(long)]
+    by_task: bool,
     #[command(flatten)]
     fit: FitArgs,
 }
@@ -319,10 +350,74 @@ fn design(
     Ok((x, items.iter().map(|t| t.record.reward).collect()))
 }
 
+/// The task of each manifest line that names one (`meta.task`, as the synthetic benchmark
+/// writes), by 1-based line, read from the manifest `cache` was embedded from. That path is as
+/// `embed` was given it, so this runs where `embed` ran; the file must be unchanged since.
+fn manifest_tasks(cache: &Cache) -> anyhow::Result<HashMap<usize, String>> {
+    let path = Path::new(&cache.meta.manifest);
+    let bytes = std::fs::read(path).with_context(|| {
+        format!(
+            "--by-task reads the manifest the cache was embedded from, {}",
+            path.display()
+        )
+    })?;
+    if reward_server::head::hex_sha256(&bytes) != cache.meta.manifest_sha256 {
+        bail!(
+            "{} changed since the cache was embedded from it: its SHA-256 is not the cache's",
+            path.display()
+        );
+    }
+    let mut tasks = HashMap::new();
+    for (i, line) in String::from_utf8_lossy(&bytes).lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let v: serde_json::Value =
+            serde_json::from_str(line).with_context(|| format!("{}:{}", path.display(), i + 1))?;
+        if let Some(task) = v["meta"]["task"].as_str() {
+            tasks.insert(i + 1, task.to_string());
+        }
+    }
+    if tasks.is_empty() {
+        bail!("--by-task: no line of {} names a meta.task", path.display());
+    }
+    Ok(tasks)
+}
+
+/// The figures of each task's trajectories among `items`, whose predictions are `predictions`
+/// (in the same order), tasks sorted by name; trajectories without a task are left out.
+fn by_task(
+    head: &RewardHead,
+    items: &[&CachedTrajectory],
+    predictions: &[Prediction],
+    tasks: &HashMap<usize, String>,
+) -> Figures {
+    let mut names: Vec<&String> = items
+        .iter()
+        .filter_map(|t| tasks.get(&t.record.line))
+        .collect();
+    names.sort_unstable();
+    names.dedup();
+    names
+        .into_iter()
+        .map(|name| {
+            let (sub, preds): (Vec<&CachedTrajectory>, Vec<Prediction>) = items
+                .iter()
+                .zip(predictions)
+                .filter(|(t, _)| tasks.get(&t.record.line) == Some(name))
+                .map(|(t, p)| (*t, p.clone()))
+                .unzip();
+            (name.clone(), metrics(head, &sub, &preds))
+        })
+        .collect()
+}
+
 /// One trained and evaluated head.
 struct Run {
     trained: Trained,
     figures: Vec<(String, Metrics)>,
+    /// Held-out figures by task, when asked for.
+    by_task: Figures,
     train_n: usize,
     test_n: usize,
 }
@@ -333,6 +428,7 @@ fn train_one(
     seed: u64,
     pooling: PoolingArg,
     fit_args: &FitArgs,
+    tasks: Option<&HashMap<usize, String>>,
     mut on_epoch: impl FnMut(&EpochLoss),
 ) -> anyhow::Result<Run> {
     let (train_idx, test_idx) = split(&cache.trajectories, seed);
@@ -376,10 +472,14 @@ fn train_one(
             train_idx.len().to_string(),
         ),
     ]);
-    let (figures, _) = evaluate(&trained.head, &test_items, n)?;
+    let (figures, predictions) = evaluate(&trained.head, &test_items, n)?;
+    let by_task = tasks.map_or_else(Vec::new, |t| {
+        by_task(&trained.head, &test_items, &predictions, t)
+    });
     Ok(Run {
         trained,
         figures,
+        by_task,
         train_n: train_idx.len(),
         test_n: test_idx.len(),
     })
@@ -489,7 +589,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         args.fit.recipe()
     );
     let epochs = config.epochs;
-    let run = train_one(&cache, n, args.seed, args.pooling, &args.fit, |e| {
+    let run = train_one(&cache, n, args.seed, args.pooling, &args.fit, None, |e| {
         if e.validation.is_nan() {
             println!(
                 "epoch {:>3}/{epochs}  train loss {:.4}  held-out loss {:.4}",
@@ -614,7 +714,15 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     if items.is_empty() {
         bail!("the {} split has no trajectories", args.split.name());
     }
-    let (figures, predictions) = evaluate(&head, &items, n)?;
+    let (mut figures, predictions) = evaluate(&head, &items, n)?;
+    if args.by_task {
+        figures.extend(by_task(
+            &head,
+            &items,
+            &predictions,
+            &manifest_tasks(&cache)?,
+        ));
+    }
     println!(
         "{} trajectories ({} split), {} frames each:",
         items.len(),
@@ -655,6 +763,19 @@ struct AblationRow {
     train_seconds: (f64, f64),
     test_trajectories: usize,
     images_to_embed: usize,
+    /// Held-out figures by task (with `--by-task`).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    by_task: Vec<TaskRow>,
+}
+
+/// One task's held-out figures in an ablation row, over its seeds.
+#[derive(Serialize)]
+struct TaskRow {
+    task: String,
+    test_trajectories: usize,
+    pearson: (f64, f64),
+    mse_normalized: (f64, f64),
+    auroc: Option<(f64, f64)>,
 }
 
 /// Runs `ablate`.
@@ -663,6 +784,7 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
     if args.seeds.is_empty() || args.frames.is_empty() || args.pooling.is_empty() {
         bail!("--frames, --seeds and --pooling need at least one value each");
     }
+    let tasks = args.by_task.then(|| manifest_tasks(&cache)).transpose()?;
     std::fs::create_dir_all(&args.out)?;
     let settings: Vec<(PoolingArg, usize)> = args
         .pooling
@@ -678,6 +800,7 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
     let mut curves = Vec::new();
     for &(pooling, n) in &settings {
         let mut figures: Vec<Metrics> = Vec::new();
+        let mut task_figures: Vec<Figures> = Vec::new();
         let mut seconds = Vec::new();
         let mut test_n = 0;
         let mut weights = 0;
@@ -687,7 +810,7 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
                 Frames(n),
                 pooling.name()
             ));
-            let run = train_one(&cache, n, seed, pooling, &args.fit, |_| {})?;
+            let run = train_one(&cache, n, seed, pooling, &args.fit, tasks.as_ref(), |_| {})?;
             // Mean-pooled heads keep the folder names they had before attention existed.
             let dir = match pooling {
                 PoolingArg::Mean => args.out.join(format!("frames-{}-seed-{seed}", Frames(n))),
@@ -711,12 +834,38 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
             seconds.push(run.trained.seconds);
             test_n = run.test_n;
             figures.push(run.figures[0].1.clone());
+            task_figures.push(run.by_task);
             bar.inc(1);
         }
         let stat = |f: &dyn Fn(&Metrics) -> f64| {
             mean_and_spread(&figures.iter().map(f).collect::<Vec<_>>())
         };
         let aurocs: Option<Vec<f64>> = figures.iter().map(|m| m.auroc).collect();
+        // Every seed holds out the same trajectories (the manifest's split) or a share of its
+        // own, so a task's figures are averaged over the seeds that have it.
+        let by_task = task_figures
+            .first()
+            .map(|f| f.iter().map(|(t, _)| t.clone()).collect::<Vec<_>>())
+            .unwrap_or_default()
+            .into_iter()
+            .map(|task| {
+                let per_seed: Vec<&Metrics> = task_figures
+                    .iter()
+                    .filter_map(|f| f.iter().find(|(t, _)| *t == task).map(|(_, m)| m))
+                    .collect();
+                let stat = |f: &dyn Fn(&Metrics) -> f64| {
+                    mean_and_spread(&per_seed.iter().map(|m| f(m)).collect::<Vec<_>>())
+                };
+                let aurocs: Option<Vec<f64>> = per_seed.iter().map(|m| m.auroc).collect();
+                TaskRow {
+                    test_trajectories: per_seed[0].n,
+                    pearson: stat(&|m| m.pearson.unwrap_or(f64::NAN)),
+                    mse_normalized: stat(&|m| m.mse_normalized),
+                    auroc: aurocs.map(|a| mean_and_spread(&a)),
+                    task,
+                }
+            })
+            .collect();
         rows.push(AblationRow {
             frames: Frames(n).to_string(),
             pooling: pooling.name(),
@@ -734,6 +883,7 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
                 .iter()
                 .map(|t| distinct_indices(t.record.total_frames, n).len())
                 .sum(),
+            by_task,
         });
     }
     bar.finish_and_clear();
@@ -776,6 +926,37 @@ pub fn ablate(args: AblateArgs) -> anyhow::Result<()> {
             pm_time(r.train_seconds),
             r.images_to_embed
         ));
+    }
+    if rows.iter().any(|r| !r.by_task.is_empty()) {
+        md.push_str(
+            "\nBy task (held out):\n\n\
+             | task | frames | pooling | held out | Pearson r | AUROC (success) | MSE (z-scored) |\n\
+             |---|---|---|---|---|---|---|\n",
+        );
+        let mut names: Vec<&str> = rows
+            .iter()
+            .flat_map(|r| r.by_task.iter().map(|t| t.task.as_str()))
+            .collect();
+        names.sort_unstable();
+        names.dedup();
+        for name in names {
+            for (r, t) in rows
+                .iter()
+                .flat_map(|r| r.by_task.iter().map(move |t| (r, t)))
+                .filter(|(_, t)| t.task == name)
+            {
+                md.push_str(&format!(
+                    "| {} | {} | {} | {} | {} | {} | {} |\n",
+                    t.task,
+                    r.frames,
+                    r.pooling,
+                    t.test_trajectories,
+                    pm(t.pearson),
+                    t.auroc.map_or("-".into(), pm),
+                    pm(t.mse_normalized)
+                ));
+            }
+        }
     }
     let worse: Vec<String> = rows
         .iter()

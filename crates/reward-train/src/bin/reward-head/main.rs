@@ -10,7 +10,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use reward_train::roboreward::manifest::RewardMap;
-use reward_train::roboreward::synth::{Start, Tasks};
+use reward_train::roboreward::synth::{OrderTask, Start, Tasks};
 
 /// Train and evaluate trajectory reward heads over a frozen CLIP (the RoboReward recipe).
 #[derive(Parser, Debug)]
@@ -68,10 +68,19 @@ enum Command {
         /// reversed, which only an order-aware head tells apart)
         #[arg(long, value_enum, default_value_t = Tasks::Standard)]
         tasks: Tasks,
-        /// How the order tasks' colour episodes start: painted one colour, or the Snake
+        /// How the order tasks' colour and swing episodes start: painted one colour, or the Snake
         /// environment's own reset (random colours per segment) with a distractor clip per unit
         #[arg(long, value_enum, default_value_t = Start::Painted)]
         start: Start,
+        /// Which kinds of order task: colour changes, shapes forming, the tail swinging to one
+        /// side of the frame (`color,shape` writes the benchmark as it was before swing existed)
+        #[arg(
+            long,
+            value_enum,
+            value_delimiter = ',',
+            default_value = "color,shape,swing"
+        )]
+        order_tasks: Vec<OrderTask>,
     },
     /// Write a manifest of a LeRobot dataset (v2.1 or v3.0): one episode a line, a span of its video
     Manifest(manifest::ManifestArgs),
@@ -106,7 +115,18 @@ fn main() -> ExitCode {
             test_fraction,
             tasks,
             start,
-        } => fit::synth(&out, count, seed, test_fraction, tasks, start),
+            order_tasks,
+        } => fit::synth(
+            &out,
+            &fit::SynthArgs {
+                count,
+                seed,
+                test_fraction,
+                tasks,
+                start,
+                order_tasks,
+            },
+        ),
         Command::Manifest(a) => manifest::run(a),
         Command::Embed(a) => embed::run(a),
         Command::Train(a) => fit::train(a),

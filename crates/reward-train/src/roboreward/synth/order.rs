@@ -1,14 +1,15 @@
 //! The order tasks ([`Tasks::Order`](super::Tasks::Order)): clips played forward and reversed.
 //!
-//! A clip is 30 frames of a colour change or a shape forming. Written forward it is one episode
-//! and reversed another, under the same instruction, sharing their PNG files and split.
+//! A clip is 30 frames of a colour change, a shape forming or the tail swinging to one side
+//! ([`swing`](super::swing)). Written forward it is one episode and reversed another, under the
+//! same instruction, sharing their PNG files and split.
 
 use rand::{Rng, SeedableRng, rngs::StdRng, seq::IndexedRandom};
 
 use super::{
     Color, FRAMES, Goal, JOINTS, Line, MAX_COLOR_DELTA, Meta, ORDER_COLOR_DISTANCE,
-    ORDER_PAINT_STEPS, PARTS, Path, Policy, Renderer, Robot, SHAPES, SUCCESS_THRESHOLD, Split,
-    Start, World, Written, held_out, reset, save_frames, wrap_angle,
+    ORDER_PAINT_STEPS, OrderTasks, PARTS, Path, Policy, Renderer, Robot, SHAPES, SUCCESS_THRESHOLD,
+    Spec, Split, Start, World, Written, held_out, reset, save_frames, swing, wrap_angle,
 };
 
 /// Frames of an order task played forward, and what they are worth forward and reversed.
@@ -93,16 +94,25 @@ pub(super) fn per_unit(start: Start) -> usize {
 }
 
 /// Generates order pair `pair` of the benchmark seeded by `seed`: a colour change (from a
-/// one-colour snake) or a shape forming, retried with new draws until forward is a success and
-/// reversed a clear failure.
-pub(super) fn order_pair(seed: u64, pair: u64, renderer: &mut Renderer) -> OrderUnit {
+/// one-colour snake) or a shape forming, of the kinds `tasks` holds, retried with new draws until
+/// forward is a success and reversed a clear failure.
+pub(super) fn order_pair(
+    seed: u64,
+    pair: u64,
+    tasks: OrderTasks,
+    renderer: &mut Renderer,
+) -> OrderUnit {
     for attempt in 0u64.. {
         let mut rng = StdRng::seed_from_u64(
             seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ pair ^ (attempt << 48) ^ 0x0_7de7,
         );
         let mut world = World::new(Robot::Snake, &mut StdRng::seed_from_u64(rng.random()));
         let still = [0.0f32; JOINTS];
-        let (goal, color_target, shape_target) = if rng.random_bool(0.5) {
+        let color = rng.random_bool(0.5);
+        if !tasks.draws(color) {
+            continue;
+        }
+        let (goal, color_target, shape_target) = if color {
             let to = Color::ALL[rng.random_range(0..Color::ALL.len())];
             let far: Vec<Color> = Color::ALL
                 .into_iter()
@@ -164,26 +174,36 @@ pub(super) fn color_step(world: &World, target: [f32; 3], gain: f32) -> [[f32; 3
     })
 }
 
-/// The manifest lines of order unit `unit`: episodes `k unit` to `k unit + k - 1` for `k` per
-/// unit (those below `count`), each clip's frames written once under its forward episode's folder.
+/// The manifest lines of order unit `unit` of `spec`: episodes `k unit` to `k unit + k - 1` for
+/// `k` per unit (those below its count), each clip's frames written once under its forward
+/// episode's folder.
 pub(super) fn order_lines(
     out: &Path,
-    seed: u64,
+    spec: &Spec,
     unit: usize,
-    count: usize,
-    test_fraction: f64,
-    start: Start,
     renderer: &mut Renderer,
 ) -> std::io::Result<Vec<Written>> {
+    let Spec {
+        count,
+        seed,
+        test_fraction,
+        start,
+        order_tasks: tasks,
+        ..
+    } = *spec;
     let u = match start {
-        Start::Painted => order_pair(seed, unit as u64, renderer),
-        Start::Reset => reset::reset_unit(seed, unit as u64, renderer),
+        _ if tasks.swing_unit(seed, unit as u64) => {
+            swing::swing_unit(seed, unit as u64, start, renderer)
+        }
+        Start::Painted => order_pair(seed, unit as u64, tasks, renderer),
+        Start::Reset => reset::reset_unit(seed, unit as u64, tasks, renderer),
     };
     let first = per_unit(start) * unit;
     let test = held_out(seed, unit, test_fraction);
     let task = match u.goal {
         Goal::Color(_) => "order-color",
         Goal::Shape(_) => "order-shape",
+        Goal::Swing(_) => "order-swing",
     };
     let mut lines = Vec::new();
     for (c, clip) in u.clips.iter().enumerate() {
@@ -228,7 +248,7 @@ mod tests {
         let mut r = Renderer::default();
         let mut kinds = std::collections::HashSet::new();
         for pair in 0..12 {
-            let u = order_pair(3, pair, &mut r);
+            let u = order_pair(3, pair, OrderTasks::default(), &mut r);
             let [forward, reversed] = u.clips[0].rewards;
             assert!(forward >= SUCCESS_THRESHOLD, "pair {pair}: {forward}");
             assert!(reversed < 0.5, "pair {pair}: {reversed}");
@@ -239,10 +259,11 @@ mod tests {
             kinds.insert(std::mem::discriminant(&u.goal));
         }
         assert_eq!(kinds.len(), 2, "both colour and shape pairs");
-        let again = order_pair(3, 5, &mut r);
+        let all = OrderTasks::default();
+        let again = order_pair(3, 5, all, &mut r);
         assert_eq!(
             again.clips[0].frames,
-            order_pair(3, 5, &mut r).clips[0].frames
+            order_pair(3, 5, all, &mut r).clips[0].frames
         );
     }
 }

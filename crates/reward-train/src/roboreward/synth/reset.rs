@@ -12,29 +12,41 @@
 //!   another shape, a failure both ways under the same instruction.
 //!
 //! So the head must reward ending in the named colour or shape, not any change, and the order of
-//! the frames still decides the goal's own clip.
+//! the frames still decides the goal's own clip. Swing units from a reset (the tail's own clip,
+//! and a distractor swinging it the other way) are drawn in [`swing`](super::swing).
 
 use rand::{Rng, SeedableRng, rngs::StdRng, seq::IndexedRandom};
 
 use super::order::{Clip, OrderUnit, Script, play, rgb_distance};
 use super::{
-    Color, FRAMES, Goal, ORDER_COLOR_DISTANCE, Policy, Renderer, SHAPES, SUCCESS_THRESHOLD,
+    Color, FRAMES, Goal, ORDER_COLOR_DISTANCE, OrderTasks, Policy, Renderer, SHAPES,
+    SUCCESS_THRESHOLD,
 };
 use crate::snake::env::reset_world;
 use crate::snake::world::Robot;
 
 /// Most goal reward a distractor may end with (and the goal's clip start with).
-const FAILURE_BELOW: f32 = 0.5;
+pub(super) const FAILURE_BELOW: f32 = 0.5;
 
-/// Generates reset-start order unit `unit` of the benchmark seeded by `seed`, retried with new
-/// draws until the goal's clip succeeds forward and fails reversed and the distractor fails.
-pub(super) fn reset_unit(seed: u64, unit: u64, renderer: &mut Renderer) -> OrderUnit {
+/// Generates reset-start order unit `unit` of the benchmark seeded by `seed`, a colour or shape
+/// one of the kinds `tasks` holds, retried with new draws until the goal's clip succeeds forward
+/// and fails reversed and the distractor fails.
+pub(super) fn reset_unit(
+    seed: u64,
+    unit: u64,
+    tasks: OrderTasks,
+    renderer: &mut Renderer,
+) -> OrderUnit {
     for attempt in 0u64.. {
         let mut rng = StdRng::seed_from_u64(
             seed.wrapping_mul(0xD1B5_4A32_D192_ED03) ^ unit ^ (attempt << 48) ^ 0x5e7_5e7,
         );
         let world_seed: u64 = rng.random();
-        let (goal, other) = if rng.random_bool(0.5) {
+        let color = rng.random_bool(0.5);
+        if !tasks.draws(color) {
+            continue;
+        }
+        let (goal, other) = if color {
             let to = Color::ALL[rng.random_range(0..Color::ALL.len())];
             let far: Vec<Color> = Color::ALL
                 .into_iter()
@@ -88,6 +100,7 @@ fn script(goal: Goal, rng: &mut StdRng) -> Script {
     let (color, shape) = match goal {
         Goal::Color(c) => (Some(c.rgb()), None),
         Goal::Shape(s) => (None, Some(*s.variants().choose(rng).expect("variants"))),
+        Goal::Swing(_) => unreachable!("swing units are drawn by the swing module"),
     };
     Script {
         color,
@@ -107,8 +120,9 @@ mod tests {
     fn units_start_at_the_environments_reset() {
         let mut r = Renderer::default();
         let mut kinds = std::collections::HashSet::new();
+        let all = OrderTasks::default();
         for unit in 0..10 {
-            let u = reset_unit(4, unit, &mut r);
+            let u = reset_unit(4, unit, all, &mut r);
             assert_eq!(u.clips.len(), 2);
             let [own, distractor] = [&u.clips[0], &u.clips[1]];
             // Both clips leave the same reset.
@@ -139,10 +153,10 @@ mod tests {
             kinds.insert(std::mem::discriminant(&u.goal));
         }
         assert_eq!(kinds.len(), 2, "both colour and shape units");
-        let again = reset_unit(4, 3, &mut r);
+        let again = reset_unit(4, 3, all, &mut r);
         assert_eq!(
             again.clips[1].frames,
-            reset_unit(4, 3, &mut r).clips[1].frames
+            reset_unit(4, 3, all, &mut r).clips[1].frames
         );
     }
 
