@@ -1,7 +1,7 @@
 //! The order tasks ([`Tasks::Order`](super::Tasks::Order)): clips played forward and reversed.
 //!
 //! A clip is 30 frames of a colour change, a shape forming or the tail swinging to one side
-//! ([`swing`](super::swing)). Written forward it is one episode and reversed another, under the
+//! ([`swing`]). Written forward it is one episode and reversed another, under the
 //! same instruction, sharing their PNG files and split.
 
 use rand::{Rng, SeedableRng, rngs::StdRng, seq::IndexedRandom};

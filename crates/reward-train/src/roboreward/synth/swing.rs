@@ -21,14 +21,14 @@
 //! side it points to of the other segments' mean x, so a viewer comparing the tail with the
 //! body's centre sees the same side. Clips are redrawn until that holds.
 //!
-//! - [`Start::Painted`](super::Start::Painted): the snake is painted one colour while its joints
+//! - [`Start::Painted`]: the snake is painted one colour while its joints
 //!   settle straight with the tail bent 1.1 to 1.5 rad to one side; the clip bends it as far to
 //!   the other. Half the clips swing towards the named side and are written as played; the other
 //!   half swing away from it and are written reversed, so the forward episode (the success) ends
 //!   on the named side either way. Forward, the swing then comes early in half the pairs and late
 //!   in the others: a head cannot tell success by when the frames change (as the colour and
 //!   shape clips, which always change early forward, allow) and must read the side.
-//! - [`Start::Reset`](super::Start::Reset): the clip starts at an upright environment reset
+//! - [`Start::Reset`]: the clip starts at an upright environment reset
 //!   (random colours and bends) with the tail pointing to the other side (reward under 0.35);
 //!   the other joints hold their bends. The unit's distractor swings the tail from the same start
 //!   further to the other side: a failure both ways, so a head must see which way the tail
