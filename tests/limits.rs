@@ -101,6 +101,33 @@ async fn only_small_raw_requests_are_preprocessed_on_the_runtime() {
     assert_eq!(pooled_row, one);
 }
 
+/// Freed memory goes back to the kernel every --memory-trim-interval: once a burst of decodes
+/// has been freed, a trim releases pages and is counted; with the interval at 0 the server never
+/// trims.
+#[tokio::test]
+async fn freed_memory_is_handed_back_every_trim_interval() {
+    let noise = png(image::DynamicImage::ImageRgb8(image::RgbImage::from_fn(
+        640,
+        480,
+        |x, y| image::Rgb([(x * 7 + y) as u8, (x ^ y) as u8, (y * 3) as u8]),
+    )));
+    let burst = |server| embed_images(server, (0..8).map(|_| encoded(noise.clone())).collect());
+    let trims = "reward_memory_trims_total";
+    let server = TestServer::start(&["--memory-trim-interval", "1s"]);
+    burst(&server).await.unwrap();
+    server
+        .wait_for_metric(trims, |n| n >= 1.0, Duration::from_secs(20))
+        .await;
+    let off = TestServer::start(&["--memory-trim-interval", "0s"]);
+    burst(&off).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    assert_eq!(
+        off.metric(trims),
+        0.0,
+        "a server told never to trim trimmed"
+    );
+}
+
 /// Requests that can never fit are INVALID_ARGUMENT (do not retry), not RESOURCE_EXHAUSTED.
 #[tokio::test]
 async fn requests_that_never_fit_are_invalid_argument() {

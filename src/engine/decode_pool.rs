@@ -48,6 +48,13 @@ pub(crate) struct DecodePool {
 /// An image refused by preprocessing: its index in the request, and why.
 type Refused = (usize, PreprocessError);
 
+/// A request's images once their headers are read: each with its working memory in budget
+/// units, and whether all are raw frames (the only kind that may be preprocessed inline).
+struct Inspected {
+    items: Vec<(ImageData, u32)>,
+    all_raw: bool,
+}
+
 /// Reads each image's header and its working memory, or the first that is refused, by index.
 fn inspect_each(
     pre: &Preprocessor,
@@ -100,14 +107,14 @@ impl DecodePool {
 
     /// Reads every image's header (encoded ones off the runtime) and checks that each could fit
     /// the budget.
-    /// Returns each image with its working memory in budget units.
     async fn inspect_all(
         &self,
         images: Vec<ImageData>,
         name: &(impl Fn(usize) -> String + Sync),
-    ) -> Result<Vec<(ImageData, u32)>, ServiceError> {
+    ) -> Result<Inspected, ServiceError> {
+        let all_raw = images.iter().all(|i| matches!(i, ImageData::Raw { .. }));
         // A raw frame's header is its width and height: nothing to parse, so no hop.
-        let inspected = if images.iter().all(|i| matches!(i, ImageData::Raw { .. })) {
+        let inspected = if all_raw {
             inspect_each(&self.preprocessor, images)
         } else {
             let pre = self.preprocessor.clone();
@@ -116,7 +123,7 @@ impl DecodePool {
                 .map_err(|e| ServiceError::Unavailable(format!("preprocessing stopped: {e}")))?
         }
         .map_err(|(i, e)| invalid_image(name, i, e))?;
-        inspected
+        let items = inspected
             .into_iter()
             .enumerate()
             .map(|(i, (image, bytes))| {
@@ -129,7 +136,8 @@ impl DecodePool {
                 }
                 Ok((image, bytes.div_ceil(UNIT).max(1) as u32))
             })
-            .collect()
+            .collect::<Result<_, _>>()?;
+        Ok(Inspected { items, all_raw })
     }
 
     /// Preprocesses `images` under the budget and embeds them through `vision`, in order;
@@ -144,9 +152,9 @@ impl DecodePool {
         if images.is_empty() {
             return Ok(Vec::new());
         }
-        let items = self.inspect_all(images, &name).await?;
+        let Inspected { items, all_raw } = self.inspect_all(images, &name).await?;
         let mut reservation = vision.reserve(caller, items.len())?;
-        if let Some(tensors) = self.try_inline(&items) {
+        if let Some(tensors) = all_raw.then(|| self.try_inline(&items)).flatten() {
             let pending =
                 reservation.submit_all(tensors.map_err(|(i, e)| invalid_image(&name, i, e))?)?;
             drop(reservation);
@@ -186,14 +194,11 @@ impl DecodePool {
         vision.wait_all(pending).await
     }
 
-    /// Preprocesses `items` right here if they are raw frames within the inline bound and their
-    /// memory is free in the budget now; `None` sends them to the pool.
+    /// Preprocesses `items`, raw frames, right here if they are within the inline bound and
+    /// their memory is free in the budget now; `None` sends them to the pool.
     fn try_inline(&self, items: &[(ImageData, u32)]) -> Option<Result<Vec<Vec<f32>>, Refused>> {
         let units: u64 = items.iter().map(|(_, u)| u64::from(*u)).sum();
-        let raw = items
-            .iter()
-            .all(|(i, _)| matches!(i, ImageData::Raw { .. }));
-        if !raw || units * UNIT > self.inline_bytes {
+        if units * UNIT > self.inline_bytes {
             return None;
         }
         // Held until the tensors exist, as on the pool; a full budget means waiting, on the pool.

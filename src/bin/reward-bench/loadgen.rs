@@ -566,16 +566,20 @@ impl Rounds {
                 let before = lone.map(scrape).transpose()?;
                 let run = runtime.block_on(load(&server.addr, callers, seconds))?;
                 if let (Some(addr), Some(before)) = (lone, before) {
+                    let after = scrape(addr)?;
                     // The raw session on the provider the server serves on: the device's, if any.
                     let raw = rounds.device[round - 1]
                         .first()
                         .unwrap_or(&rounds.raw[round - 1][0]);
                     let raw_batch1 = raw.items_per_second;
+                    eprintln!("{label}: server, 1 caller of Health/Check (the gRPC floor) ...");
+                    let floor = runtime.block_on(floor_ms(&server.addr, seconds / 2.0))?;
                     rounds.stages.push(Stages::between(
                         &before,
-                        &scrape(addr)?,
+                        &after,
                         1e3 / run.items_per_second,
                         1e3 / raw_batch1,
+                        floor,
                     ));
                 }
                 this_server.push(run);
@@ -886,6 +890,26 @@ async fn load(addr: &str, callers: usize, seconds: f64) -> anyhow::Result<Run> {
         calls: all.len(),
         refused,
     })
+}
+
+/// The mean round trip, in ms, of a lone caller's `grpc.health.v1.Health/Check` over `seconds`:
+/// a call through the same client, loopback, HTTP/2 and server stack that runs no model, so what
+/// any reward call pays before its own work.
+async fn floor_ms(addr: &str, seconds: f64) -> anyhow::Result<f64> {
+    use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
+    let endpoint = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))?;
+    let mut client = HealthClient::new(endpoint.connect().await?);
+    let request = HealthCheckRequest::default();
+    let warmup = Instant::now() + Duration::from_millis(500);
+    while Instant::now() < warmup {
+        client.check(request.clone()).await?;
+    }
+    let (started, mut calls) = (Instant::now(), 0u32);
+    while started.elapsed().as_secs_f64() < seconds {
+        client.check(request.clone()).await?;
+        calls += 1;
+    }
+    Ok(1e3 * started.elapsed().as_secs_f64() / f64::from(calls.max(1)))
 }
 
 /// The delay a refusal's `RetryInfo` names, 10 ms without one.

@@ -8,6 +8,10 @@
 //! the server's request time does not cover (the gRPC client, loopback, HTTP/2 framing, tokio's
 //! scheduling) is the caller's mean call time minus the server's. Means, not medians: stages add
 //! up only as means.
+//!
+//! Every call pays the round trip of the gRPC stack itself, whatever the server does. A lone
+//! caller's `Health/Check` right after the window measures that floor, so the table says what
+//! the reward path adds above it, and how close to a raw batch-1 run any gRPC server could come.
 
 use std::collections::HashMap;
 use std::io::{Read, Write};
@@ -87,13 +91,24 @@ pub struct Stages {
     pub queue_ms: f64,
     /// The vision run, a batch of one (`reward_inference_duration_seconds`).
     pub inference_ms: f64,
+    /// A lone caller's `Health/Check` round trip through the same stack: the floor every call
+    /// pays, right after the window.
+    pub floor_ms: f64,
 }
 
 impl Stages {
     /// The stages between two scrapes around a 1-caller window whose caller made calls of
-    /// `call_ms` on average, beside a raw batch-1 run of `raw_batch1_ms`.
-    pub fn between(before: &Scrape, after: &Scrape, call_ms: f64, raw_batch1_ms: f64) -> Self {
+    /// `call_ms` on average, beside a raw batch-1 run of `raw_batch1_ms` and a no-work call of
+    /// `floor_ms`.
+    pub fn between(
+        before: &Scrape,
+        after: &Scrape,
+        call_ms: f64,
+        raw_batch1_ms: f64,
+        floor_ms: f64,
+    ) -> Self {
         Self {
+            floor_ms,
             raw_batch1_ms,
             call_ms,
             server_ms: after.mean_ms_since(
@@ -123,6 +138,7 @@ impl Stages {
             preprocess_ms: m(|s| s.preprocess_ms),
             queue_ms: m(|s| s.queue_ms),
             inference_ms: m(|s| s.inference_ms),
+            floor_ms: m(|s| s.floor_ms),
         }
     }
 
@@ -139,7 +155,7 @@ impl Stages {
             ("server: in the vision queue", self.queue_ms),
             ("server: the vision run (a batch of one)", self.inference_ms),
             (
-                "server: the rest (decode hop, text cache, answer)",
+                "server: the rest (decode pool hops if pooled, text cache, answer)",
                 self.server_ms - inside,
             ),
             (
@@ -151,6 +167,14 @@ impl Stages {
                 "the call minus raw batch 1",
                 self.call_ms - self.raw_batch1_ms,
             ),
+            (
+                "a call that runs no model (Health/Check), as the caller sees it",
+                self.floor_ms,
+            ),
+            (
+                "the call minus raw batch 1 minus that floor",
+                self.call_ms - self.raw_batch1_ms - self.floor_ms,
+            ),
         ];
         let mut out = String::from(
             "\nthe lone caller's mean call, stage by stage (means per call from the server's metrics, medians over rounds):\n\n| stage | ms |\n|---|---:|\n",
@@ -158,6 +182,16 @@ impl Stages {
         for (name, ms) in rows {
             out += &format!("| {name} | {ms:.3} |\n");
         }
+        out += &format!(
+            "\nover that floor a lone caller can reach at most {:.3} of raw batch-1 throughput\n",
+            self.ceiling()
+        );
         out
+    }
+
+    /// The most of raw batch-1 throughput a caller can reach who pays the gRPC floor and nothing
+    /// else: raw / (raw + floor).
+    pub fn ceiling(&self) -> f64 {
+        self.raw_batch1_ms / (self.raw_batch1_ms + self.floor_ms)
     }
 }

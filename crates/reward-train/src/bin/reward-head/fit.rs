@@ -21,39 +21,58 @@ use serde::Serialize;
 
 use crate::Frames;
 
-/// What `synth` was asked to write.
+/// What `synth` is asked to write.
+#[derive(Args, Debug)]
 pub struct SynthArgs {
-    /// Trajectories.
-    pub count: usize,
-    /// Seed of every episode.
-    pub seed: u64,
-    /// Share of split units marked "test".
-    pub test_fraction: f64,
-    /// Standard or order tasks.
-    pub tasks: bench::Tasks,
-    /// How the order tasks start.
-    pub start: bench::Start,
-    /// Which kinds of order task.
-    pub order_tasks: Vec<bench::OrderTask>,
+    /// Output folder (frames/ and manifest.jsonl)
+    #[arg(long, default_value = "runs/roboreward/synth")]
+    out: PathBuf,
+    /// Trajectories
+    #[arg(long, default_value_t = 10_000)]
+    count: usize,
+    /// Seed of every episode
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Share of trajectories marked "test"
+    #[arg(long, default_value_t = 0.2)]
+    test_fraction: f64,
+    /// Which tasks: today's colours and shapes, or order pairs (the same frames forward and
+    /// reversed, which only an order-aware head tells apart)
+    #[arg(long, value_enum, default_value_t = bench::Tasks::Standard)]
+    tasks: bench::Tasks,
+    /// How the order tasks' colour and swing episodes start: painted one colour, or the Snake
+    /// environment's own reset (random colours per segment) with a distractor clip per unit
+    #[arg(long, value_enum, default_value_t = bench::Start::Painted)]
+    start: bench::Start,
+    /// Which kinds of order task: colour changes, shapes forming, the tail swinging to one
+    /// side of the frame (`color,shape` writes the benchmark as it was before swing existed)
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "color,shape,swing"
+    )]
+    order_tasks: Vec<bench::OrderTask>,
 }
 
 /// Runs `synth`.
-pub fn synth(out: &Path, args: &SynthArgs) -> anyhow::Result<()> {
+pub fn synth(args: SynthArgs) -> anyhow::Result<()> {
     let SynthArgs {
+        out,
         count,
         seed,
         test_fraction,
         tasks,
         start,
-        ..
-    } = *args;
+        order_tasks,
+    } = args;
     if !(0.0..1.0).contains(&test_fraction) {
         bail!("--test-fraction {test_fraction} must be in [0, 1)");
     }
     if tasks == bench::Tasks::Standard && start != bench::Start::default() {
         bail!("--start applies to --tasks order (the standard tasks start from the reset already)");
     }
-    let order_tasks = bench::OrderTasks::new(&args.order_tasks)
+    let order_tasks = bench::OrderTasks::new(&order_tasks)
         .context("--order-tasks needs at least one of color, shape and swing")?;
     if tasks == bench::Tasks::Standard && order_tasks != bench::OrderTasks::default() {
         bail!("--order-tasks applies to --tasks order");
@@ -73,7 +92,7 @@ pub fn synth(out: &Path, args: &SynthArgs) -> anyhow::Result<()> {
         start,
         order_tasks,
     };
-    let summary = bench::write(out, &spec, threads, &|| bar.inc(1))
+    let summary = bench::write(&out, &spec, threads, &|| bar.inc(1))
         .with_context(|| format!("cannot write the benchmark under {}", out.display()))?;
     bar.finish_and_clear();
     println!(

@@ -5,12 +5,10 @@ mod embed;
 mod fit;
 mod manifest;
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use reward_train::roboreward::manifest::RewardMap;
-use reward_train::roboreward::synth::{OrderTask, Start, Tasks};
 
 /// Train and evaluate trajectory reward heads over a frozen CLIP (the RoboReward recipe).
 #[derive(Parser, Debug)]
@@ -51,37 +49,7 @@ impl std::fmt::Display for Frames {
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Write the synthetic Snake benchmark: episodes of 30 frames, instructions, rewards, a manifest
-    Synth {
-        /// Output folder (frames/ and manifest.jsonl)
-        #[arg(long, default_value = "runs/roboreward/synth")]
-        out: PathBuf,
-        /// Trajectories
-        #[arg(long, default_value_t = 10_000)]
-        count: usize,
-        /// Seed of every episode
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Share of trajectories marked "test"
-        #[arg(long, default_value_t = 0.2)]
-        test_fraction: f64,
-        /// Which tasks: today's colours and shapes, or order pairs (the same frames forward and
-        /// reversed, which only an order-aware head tells apart)
-        #[arg(long, value_enum, default_value_t = Tasks::Standard)]
-        tasks: Tasks,
-        /// How the order tasks' colour and swing episodes start: painted one colour, or the Snake
-        /// environment's own reset (random colours per segment) with a distractor clip per unit
-        #[arg(long, value_enum, default_value_t = Start::Painted)]
-        start: Start,
-        /// Which kinds of order task: colour changes, shapes forming, the tail swinging to one
-        /// side of the frame (`color,shape` writes the benchmark as it was before swing existed)
-        #[arg(
-            long,
-            value_enum,
-            value_delimiter = ',',
-            default_value = "color,shape,swing"
-        )]
-        order_tasks: Vec<OrderTask>,
-    },
+    Synth(fit::SynthArgs),
     /// Write a manifest of a LeRobot dataset (v2.1 or v3.0): one episode a line, a span of its video
     Manifest(manifest::ManifestArgs),
     /// Embed a manifest's sampled frames and instructions through a server's Embed, into a cache
@@ -108,25 +76,7 @@ fn main() -> ExitCode {
     }
     let args = Args::parse();
     let result = match args.command {
-        Command::Synth {
-            out,
-            count,
-            seed,
-            test_fraction,
-            tasks,
-            start,
-            order_tasks,
-        } => fit::synth(
-            &out,
-            &fit::SynthArgs {
-                count,
-                seed,
-                test_fraction,
-                tasks,
-                start,
-                order_tasks,
-            },
-        ),
+        Command::Synth(a) => fit::synth(a),
         Command::Manifest(a) => manifest::run(a),
         Command::Embed(a) => embed::run(a),
         Command::Train(a) => fit::train(a),
