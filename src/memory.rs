@@ -7,9 +7,49 @@
 //! Runtime's) leaves free pages scattered below the top, so its resident memory creeps up for
 //! hours although the live heap does not grow: a 10-minute soak grew by 2-3% after warm-up, and
 //! one `malloc_trim(0)` at its end gave back about 10 MiB. The server calls `malloc_trim` every
-//! `--memory-trim-interval`, off the async runtime. Elsewhere than on glibc this does nothing.
+//! `--memory-trim-interval`, off the async runtime.
+//!
+//! Trimming gives back whole free pages; what it cannot give back is pages partly in use, and
+//! large blocks carved out of the heaps leave many of those. glibc maps a block of its own for
+//! anything over its mmap threshold and unmaps it on free, but by default it raises that
+//! threshold to the largest block freed so far, so after the first batch tensor (1.5 MiB on
+//! snake-clip, 19 MiB on ViT-B/32) every later one comes from the heaps. Half-hour soaks side by
+//! side crept up 1.3 MiB every 10 minutes with glibc's threshold and 0.3-0.6 MiB with it fixed
+//! at 128 KiB (`--malloc-mmap-threshold`), at about the same request rate. (The vision tower
+//! also keeps its batch buffer between runs, so the largest block is not allocated per batch at
+//! all.) Elsewhere than on glibc neither does anything.
 
 use std::time::Duration;
+
+use crate::error::StartupError;
+
+/// The largest mmap threshold glibc takes on 64-bit targets (its `DEFAULT_MMAP_THRESHOLD_MAX`).
+pub const MAX_MMAP_THRESHOLD: usize = 32 << 20;
+
+/// Fixes glibc's mmap threshold at `bytes`, which also stops glibc from raising it.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+pub(crate) fn fix_mmap_threshold(bytes: usize) -> Result<(), StartupError> {
+    let value = libc::c_int::try_from(bytes.min(MAX_MMAP_THRESHOLD)).unwrap_or(libc::c_int::MAX);
+    // SAFETY: mallopt only sets the allocator's parameters, under its own lock.
+    match unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, value) } {
+        1 => {
+            tracing::debug!(
+                bytes,
+                "allocator: blocks from the mmap threshold up get their own mapping"
+            );
+            Ok(())
+        }
+        _ => Err(StartupError::Serve(format!(
+            "--malloc-mmap-threshold {bytes}: the allocator refused it"
+        ))),
+    }
+}
+
+/// Fixes glibc's mmap threshold at `bytes` (nothing to do elsewhere than on glibc).
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+pub(crate) fn fix_mmap_threshold(_bytes: usize) -> Result<(), StartupError> {
+    Ok(())
+}
 
 /// Gives the allocator's free pages back to the kernel; whether any were.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]

@@ -46,6 +46,9 @@ pub struct ServerConfig {
     pub head_reload_interval: Option<std::time::Duration>,
     /// How often freed heap memory is handed back to the kernel; `None` never.
     pub memory_trim_interval: Option<Duration>,
+    /// The heap block size from which blocks get their own mapping (glibc's mmap threshold,
+    /// fixed); `None` keeps glibc's dynamic threshold.
+    pub malloc_mmap_threshold: Option<usize>,
     /// Longest SIGTERM waits for in-flight requests before closing what is left.
     pub shutdown_grace: Duration,
     /// How long after SIGTERM the server reports NOT_SERVING but still accepts and serves,
@@ -87,6 +90,9 @@ pub async fn run(
     check(&config)?;
     let metrics = crate::metrics::install()?;
     let upkeep_task = tokio::spawn(crate::metrics::upkeep(metrics.clone()));
+    if let Some(bytes) = config.malloc_mmap_threshold {
+        crate::memory::fix_mmap_threshold(bytes)?;
+    }
     let trim_task = config
         .memory_trim_interval
         .map(|every| tokio::spawn(crate::memory::trim_every(every)));

@@ -93,9 +93,18 @@ fn openvino_runs_beside_the_cpu_provider_and_the_ratios_are_reported() {
     }
     let ratio = &r["ratios"][0];
     assert_eq!(ratio["name"], "server, 1 callers");
-    for key in ["of_raw_batch32", "of_device_raw_batch32"] {
+    for key in [
+        "of_raw_batch32",
+        "of_device_raw_batch32",
+        "of_device_raw_batch1",
+    ] {
         assert!(ratio[key].as_f64().unwrap() > 0.0, "{key}: {r}");
     }
+    // The lone caller is held against a batch-1 loop on the provider it is served on.
+    assert!(
+        stdout.contains("1 caller: ") && stdout.contains(" of openvino:CPU raw batch-1 throughput"),
+        "{stdout}"
+    );
     assert!(
         stdout
             .contains("openvino:CPU vs the CPU provider, same library, same rounds: raw batch 1 "),
@@ -117,7 +126,9 @@ fn on_the_cpu_the_report_has_no_device_figures() {
     let r = report(&json);
     assert_eq!(r["device"], "cpu");
     assert!(r.get("device_vs_cpu").is_none(), "{r}");
-    assert!(r["ratios"][0].get("of_device_raw_batch32").is_none(), "{r}");
+    for key in ["of_device_raw_batch32", "of_device_raw_batch1"] {
+        assert!(r["ratios"][0].get(key).is_none(), "{key}: {r}");
+    }
     let names: Vec<&str> = r["raw"]
         .as_array()
         .unwrap()
@@ -224,4 +235,14 @@ fn also_auto_reports_what_auto_chose_and_the_lone_caller_its_stages() {
     assert!(inside <= ms("server_ms") * 1.05, "{lone}");
     assert!(ms("server_ms") <= ms("call_ms") * 1.05, "{lone}");
     assert!(stdout.contains("stage by stage"), "{stdout}");
+    // The floor, a Health/Check round trip through the same stack, costs something and less than
+    // a call that also runs the model.
+    assert!(
+        ms("floor_ms") > 0.0 && ms("floor_ms") < ms("call_ms"),
+        "{lone}"
+    );
+    assert!(
+        stdout.contains("over that floor a lone caller can reach at most"),
+        "{stdout}"
+    );
 }

@@ -274,6 +274,24 @@ fn a_min_fidelity_outside_zero_to_one_is_refused_naming_the_flag() {
     }
 }
 
+#[tokio::test]
+async fn the_mmap_threshold_is_refused_over_glibcs_ceiling_and_served_up_to_it() {
+    for bad in ["33554433", "1MiB", "-1"] {
+        let (ok, err) = run(&[&format!("--malloc-mmap-threshold={bad}")], &[]);
+        assert!(!ok, "{bad} was accepted");
+        assert!(err.contains("--malloc-mmap-threshold"), "{err}");
+    }
+    let (_, over) = run(&["--malloc-mmap-threshold", "33554433"], &[]);
+    assert!(over.contains("32 MiB"), "{over}");
+    // The ceiling itself and 0 (glibc's own threshold) serve.
+    for good in ["33554432", "0"] {
+        let server = TestServer::start(&["--malloc-mmap-threshold", good]);
+        let mut client = server.client().await;
+        let info = client.info(reward_server::proto::InfoRequest {}).await;
+        assert!(info.is_ok(), "--malloc-mmap-threshold {good}: {info:?}");
+    }
+}
+
 #[test]
 fn counts_of_zero_are_refused_with_the_flags_name_not_raised_silently() {
     for flag in [

@@ -156,6 +156,9 @@ pub struct VisionTower {
     input: String,
     output: String,
     size: usize,
+    /// The batch's input, kept between runs: one batch tensor (1.5 MiB at batch 32 on a 64 px
+    /// model, 19 MiB on a 224 px one) allocated afresh every run is what fragmented the heaps.
+    batch: Vec<f32>,
 }
 
 impl VisionTower {
@@ -220,6 +223,7 @@ impl VisionTower {
             input,
             output,
             size,
+            batch: Vec::new(),
         })
     }
 
@@ -247,9 +251,12 @@ impl BatchModel for VisionTower {
                 normalised_rows(dims, values, n)
             });
         }
-        let data = inputs.concat();
-        let tensor =
-            TensorRef::from_array_view((shape, data.as_slice())).map_err(|e| e.to_string())?;
+        self.batch.clear();
+        for x in inputs {
+            self.batch.extend_from_slice(x);
+        }
+        let tensor = TensorRef::from_array_view((shape, self.batch.as_slice()))
+            .map_err(|e| e.to_string())?;
         let outputs = self
             .session
             .run(ort::inputs![self.input.as_str() => tensor])

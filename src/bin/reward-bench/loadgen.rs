@@ -155,6 +155,10 @@ pub struct Ratio {
     /// Median over rounds of server / raw vision batch 32 on the device, when it was measured.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub of_device_raw_batch32: Option<f64>,
+    /// Median over rounds of server / raw vision batch 1 on the device, when it was measured:
+    /// what a lone caller keeps of a plain batch-1 loop on the provider it is served on.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub of_device_raw_batch1: Option<f64>,
     /// Median over rounds of server / Python onnxruntime batch 32, when measured.
     pub of_python_batch32: Option<f64>,
 }
@@ -660,6 +664,10 @@ impl Rounds {
                     .device_provider
                     .as_ref()
                     .map(|_| self.over(|r| ips(&self.server, r, i) / ips(&self.device, r, 1))),
+                of_device_raw_batch1: self
+                    .device_provider
+                    .as_ref()
+                    .map(|_| self.over(|r| ips(&self.server, r, i) / ips(&self.device, r, 0))),
                 of_python_batch32: python
                     .as_ref()
                     .map(|runs| self.over(|r| ips(&self.server, r, i) / runs[r].items_per_second)),
@@ -1021,9 +1029,12 @@ pub fn render(report: &Report) -> String {
             .iter()
             .find(|r| r.name == s1.name)
             .map_or(f64::NAN, |r| r.of_raw_batch1);
+        let of = match device {
+            Some(_) => "the CPU provider's raw batch-1",
+            None => "raw batch-1",
+        };
         out += &format!(
-            "1 caller: {:.3} of raw batch-1 throughput (median of in-round ratios), p50 minus raw batch-1 p50: {:+.2} ms\n",
-            kept,
+            "1 caller: {kept:.3} of {of} throughput (median of in-round ratios), p50 minus {of} p50: {:+.2} ms\n",
             s1.p50_ms - b1.p50_ms
         );
     }
@@ -1033,8 +1044,15 @@ pub fn render(report: &Report) -> String {
     if let (Some(d), Some(s1)) = (device, server1)
         && let Some(b1) = find(&format!("raw vision batch 1 on {}", d.provider))
     {
+        let kept = report
+            .ratios
+            .iter()
+            .find(|r| r.name == s1.name)
+            .and_then(|r| r.of_device_raw_batch1)
+            .unwrap_or(f64::NAN);
         out += &format!(
-            "1 caller p50 minus {} raw batch-1 p50: {:+.2} ms\n",
+            "1 caller: {kept:.3} of {} raw batch-1 throughput (median of in-round ratios), p50 minus {} raw batch-1 p50: {:+.2} ms\n",
+            d.provider,
             d.provider,
             s1.p50_ms - b1.p50_ms
         );

@@ -6,9 +6,10 @@
 //! against the real binary and samples the server's resident memory and the bytes its text
 //! cache holds every 5 s. Each minute's figure is the median of its samples (the allocator's
 //! periodic trim makes single samples jump by a few MiB). It prints the growth after the first
-//! minute, after the text cache reached its bound (the Embed callers' never-seen instructions
-//! fill it for the first few minutes: bounded growth, not a leak), and over the last five
-//! minutes, against the targets: under 2% after warm-up, none in the last five minutes.
+//! minute (also less the text cache's own bytes), after the text cache reached its bound (the
+//! Embed callers' never-seen instructions fill it for the first few minutes: bounded growth, not
+//! a leak), and over the last five minutes, against the targets: under 2% after warm-up, none in
+//! the last five minutes.
 
 use std::time::{Duration, Instant};
 
@@ -235,8 +236,14 @@ pub fn render(report: &SoakReport) -> String {
         "\nRSS at 1 min {warm:.1} MiB, at the end {end:.1} MiB, peak sample {peak:.1} MiB\ngrowth after the first minute {after_warm:+.1}% (target under 2%: {})",
         verdict(after_warm < 2.0)
     ));
+    // What grew besides the bounded text cache: RSS less the bytes the cache holds.
+    let (cache_warm, cache_end) = (cache[0], cache[cache.len() - 1]);
+    out.push_str(&format!(
+        "\ngrowth after the first minute less the text cache's own bytes ({cache_warm:.1} to {cache_end:.1} MiB): {:+.1}%",
+        growth(warm - cache_warm, end - cache_end)
+    ));
     // The text cache is full from the first minute it holds 99% of what it holds at the end.
-    let full_cache = cache.last().copied().unwrap_or(0.0);
+    let full_cache = cache_end;
     if let Some(full) = cache.iter().position(|&c| c >= 0.99 * full_cache)
         && full > 0
         && full + 1 < rss.len()
@@ -301,6 +308,11 @@ mod tests {
             "{text}"
         );
         assert!(text.contains("under 0.5%: met"), "{text}");
+        // RSS grew by the cache's bytes and nothing else.
+        assert!(
+            text.contains("less the text cache's own bytes (0.6 to 3.0 MiB): +0.0%"),
+            "{text}"
+        );
     }
 
     #[test]

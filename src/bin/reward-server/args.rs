@@ -182,6 +182,11 @@ pub struct Args {
     /// memory flat under churn (glibc's malloc_trim; "0s" never).
     #[arg(long, env = "REWARD_MEMORY_TRIM_INTERVAL", default_value = "30s", value_parser = humantime::parse_duration)]
     memory_trim_interval: Duration,
+    /// Heap blocks of at least this many bytes get their own mapping, handed back to the kernel
+    /// when freed (glibc's mmap threshold, fixed; at most 32 MiB); 0 keeps glibc's threshold,
+    /// which rises to the largest block freed so far
+    #[arg(long, env = "REWARD_MALLOC_MMAP_THRESHOLD", default_value_t = 128 << 10, value_parser = mmap_threshold)]
+    malloc_mmap_threshold: usize,
 }
 
 /// The shipped models/snake-clip: above the executable (a cargo build's target/<profile>/, so
@@ -219,6 +224,18 @@ fn positive(s: &str) -> Result<usize, String> {
         Ok(0) => Err("must be at least 1".into()),
         Ok(n) => Ok(n),
         Err(e) => Err(e.to_string()),
+    }
+}
+
+/// A byte count glibc takes as its mmap threshold: at most its 32 MiB ceiling (0: glibc's own).
+fn mmap_threshold(s: &str) -> Result<usize, String> {
+    let bytes: usize = s.parse().map_err(|e| format!("{e}"))?;
+    match bytes <= reward_server::MAX_MMAP_THRESHOLD {
+        true => Ok(bytes),
+        false => Err(format!(
+            "{bytes} bytes is over glibc's largest mmap threshold, {} bytes (32 MiB)",
+            reward_server::MAX_MMAP_THRESHOLD
+        )),
     }
 }
 
@@ -344,6 +361,8 @@ impl Args {
                 .then_some(self.head_reload_interval),
             memory_trim_interval: (!self.memory_trim_interval.is_zero())
                 .then_some(self.memory_trim_interval),
+            malloc_mmap_threshold: (self.malloc_mmap_threshold != 0)
+                .then_some(self.malloc_mmap_threshold),
             listen: self.listen,
             metrics_listen: (!self.no_metrics).then_some(self.metrics_listen),
             max_connection_age: self.max_connection_age,
