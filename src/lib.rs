@@ -28,7 +28,7 @@
 //! - `recipe/`: [`similarity`] is the CLIP Snake reward math; [`trajectory`], [`head`] and
 //!   [`head_registry`] are the RoboReward recipe (shared with the `reward-train` crate, with
 //!   [`f32_tensors`] and [`atomic_file`] for its files); [`prompts`] serves learned prompts and
-//!   [`registry`] reloads named files.
+//!   `registry` reloads named files.
 //! - [`client`] is the other side: how the Rust client tools (`reward-server health`,
 //!   `snake-ppo`, `reward-head`) dial a server, with TLS and API keys.
 

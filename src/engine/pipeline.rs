@@ -62,7 +62,7 @@ pub struct EngineConfig {
     pub device: DeviceRequest,
     /// The lowest fidelity (cosine with the fp32 CPU provider's embeddings of the probes) a path
     /// other than the CPU provider may serve at: below it `auto` falls back to the CPU provider
-    /// and an explicit device refuses to start ([`crate::onnx::fidelity`]).
+    /// and an explicit device refuses to start (the probes are in `src/onnx/fidelity.rs`).
     pub min_fidelity: f32,
 }
 

@@ -25,11 +25,11 @@ pub struct SessionOptions {
     /// Let idle intra-op threads spin for new work (ONNX Runtime's default). Measured on a 2-core
     /// machine it cuts single-caller latency by a fifth; turn it off where cores are shared.
     pub spinning: bool,
-    /// The execution providers to try ([`crate::onnx::device`]).
+    /// The execution providers to try ([`crate::device`]).
     pub device: Device,
     /// Their settings.
     pub provider_options: ProviderOptions,
-    /// Whether the vision tower binds its input and output ([`crate::onnx::io_binding`]).
+    /// Whether the vision tower binds its input and output ([`crate::io_binding`]).
     pub io_binding: IoBindingMode,
 }
 

@@ -80,7 +80,7 @@ pub struct HeadMeta {
 pub enum Pooling {
     /// The normalised mean of the normalised frames (order-blind; the RoboReward study's).
     Mean,
-    /// A small transformer over the frames in time order ([`crate::recipe::attention`]).
+    /// A small transformer over the frames in time order ([`crate::attention`]).
     Attention(AttentionPool),
 }
 
@@ -105,9 +105,9 @@ pub struct RewardHead {
     pub hidden: usize,
     /// First layer weights, row-major [H, I].
     pub w1: Vec<f32>,
-    /// First layer bias [H].
+    /// First layer bias `[H]`.
     pub b1: Vec<f32>,
-    /// Second layer weights [H].
+    /// Second layer weights `[H]`.
     pub w2: Vec<f32>,
     /// Second layer bias.
     pub b2: f32,

@@ -251,7 +251,7 @@ pub struct ProviderOptions {
     /// OpenVINO's inference precision (its own default when `None`: f32 on a CPU).
     pub openvino_precision: Option<OpenVinoPrecision>,
     /// Where OpenVINO keeps its compiled models (one `.blob` per tower) so that restarts can skip
-    /// compiling, where its libraries can read them back ([`prepare_cache_dir`] makes it ready).
+    /// compiling, where its libraries can read them back (`prepare_cache_dir` makes it ready).
     pub openvino_cache_dir: Option<PathBuf>,
 }
 

@@ -287,7 +287,7 @@ pub fn cosine_distance(a: &[f32], b: &[f32]) -> f32 {
     1.0 - a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>()
 }
 
-/// Mean squared pixel error (0..1 scale) between two RGB frames: minus [`pixel_reward`].
+/// Mean squared pixel error (0..1 scale) between two RGB frames: minus `pixel_reward`.
 pub fn pixel_distance(frame: &[u8], reference: &[u8]) -> f32 {
     -pixel_reward(frame, reference)
 }

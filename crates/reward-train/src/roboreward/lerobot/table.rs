@@ -70,7 +70,7 @@ impl Table {
     }
 }
 
-/// A number (a one-element list, as some writers store shape-[1] features, counts too).
+/// A number (a one-element list, as some writers store `shape [1]` features, counts too).
 pub fn number(field: &Field) -> Option<f64> {
     Some(match field {
         Field::Bool(b) => f64::from(u8::from(*b)),
