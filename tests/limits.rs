@@ -113,14 +113,15 @@ async fn freed_memory_is_handed_back_every_trim_interval() {
     )));
     let burst = |server| embed_images(server, (0..8).map(|_| encoded(noise.clone())).collect());
     let trims = "reward_memory_trims_total";
+    // The server told never to trim goes first, so it has lived through at least one whole
+    // interval of the other by the time that one has trimmed.
+    let off = TestServer::start(&["--memory-trim-interval", "0s"]);
+    burst(&off).await.unwrap();
     let server = TestServer::start(&["--memory-trim-interval", "1s"]);
     burst(&server).await.unwrap();
     server
         .wait_for_metric(trims, |n| n >= 1.0, Duration::from_secs(20))
         .await;
-    let off = TestServer::start(&["--memory-trim-interval", "0s"]);
-    burst(&off).await.unwrap();
-    tokio::time::sleep(Duration::from_millis(2500)).await;
     assert_eq!(
         off.metric(trims),
         0.0,

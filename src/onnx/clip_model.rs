@@ -156,8 +156,8 @@ pub struct VisionTower {
     input: String,
     output: String,
     size: usize,
-    /// The batch's input, kept between runs: one batch tensor (1.5 MiB at batch 32 on a 64 px
-    /// model, 19 MiB on a 224 px one) allocated afresh every run is what fragmented the heaps.
+    /// The batch's input, kept between runs, so a batch tensor (1.5 MiB at batch 32 on a 64 px
+    /// model, 19 MiB on a 224 px one) is not allocated afresh for every run.
     batch: Vec<f32>,
 }
 
