@@ -106,6 +106,14 @@ impl Pool {
         }
     }
 
+    /// "is" or "are", agreeing with [`Pool::describe`].
+    fn is(self) -> &'static str {
+        match self {
+            Self::Requests | Self::RequestBytes => "are",
+            Self::Queue(_) => "is",
+        }
+    }
+
     /// The `google.rpc.ErrorInfo` reason of this pool being full for everyone.
     fn full_reason(self) -> &'static str {
         match self {
@@ -143,7 +151,7 @@ pub enum ServiceError {
         message: String,
     },
     /// A bounded pool is full for everyone (RESOURCE_EXHAUSTED); retry after `retry_after`.
-    #[error("{} is full ({capacity} in use, {}); retry later", pool.describe(), pool.flag())]
+    #[error("{} {} full ({capacity} in use, {}); retry later", pool.describe(), pool.is(), pool.flag())]
     Busy {
         /// The pool.
         pool: Pool,
@@ -165,8 +173,9 @@ pub enum ServiceError {
     /// The tenant holds more than its fair share of a pool while others use it
     /// (RESOURCE_EXHAUSTED, `TENANT_OVER_SHARE`).
     #[error(
-        "{} is full for tenant {tenant:?}: it holds {held} of {capacity} ({}), more than its fair share of {share}; retry later",
+        "{} {} full for tenant {tenant:?}: it holds {held} of {capacity} ({}), more than its fair share of {share}; retry later",
         pool.describe(),
+        pool.is(),
         pool.flag()
     )]
     OverShare {

@@ -154,4 +154,4 @@ pub mod proto {
 pub use engine::{DEFAULT_MIN_FIDELITY, EngineConfig};
 pub use limits::{DEFAULT_MAX_BATCH, Limits};
 pub use memory::MAX_MMAP_THRESHOLD;
-pub use server::{ServerConfig, run};
+pub use server::{ServerConfig, run, runtime};

@@ -35,6 +35,9 @@ use crate::transport::tls::{Tls, TlsFiles};
 /// Everything `run` needs.
 #[derive(Debug, Clone)]
 pub struct ServerConfig {
+    /// Most threads of the async runtime's blocking pool (preprocessing, image headers,
+    /// tokenizing, attention heads): [`runtime`] builds it so.
+    pub blocking_threads: usize,
     /// gRPC listen address (port 0 picks a free port; the bound address is printed).
     pub listen: SocketAddr,
     /// Prometheus `/metrics` listen address; `None` serves no metrics endpoint.
@@ -77,6 +80,21 @@ pub struct ServerConfig {
     pub max_tenant_labels: usize,
     /// The model, batching settings and every bound ([`crate::Limits`]).
     pub engine: EngineConfig,
+}
+
+/// The multi-threaded async runtime [`run`] expects: a worker a core, and a blocking pool of at
+/// most `config.blocking_threads` threads.
+///
+/// Tokio's own bound is 512 blocking threads, each started on demand and kept while it gets work
+/// every 10 s. A burst of requests whose images or prompts all wait for the pool at once would
+/// start that many, each with its own stack and, once it allocates, its own slice of glibc's
+/// arenas, and a steady load keeps them all alive. Work beyond the bound waits in the pool's
+/// queue, which the request slots and queue bounds already limit.
+pub fn runtime(config: &ServerConfig) -> std::io::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .max_blocking_threads(config.blocking_threads.max(1))
+        .enable_all()
+        .build()
 }
 
 /// Loads the model and serves until `shutdown` completes, then drains.

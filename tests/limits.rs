@@ -101,16 +101,21 @@ async fn only_small_raw_requests_are_preprocessed_on_the_runtime() {
     assert_eq!(pooled_row, one);
 }
 
+/// A `width x height` PNG of busy pixels, so decoding it takes real work.
+fn noise_png(width: u32, height: u32) -> Vec<u8> {
+    png(image::DynamicImage::ImageRgb8(image::RgbImage::from_fn(
+        width,
+        height,
+        |x, y| image::Rgb([(x * 7 + y) as u8, (x ^ y) as u8, (y * 3) as u8]),
+    )))
+}
+
 /// Freed memory goes back to the kernel every --memory-trim-interval: once a burst of decodes
 /// has been freed, a trim releases pages and is counted; with the interval at 0 the server never
 /// trims.
 #[tokio::test]
 async fn freed_memory_is_handed_back_every_trim_interval() {
-    let noise = png(image::DynamicImage::ImageRgb8(image::RgbImage::from_fn(
-        640,
-        480,
-        |x, y| image::Rgb([(x * 7 + y) as u8, (x ^ y) as u8, (y * 3) as u8]),
-    )));
+    let noise = noise_png(640, 480);
     let burst = |server| embed_images(server, (0..8).map(|_| encoded(noise.clone())).collect());
     let trims = "reward_memory_trims_total";
     // The server told never to trim goes first, so it has lived through at least one whole
@@ -126,6 +131,49 @@ async fn freed_memory_is_handed_back_every_trim_interval() {
         off.metric(trims),
         0.0,
         "a server told never to trim trimmed"
+    );
+}
+
+/// Threads: a burst of requests whose images all wait for the blocking pool at once (their PNG
+/// headers are read there, then preprocessed) starts at most `--blocking-threads` pool threads.
+/// Beside it, the same burst against a server allowed tokio's own 512 starts more, so the bound
+/// is what holds the count.
+#[tokio::test]
+async fn a_burst_starts_at_most_blocking_threads_pool_threads() {
+    let noise = noise_png(320, 240);
+    // Pool threads stay for 10 s after their last job, so the count right after the burst is its
+    // peak.
+    let started_by_burst = |bound: &'static str| {
+        let noise = noise.clone();
+        async move {
+            let server = TestServer::start(&[
+                "--blocking-threads",
+                bound,
+                "--decode-threads",
+                "2",
+                "--request-timeout",
+                "0s",
+            ]);
+            embed_images(&server, vec![frame(8, 8, 0)]).await.unwrap();
+            let idle = server.threads();
+            // 48 at once fit the 64 request slots, so none waits past --admission-wait.
+            for _ in 0..4 {
+                let outcomes =
+                    concurrent_embeds(&server, 48, |_| vec![encoded(noise.clone()); 2]).await;
+                assert!(outcomes.iter().all(Result::is_ok), "{outcomes:?}");
+            }
+            server.threads().saturating_sub(idle)
+        }
+    };
+    let bounded = started_by_burst("3").await;
+    assert!(
+        bounded <= 3,
+        "--blocking-threads 3, yet the burst started {bounded} threads"
+    );
+    let unbounded = started_by_burst("512").await;
+    assert!(
+        unbounded > 3,
+        "with room for 512 pool threads the burst started only {unbounded}: it tries nothing"
     );
 }
 

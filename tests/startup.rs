@@ -299,6 +299,7 @@ fn counts_of_zero_are_refused_with_the_flags_name_not_raised_silently() {
         "--queue-size",
         "--threads",
         "--decode-threads",
+        "--blocking-threads",
     ] {
         let (ok, err) = run(&["--model", "models/tiny-clip", flag, "0"], &[]);
         assert!(!ok, "{flag} 0 was accepted");
@@ -307,6 +308,26 @@ fn counts_of_zero_are_refused_with_the_flags_name_not_raised_silently() {
             "{flag}: {err}"
         );
     }
+}
+
+#[test]
+fn a_blocking_pool_smaller_than_the_decode_threads_is_refused_naming_both() {
+    let (ok, err) = run(
+        &[
+            "--model",
+            "models/tiny-clip",
+            "--decode-threads",
+            "4",
+            "--blocking-threads",
+            "3",
+        ],
+        &[],
+    );
+    assert!(!ok, "3 blocking threads for 4 decode threads was accepted");
+    assert!(
+        err.contains("--blocking-threads 3") && err.contains("--decode-threads 4"),
+        "{err}"
+    );
 }
 
 #[tokio::test]

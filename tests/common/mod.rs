@@ -309,12 +309,17 @@ impl TestServer {
 
     /// Peak resident memory of the server process so far (`VmHWM`), in bytes.
     pub fn peak_rss(&self) -> u64 {
-        proc_status_kib(self.pid(), "VmHWM:") * 1024
+        proc_status_number(self.pid(), "VmHWM:") * 1024
     }
 
     /// Resident memory of the server process now (`VmRSS`), in bytes.
     pub fn rss(&self) -> u64 {
-        proc_status_kib(self.pid(), "VmRSS:") * 1024
+        proc_status_number(self.pid(), "VmRSS:") * 1024
+    }
+
+    /// Threads the server process runs now (`Threads` in `/proc/PID/status`).
+    pub fn threads(&self) -> u64 {
+        proc_status_number(self.pid(), "Threads:")
     }
 
     /// CPU time the server process has used, user and system, in clock ticks.
@@ -424,7 +429,7 @@ pub fn copy_tiny_clip(to: &Path) {
 }
 
 /// A number from `/proc/PID/status`, e.g. the `VmHWM:` line in KiB.
-fn proc_status_kib(pid: u32, key: &str) -> u64 {
+fn proc_status_number(pid: u32, key: &str) -> u64 {
     std::fs::read_to_string(format!("/proc/{pid}/status"))
         .unwrap()
         .lines()

@@ -105,6 +105,10 @@ pub struct Args {
     /// Most images preprocessed at once (default: all cores).
     #[arg(long, env = "REWARD_DECODE_THREADS", value_parser = positive)]
     decode_threads: Option<usize>,
+    /// Most threads of the blocking pool, which preprocesses, reads image headers, tokenizes and
+    /// scores attention heads (default: --decode-threads plus all cores); work beyond waits.
+    #[arg(long, env = "REWARD_BLOCKING_THREADS", value_parser = positive)]
+    blocking_threads: Option<usize>,
     /// Deadline of every request whose caller sets none or a later one (e.g. "60s"; "0s": only
     /// the caller's). Requests past it end DEADLINE_EXCEEDED and their queued jobs are dropped.
     #[arg(long, env = "REWARD_REQUEST_TIMEOUT", default_value = "60s", value_parser = humantime::parse_duration)]
@@ -353,10 +357,21 @@ impl Args {
         if let Some(t) = self.decode_threads {
             engine.decode_threads = t;
         }
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let blocking_threads = self
+            .blocking_threads
+            .unwrap_or(engine.decode_threads + cores);
+        if blocking_threads < engine.decode_threads {
+            return Err(format!(
+                "--blocking-threads {blocking_threads} is fewer than --decode-threads {}: preprocessing runs on the blocking pool, so it needs at least as many threads",
+                engine.decode_threads
+            ));
+        }
         engine.pad_text_to_context = self.pad_text_to_context;
         engine.heads = heads;
         engine.prompts = self.prompts;
         Ok(ServerConfig {
+            blocking_threads,
             head_reload_interval: (!self.head_reload_interval.is_zero())
                 .then_some(self.head_reload_interval),
             memory_trim_interval: (!self.memory_trim_interval.is_zero())

@@ -31,7 +31,7 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    let runtime = match tokio::runtime::Runtime::new() {
+    let runtime = match reward_server::runtime(&config) {
         Ok(rt) => rt,
         Err(e) => {
             eprintln!("reward-server: cannot start the async runtime: {e}");
