@@ -15,9 +15,15 @@
 //! threshold to the largest block freed so far, so after the first batch tensor (1.5 MiB on
 //! snake-clip, 19 MiB on ViT-B/32) every later one comes from the heaps. Half-hour soaks side by
 //! side crept up 1.3 MiB every 10 minutes with glibc's threshold and 0.3-0.6 MiB with it fixed
-//! at 128 KiB (`--malloc-mmap-threshold`), at about the same request rate. (The vision tower
-//! also keeps its batch buffer between runs, so the largest block is not allocated per batch at
-//! all.) Elsewhere than on glibc neither does anything.
+//! at 128 KiB, at about the same request rate. (The vision tower also keeps its batch buffer
+//! between runs, so the largest block is not allocated per batch at all.)
+//!
+//! A mapping of its own costs a page fault for every 4 KiB page on first touch, though: at
+//! 128 KiB every 224 px image tensor (602 KB) was mapped, zeroed and unmapped per image, which
+//! made preprocessing a 64 x 64 frame to 224 px 4-5x slower and cut a 224 px model's throughput
+//! at 64 callers by 34-47%. So the threshold is fixed at 4 MiB (`--malloc-mmap-threshold`):
+//! per-image buffers of frames up to about 1280 x 720 stay on the heap, and batch tensors and
+//! huge decodes get their own mappings. Elsewhere than on glibc neither does anything.
 
 use std::time::Duration;
 
@@ -29,7 +35,12 @@ pub const MAX_MMAP_THRESHOLD: usize = 32 << 20;
 /// Fixes glibc's mmap threshold at `bytes`, which also stops glibc from raising it.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 pub(crate) fn fix_mmap_threshold(bytes: usize) -> Result<(), StartupError> {
-    let value = libc::c_int::try_from(bytes.min(MAX_MMAP_THRESHOLD)).unwrap_or(libc::c_int::MAX);
+    if bytes > MAX_MMAP_THRESHOLD {
+        return Err(StartupError::Serve(format!(
+            "--malloc-mmap-threshold {bytes}: glibc takes at most {MAX_MMAP_THRESHOLD} bytes (32 MiB)"
+        )));
+    }
+    let value = libc::c_int::try_from(bytes).unwrap_or(libc::c_int::MAX);
     // SAFETY: mallopt only sets the allocator's parameters, under its own lock.
     match unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, value) } {
         1 => {

@@ -187,9 +187,10 @@ pub struct Args {
     #[arg(long, env = "REWARD_MEMORY_TRIM_INTERVAL", default_value = "30s", value_parser = humantime::parse_duration)]
     memory_trim_interval: Duration,
     /// Heap blocks of at least this many bytes get their own mapping, handed back to the kernel
-    /// when freed (glibc's mmap threshold, fixed; at most 32 MiB); 0 keeps glibc's threshold,
-    /// which rises to the largest block freed so far
-    #[arg(long, env = "REWARD_MALLOC_MMAP_THRESHOLD", default_value_t = 128 << 10, value_parser = mmap_threshold)]
+    /// when freed (glibc's mmap threshold, fixed; at most 32 MiB): per-image buffers below it
+    /// stay on the heap, batch tensors and huge decodes above it do not; 0 keeps glibc's
+    /// threshold, which rises to the largest block freed so far
+    #[arg(long, env = "REWARD_MALLOC_MMAP_THRESHOLD", default_value_t = 4 << 20, value_parser = mmap_threshold)]
     malloc_mmap_threshold: usize,
 }
 
