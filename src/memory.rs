@@ -22,8 +22,8 @@
 //! 128 KiB every 224 px image tensor (602 KB) was mapped, zeroed and unmapped per image, which
 //! made preprocessing a 64 x 64 frame to 224 px 4-5x slower and cut a 224 px model's throughput
 //! at 64 callers by 34-47%. So the threshold is fixed at 4 MiB (`--malloc-mmap-threshold`):
-//! per-image buffers of frames up to about 1280 x 720 stay on the heap, and batch tensors and
-//! huge decodes get their own mappings. Elsewhere than on glibc neither does anything.
+//! 224 px tensors and decoded frames up to about 1280 x 720 (2.8 MB) stay on the heap, and batch
+//! tensors and huge decodes get their own mappings. Elsewhere than on glibc neither does anything.
 
 use std::time::Duration;
 
