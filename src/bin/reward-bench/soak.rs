@@ -3,8 +3,8 @@
 //! A server that passes every test can still leak: a cache without a byte bound, a metric label
 //! per request, an allocator that never gives memory back. The soak runs 16 callers of mixed
 //! RPCs (single frames, ensembled prompts, PNG batches with instructions never seen before, Info)
-//! against the real binary and samples the server's resident memory and the bytes its text
-//! cache holds every 5 s. Each minute's figure is the median of its samples (the allocator's
+//! against the real binary and samples the server's resident memory, its threads and the bytes
+//! its text cache holds every 5 s. Each minute's figure is the median of its samples (the allocator's
 //! periodic trim makes single samples jump by a few MiB). It prints the growth after the first
 //! minute (also less the text cache's own bytes), after the text cache reached its bound (the
 //! Embed callers' never-seen instructions fill it for the first few minutes: bounded growth, not
@@ -25,15 +25,14 @@ use crate::stages::scrape;
 /// Callers during the soak.
 const CALLERS: usize = 16;
 
-/// Resident memory of process `pid`, in MiB.
-fn rss_mib(pid: u32) -> anyhow::Result<f64> {
+/// The number on the `key` line of `/proc/PID/status` (`VmRSS:` in KiB, `Threads:` a count).
+fn proc_status(pid: u32, key: &str) -> anyhow::Result<f64> {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status"))?;
-    let kib: f64 = status
+    status
         .lines()
-        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .find_map(|l| l.strip_prefix(key))
         .and_then(|v| v.split_whitespace().next()?.parse().ok())
-        .ok_or_else(|| anyhow::anyhow!("no VmRSS in /proc/{pid}/status"))?;
-    Ok(kib / 1024.0)
+        .ok_or_else(|| anyhow::anyhow!("no {key} in /proc/{pid}/status"))
 }
 
 fn png_frame(seed: u32) -> Vec<u8> {
@@ -54,6 +53,8 @@ pub struct Sample {
     pub rss: f64,
     /// What the text cache holds (`reward_text_cache_bytes`), MiB.
     pub cache: f64,
+    /// Threads the server runs (each thread that allocates holds a slice of glibc's arenas).
+    pub threads: u64,
 }
 
 /// What the soak saw.
@@ -146,8 +147,9 @@ pub fn run(config: &BenchConfig, seconds: f64) -> anyhow::Result<SoakReport> {
         let sample = || -> anyhow::Result<Sample> {
             Ok(Sample {
                 t: started.elapsed().as_secs_f64(),
-                rss: rss_mib(pid)?,
+                rss: proc_status(pid, "VmRSS:")? / 1024.0,
                 cache: cache_mib(),
+                threads: proc_status(pid, "Threads:")? as u64,
             })
         };
         while Instant::now() < deadline {
@@ -231,6 +233,11 @@ pub fn render(report: &SoakReport) -> String {
         return out;
     };
     let peak = report.samples.iter().map(|s| s.rss).fold(0.0, f64::max);
+    let most_threads = report.samples.iter().map(|s| s.threads).max().unwrap_or(0);
+    let end_threads = report.samples.last().map_or(0, |s| s.threads);
+    out.push_str(&format!(
+        "\nserver threads: {end_threads} at the end, at most {most_threads} (--blocking-threads bounds the pool's)"
+    ));
     let after_warm = growth(warm, end);
     out.push_str(&format!(
         "\nRSS at 1 min {warm:.1} MiB, at the end {end:.1} MiB, peak sample {peak:.1} MiB\ngrowth after the first minute {after_warm:+.1}% (target under 2%: {})",
@@ -277,6 +284,7 @@ mod tests {
                         t,
                         rss: rss(t),
                         cache: cache(t),
+                        threads: 12,
                     }
                 })
                 .collect(),
@@ -289,6 +297,10 @@ mod tests {
     fn a_flat_soak_meets_both_targets_and_a_leak_misses_them() {
         let flat = render(&report(|_| 150.0, |_| 2.6, 600));
         assert!(flat.contains("+0.0% (target under 2%: met)"), "{flat}");
+        assert!(
+            flat.contains("server threads: 12 at the end, at most 12"),
+            "{flat}"
+        );
         assert!(flat.contains("under 0.5%: met"), "{flat}");
         // 1 MiB a minute, as an unscraped histogram once leaked.
         let leak = render(&report(|t| 150.0 + t / 60.0, |_| 2.6, 600));
