@@ -90,9 +90,17 @@ pub struct ServerConfig {
 /// start that many, each with its own stack and, once it allocates, its own slice of glibc's
 /// arenas, and a steady load keeps them all alive. Work beyond the bound waits in the pool's
 /// queue, which the request slots and queue bounds already limit.
+///
+/// A bound of 0 is refused (`InvalidInput`), not raised silently.
 pub fn runtime(config: &ServerConfig) -> std::io::Result<tokio::runtime::Runtime> {
+    if config.blocking_threads == 0 {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            "a blocking pool of 0 threads (--blocking-threads) could never preprocess an image",
+        ));
+    }
     tokio::runtime::Builder::new_multi_thread()
-        .max_blocking_threads(config.blocking_threads.max(1))
+        .max_blocking_threads(config.blocking_threads)
         .enable_all()
         .build()
 }

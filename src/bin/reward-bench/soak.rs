@@ -25,14 +25,19 @@ use crate::stages::scrape;
 /// Callers during the soak.
 const CALLERS: usize = 16;
 
-/// The number on the `key` line of `/proc/PID/status` (`VmRSS:` in KiB, `Threads:` a count).
-fn proc_status(pid: u32, key: &str) -> anyhow::Result<f64> {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status"))?;
+/// The text of `/proc/PID/status`, read once a sample.
+fn proc_status(pid: u32) -> anyhow::Result<String> {
+    Ok(std::fs::read_to_string(format!("/proc/{pid}/status"))?)
+}
+
+/// The number on the `key` line of a `/proc/PID/status` text (`VmRSS:` in KiB, `Threads:` a
+/// count).
+fn status_number(status: &str, key: &str) -> anyhow::Result<f64> {
     status
         .lines()
         .find_map(|l| l.strip_prefix(key))
         .and_then(|v| v.split_whitespace().next()?.parse().ok())
-        .ok_or_else(|| anyhow::anyhow!("no {key} in /proc/{pid}/status"))
+        .ok_or_else(|| anyhow::anyhow!("no {key} in /proc/PID/status"))
 }
 
 fn png_frame(seed: u32) -> Vec<u8> {
@@ -145,11 +150,12 @@ pub fn run(config: &BenchConfig, seconds: f64) -> anyhow::Result<SoakReport> {
         );
         let mut samples = Vec::new();
         let sample = || -> anyhow::Result<Sample> {
+            let status = proc_status(pid)?;
             Ok(Sample {
                 t: started.elapsed().as_secs_f64(),
-                rss: proc_status(pid, "VmRSS:")? / 1024.0,
+                rss: status_number(&status, "VmRSS:")? / 1024.0,
                 cache: cache_mib(),
-                threads: proc_status(pid, "Threads:")? as u64,
+                threads: status_number(&status, "Threads:")? as u64,
             })
         };
         while Instant::now() < deadline {
